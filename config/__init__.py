@@ -1,0 +1,1 @@
+"""Shipped configuration: machine profiles, drive maps, daemon settings (the top-level config/ folder)."""

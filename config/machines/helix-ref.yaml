@@ -1,0 +1,22 @@
+# helix-ref: the reference machine every benchmark uses.
+# Six 1024-nozzle heads at 360 npi in two staggered rows (odd heads trail the even ones by
+# 2 degrees), 4 nozzles of overlap at each seam, from radius 60 mm out to about 492 mm.
+# L is derived from the outermost nozzle so that its drop spacing r*2*pi/L <= the nozzle pitch.
+name: helix-ref
+description: reference helix binder-jet machine, 6 x 1024 nozzles, 60..492 mm
+layer_mm: 0.4            # s: lead of the lead screw = z rise per revolution
+z0_mm: 0.0               # height of the arm reference at the z reference (turns = 0)
+phi0_deg: 0.0            # arm angle at the z reference
+lines_per_rev: auto      # L; auto = ceil(2*pi*r_outer / pitch)
+line_rate_hz: 10000      # encoder line triggers per second at print speed
+bits_per_pixel: 2
+drop_volumes_pl: [0, 6, 12, 18]   # drop volume of each greyscale level
+build_height_mm: 1500
+nozzles_out: []          # disabled nozzles (0-based, arm order from the inside out)
+heads:
+  - {nozzles: 1024, pitch_mm: 0.0705556, radius_mm: 60.0000, phase_deg: 0.0, dz_mm: 0.0}
+  - {nozzles: 1024, pitch_mm: 0.0705556, radius_mm: 131.9667, phase_deg: 2.0, dz_mm: 0.0}
+  - {nozzles: 1024, pitch_mm: 0.0705556, radius_mm: 203.9333, phase_deg: 0.0, dz_mm: 0.0}
+  - {nozzles: 1024, pitch_mm: 0.0705556, radius_mm: 275.9000, phase_deg: 2.0, dz_mm: 0.0}
+  - {nozzles: 1024, pitch_mm: 0.0705556, radius_mm: 347.8667, phase_deg: 0.0, dz_mm: 0.0}
+  - {nozzles: 1024, pitch_mm: 0.0705556, radius_mm: 419.8333, phase_deg: 2.0, dz_mm: 0.0}
