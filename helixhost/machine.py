@@ -67,6 +67,8 @@ class Machine:
     drop_volumes_pl: tuple     # drop volume of each level, level 0 = no drop
     heads: tuple
     nozzles_out: tuple = ()    # indices of disabled nozzles
+    binder_fill: float = 0.75  # binder per area: fraction of one largest drop per pitch x pitch cell
+    seam_policy: str = "feather"  # head overlaps: "feather" (linear cross-fade) or "hard" (split at the middle)
     source: str = ""
     nozzle_radius_mm: np.ndarray = field(repr=False, default=None)
     nozzle_phase_rad: np.ndarray = field(repr=False, default=None)
@@ -130,6 +132,8 @@ class Machine:
         if L < 8 or L > 10_000_000:
             raise sec.error("lines_per_rev", f"derived value {L} out of range 8..10000000")
         outs = sec.getintlist("nozzles_out", [], minval=0, maxval=max(N - 1, 0))
+        fill = sec.getfloat("binder_fill", 0.75, above=0.0, maxval=1.0)
+        seam = sec.getstr("seam_policy", "feather", choices=["feather", "hard"])
         sec.check_unused()
 
         radius = np.concatenate([h.radius_mm + h.pitch_mm * np.arange(h.nozzles) for h in heads])
@@ -139,6 +143,7 @@ class Machine:
         m = cls(name=name, description=description, layer_mm=layer, z0_mm=z0, phi0_rad=phi0,
                 lines_per_rev=L, line_rate_hz=rate, bits_per_pixel=bpp, build_height_mm=height,
                 drop_volumes_pl=tuple(vols), heads=tuple(heads), nozzles_out=tuple(sorted(set(outs))),
+                binder_fill=fill, seam_policy=seam,
                 source=sec.source, nozzle_radius_mm=radius, nozzle_phase_rad=phase, nozzle_dz_mm=dz,
                 nozzle_head=head_of, _raw=dict(sec.data))
         for a in (radius, phase, dz, head_of):

@@ -11,6 +11,8 @@ bits_per_pixel: 2
 drop_volumes_pl: [0, 6, 12, 18]
 build_height_mm: 100
 nozzles_out: []
+binder_fill: 0.75        # binder per area = this fraction of one largest drop per pitch x pitch cell
+seam_policy: feather     # head overlaps: feather (linear cross-fade) or hard (split at the middle)
 heads:
   - {nozzles: 430, pitch_mm: 0.0705556, radius_mm: 20.0000, phase_deg: 0.0, dz_mm: 0.0}
   - {nozzles: 430, pitch_mm: 0.0705556, radius_mm: 50.0567, phase_deg: 3.0, dz_mm: 0.0}

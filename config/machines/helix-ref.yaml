@@ -13,6 +13,8 @@ bits_per_pixel: 2
 drop_volumes_pl: [0, 6, 12, 18]   # drop volume of each greyscale level
 build_height_mm: 1500
 nozzles_out: []          # disabled nozzles (0-based, arm order from the inside out)
+binder_fill: 0.75        # binder per area = this fraction of one largest drop per pitch x pitch cell
+seam_policy: feather     # head overlaps: feather (linear cross-fade) or hard (split at the middle)
 heads:
   - {nozzles: 1024, pitch_mm: 0.0705556, radius_mm: 60.0000, phase_deg: 0.0, dz_mm: 0.0}
   - {nozzles: 1024, pitch_mm: 0.0705556, radius_mm: 131.9667, phase_deg: 2.0, dz_mm: 0.0}
