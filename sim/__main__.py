@@ -1,2 +1,151 @@
-def main(argv=None):
-    raise SystemExit("helixhost-sim: not built yet")
+"""``helixhost-sim``: the simulated machine in one process, one asyncio loop, one SimClock.
+
+    helixhost-sim --modbus-port P [--drive-map NAME] [--time-scale X]
+                  [--inkjet-port P | --inkjet-pty] [--record DIR] [--control-port P]
+                  [--buffer-lines N] [--comm-timeout S]
+
+The DriveSim is the Encoder of the inkjet driver (``helixsim.inkjet.InkjetSim``, when present).
+When everything listens, one JSON line goes to stdout:
+``{"ready": true, "modbus_port": P, "inkjet_url": "socket://127.0.0.1:P" | "/dev/pts/N" | null,
+"control_port": P | null, "pid": N, "drive_map": NAME, "time_scale": X}``.  SIGTERM / SIGINT (or the
+control port's shutdown) stop it cleanly with exit status 0.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import inspect
+import json
+import logging
+import os
+import signal
+import sys
+
+from .clock import SimClock
+
+
+def _port(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"port must be a number 0..65535, got {s!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0..65535 (0 = any free port), got {v}")
+    return v
+
+
+def _positive(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {s!r}") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be > 0, got {s}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="helixhost-sim", description="The simulated helix printer: a CiA 402 "
+                                "servo drive on Modbus TCP and the inkjet driver, on one simulated clock.")
+    p.add_argument("--modbus-port", type=_port, required=True, help="Modbus TCP port on 127.0.0.1 (0 = any)")
+    p.add_argument("--drive-map", default="generic-cia402", help="drive map name or .yaml path")
+    p.add_argument("--time-scale", type=_positive, default=1.0, help="simulated seconds per wall second")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--inkjet-port", type=_port, help="inkjet driver on TCP 127.0.0.1:P (socket:// url)")
+    g.add_argument("--inkjet-pty", action="store_true", help="inkjet driver on a pseudo-terminal")
+    p.add_argument("--record", metavar="DIR", help="the inkjet driver records fired lines into DIR")
+    p.add_argument("--control-port", type=_port, help="JSON-lines control port on 127.0.0.1 (0 = any)")
+    p.add_argument("--buffer-lines", type=int, default=None, help="inkjet driver line buffer size")
+    p.add_argument("--comm-timeout", type=float, default=1.0,
+                   help="drive's Modbus comm watchdog in wall seconds (0 = off); default 1.0")
+    p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+def _load_inkjet():
+    try:
+        from . import inkjet  # noqa: F401  (written by the data-path engineer)
+    except ImportError as e:
+        return None, str(e)
+    return getattr(inkjet, "InkjetSim", None), None
+
+
+async def run(args) -> int:
+    from helixhost.config import ConfigError
+    from .control import ControlServer
+    from .drive import DriveSim
+
+    clock = SimClock(args.time_scale)
+    try:
+        drive = DriveSim(clock, args.drive_map, comm_timeout_s=args.comm_timeout)
+    except ConfigError as e:
+        print(f"helixhost-sim: {e}", file=sys.stderr)
+        return 2
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    closers = []
+    try:
+        try:
+            modbus_port = await drive.serve("127.0.0.1", args.modbus_port)
+        except (OSError, RuntimeError) as e:
+            print(f"helixhost-sim: cannot serve Modbus TCP on 127.0.0.1:{args.modbus_port}: {e}; "
+                  f"pick a free port", file=sys.stderr)
+            return 2
+        closers.append(drive.close)
+        inkjet = None
+        inkjet_url = None
+        if args.inkjet_port is not None or args.inkjet_pty:
+            cls, why = _load_inkjet()
+            if cls is None:
+                print(f"helixhost-sim: no inkjet driver available ({why}); running the drive only",
+                      file=sys.stderr)
+            else:
+                kw = {"record_dir": args.record}
+                if args.buffer_lines is not None:
+                    kw["buffer_lines"] = args.buffer_lines
+                inkjet = cls(clock, drive, **kw)
+                if args.inkjet_pty:
+                    inkjet_url = inkjet.open_pty()
+                    if inspect.isawaitable(inkjet_url):
+                        inkjet_url = await inkjet_url
+                else:
+                    r = await inkjet.serve_tcp("127.0.0.1", args.inkjet_port)
+                    port = r if isinstance(r, int) and r > 0 else args.inkjet_port
+                    inkjet_url = f"socket://127.0.0.1:{port}"
+                if hasattr(inkjet, "close"):
+                    closers.append(inkjet.close)
+        control_port = None
+        if args.control_port is not None:
+            ctl = ControlServer(drive, inkjet, on_shutdown=stop.set)
+            control_port = await ctl.serve("127.0.0.1", args.control_port)
+            closers.append(ctl.close)
+        print(json.dumps({"ready": True, "modbus_port": modbus_port, "inkjet_url": inkjet_url,
+                          "control_port": control_port, "pid": os.getpid(), "drive_map": drive.map.name,
+                          "time_scale": clock.time_scale}), flush=True)
+        await stop.wait()
+    finally:
+        for c in reversed(closers):
+            try:
+                r = c()
+                if inspect.isawaitable(r):
+                    await asyncio.wait_for(r, 3.0)
+            except Exception as e:  # shutting down: report, keep closing the rest
+                print(f"helixhost-sim: while stopping: {type(e).__name__}: {e}", file=sys.stderr)
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        rc = asyncio.run(run(args))
+    except KeyboardInterrupt:
+        rc = 0
+    raise SystemExit(rc)
+
+
+if __name__ == "__main__":
+    main()

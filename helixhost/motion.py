@@ -1,0 +1,1031 @@
+"""The lead-screw drive: a CiA 402 servo drive over Modbus TCP or RTU (pymodbus 3.16).
+
+One servo motor turns the lead screw; 1 turn of the lead screw = 1 arm revolution = one layer
+pitch.  :class:`DriveClient` runs the CiA 402 state machine, profile velocity mode, zeroing to the
+machine's z reference, a steady poll of position / velocity / statusword, and a watchdog that
+reports a lost link or a drive fault (and quick-stops the drive where the link still works).
+
+Everything that differs between drives (register addresses, register types, data types, word
+order of 32-bit values, units and scaling, counts per revolution, gearbox, limits, how to zero) is
+data: a drive map ``config/drives/<name>.yaml`` loaded by :meth:`DriveMap.load` (documented in
+``firmware_protocol/DRIVES.md``).
+
+    drive = DriveClient("tcp://127.0.0.1:5020", drive_map="generic-cia402", poll_hz=50)
+    await drive.connect(); await drive.fault_reset(); await drive.enable(); await drive.zero(0.0)
+    await drive.set_velocity(0.5)          # lead-screw turns per second
+    ...; await drive.stop(); await drive.disable(); await drive.close()
+
+Events (``add_listener(cb)``; ``cb(event: dict)``, plain function or coroutine function), each a
+dict with ``type``, ``message`` and ``time`` (host monotonic seconds):
+``link_lost``, ``reconnected``, ``drive_fault``, ``fault_cleared``, ``quick_stop``, ``position_jump``.
+"""
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import inspect
+import logging
+import math
+import os
+import time
+import urllib.parse
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from .config import ConfigError, Section, load_yaml_section, resolve_profile, available_profiles
+
+log = logging.getLogger("helixhost.motion")
+
+# ----------------------------------------------------------------------------------------------
+# CiA 402
+# ----------------------------------------------------------------------------------------------
+
+CW_SHUTDOWN = 0x06
+CW_SWITCH_ON = 0x07
+CW_ENABLE_OPERATION = 0x0F
+CW_DISABLE_VOLTAGE = 0x00
+CW_QUICK_STOP = 0x02
+CW_FAULT_RESET = 0x80
+CW_HOMING_START = 0x10          # bit 4 in homing mode: start homing
+
+SW_READY = 1 << 0
+SW_SWITCHED_ON = 1 << 1
+SW_OP_ENABLED = 1 << 2
+SW_FAULT = 1 << 3
+SW_VOLTAGE = 1 << 4
+SW_QUICK_STOP = 1 << 5          # active low: 0 = quick stop in progress
+SW_SWITCH_ON_DISABLED = 1 << 6
+SW_WARNING = 1 << 7
+SW_REMOTE = 1 << 9
+SW_TARGET_REACHED = 1 << 10
+SW_INTERNAL_LIMIT = 1 << 11
+SW_BIT12 = 1 << 12              # profile velocity: speed = 0; homing: homing attained
+SW_BIT13 = 1 << 13              # homing: homing error
+
+NOT_READY = "not ready to switch on"
+SWITCH_ON_DISABLED = "switch on disabled"
+READY_TO_SWITCH_ON = "ready to switch on"
+SWITCHED_ON = "switched on"
+OPERATION_ENABLED = "operation enabled"
+QUICK_STOP_ACTIVE = "quick stop active"
+FAULT_REACTION_ACTIVE = "fault reaction active"
+FAULT = "fault"
+
+# (mask, value, name) in the order CiA 402 (IEC 61800-7-201) lists them
+_STATE_PATTERNS = (
+    (0x4F, 0x00, NOT_READY),
+    (0x4F, 0x40, SWITCH_ON_DISABLED),
+    (0x6F, 0x21, READY_TO_SWITCH_ON),
+    (0x6F, 0x23, SWITCHED_ON),
+    (0x6F, 0x27, OPERATION_ENABLED),
+    (0x6F, 0x07, QUICK_STOP_ACTIVE),
+    (0x4F, 0x0F, FAULT_REACTION_ACTIVE),
+    (0x4F, 0x08, FAULT),
+)
+
+# statusword of each state (voltage enabled and remote set as a powered drive reports them)
+STATE_STATUSWORD = {
+    NOT_READY: 0x0000,
+    SWITCH_ON_DISABLED: 0x0040 | SW_REMOTE,
+    READY_TO_SWITCH_ON: 0x0021 | SW_VOLTAGE | SW_REMOTE,
+    SWITCHED_ON: 0x0023 | SW_VOLTAGE | SW_REMOTE,
+    OPERATION_ENABLED: 0x0027 | SW_VOLTAGE | SW_REMOTE,
+    QUICK_STOP_ACTIVE: 0x0007 | SW_VOLTAGE | SW_REMOTE,
+    FAULT_REACTION_ACTIVE: 0x000F | SW_VOLTAGE | SW_REMOTE,
+    FAULT: 0x0008 | SW_VOLTAGE | SW_REMOTE,
+}
+
+MODE_PROFILE_VELOCITY = 3
+MODE_HOMING = 6
+HOMING_CURRENT_POSITION = (35, 37)   # 35 in DSP 402 v2, 37 in IEC 61800-7-201
+
+
+def cia402_state(statusword: int) -> str:
+    """The CiA 402 state name a statusword reports (``"unknown (0x....)"`` for an illegal pattern)."""
+    for mask, value, name in _STATE_PATTERNS:
+        if statusword & mask == value:
+            return name
+    return f"unknown (statusword 0x{statusword:04X})"
+
+
+# ----------------------------------------------------------------------------------------------
+# Errors
+# ----------------------------------------------------------------------------------------------
+
+class DriveError(RuntimeError):
+    """Anything that went wrong talking to or commanding the drive; the message says what to do."""
+
+
+class DriveCommError(DriveError):
+    """The link to the drive is down or the drive does not answer."""
+
+
+class DriveStateError(DriveError):
+    """The CiA 402 state machine did not reach the expected state (or the drive is in the wrong state)."""
+
+
+class DriveLimitError(DriveError, ValueError):
+    """A command beyond the drive map's limits (speed, acceleration)."""
+
+
+MODBUS_EXCEPTIONS = {
+    0x01: ("illegal function", "the drive does not support this function code for that register"),
+    0x02: ("illegal data address", "the drive has no such register"),
+    0x03: ("illegal data value", "the drive refused the value (out of its range or not allowed in this state)"),
+    0x04: ("server device failure", "the drive failed while handling the request"),
+    0x05: ("acknowledge", "the drive accepted a long-running request; poll for completion"),
+    0x06: ("server device busy", "the drive is busy; retry later"),
+    0x08: ("memory parity error", "the drive reported a memory parity error"),
+    0x0A: ("gateway path unavailable", "the Modbus gateway has no path to the drive"),
+    0x0B: ("gateway target device failed to respond", "the drive behind the gateway did not answer"),
+}
+
+
+class ModbusExceptionError(DriveError):
+    """The drive answered with a Modbus exception response; names the register and the exception."""
+
+    def __init__(self, message: str, code: int, register: str):
+        super().__init__(message)
+        self.code = code
+        self.register = register
+
+
+# ----------------------------------------------------------------------------------------------
+# Drive maps
+# ----------------------------------------------------------------------------------------------
+
+DATA_TYPES = {"u16": (1, False), "i16": (1, True), "u32": (2, False), "i32": (2, True)}
+
+# register name -> (physical kind, access) ; kind decides the unit conversion
+REGISTER_KINDS = {
+    "controlword": ("raw", "rw"),
+    "statusword": ("raw", "r"),
+    "modes_of_operation": ("raw", "rw"),
+    "modes_display": ("raw", "r"),
+    "error_code": ("raw", "r"),
+    "position_actual": ("position", "r"),
+    "velocity_actual": ("velocity", "r"),
+    "following_error": ("position", "r"),
+    "target_velocity": ("velocity", "rw"),
+    "profile_acceleration": ("acceleration", "rw"),
+    "profile_deceleration": ("acceleration", "rw"),
+    "quick_stop_deceleration": ("acceleration", "rw"),
+    "homing_method": ("raw", "rw"),
+    "home_offset": ("position", "rw"),
+    "position_preset": ("position", "rw"),
+}
+REQUIRED_REGISTERS = ("controlword", "statusword", "position_actual", "velocity_actual", "target_velocity",
+                      "profile_acceleration", "profile_deceleration", "quick_stop_deceleration")
+
+# unit -> lead-screw-independent factor to *motor* revolutions (per s, per s^2); "counts" uses counts_per_rev
+POSITION_UNITS = ("counts",)
+VELOCITY_UNITS = {"counts_per_s": None, "rpm": 1 / 60.0, "rps": 1.0}
+ACCEL_UNITS = {"counts_per_s2": None, "rpm_per_s": 1 / 60.0, "rps2": 1.0}
+
+
+@dataclass(frozen=True)
+class Register:
+    """One mapped drive register.
+
+    ``address`` is the 0-based Modbus register address (mbpoll's reference number is address + 1);
+    ``table`` is "holding" (function codes 3/6/16) or "input" (function code 4); ``words`` 1 or 2.
+    """
+    name: str
+    object_index: int         # CiA 402 object (e.g. 0x6041), for messages
+    address: int
+    table: str
+    data: str
+    kind: str
+    access: str
+
+    @property
+    def words(self) -> int:
+        return DATA_TYPES[self.data][0]
+
+    @property
+    def signed(self) -> bool:
+        return DATA_TYPES[self.data][1]
+
+    def describe(self) -> str:
+        return (f"register 0x{self.object_index:04X} {self.name.replace('_', ' ')} "
+                f"({self.table} register at address {self.address}, {self.data})")
+
+
+@dataclass
+class DriveMap:
+    """A drive's register map and units, from ``config/drives/<name>.yaml``.
+
+    Conversions (all vectorisable over numpy arrays as well as scalars):
+    ``raw * position_factor`` = lead-screw turns; ``raw * velocity_factor`` = turns/s;
+    ``raw * accel_factor`` = turns/s^2.
+    """
+    name: str
+    description: str
+    source: str
+    word_order: str                 # "big" (high word first) or "little" (low word first)
+    counts_per_rev: int             # encoder counts per motor revolution
+    gear_ratio: float               # motor revolutions per lead-screw turn
+    position_factor: float
+    velocity_factor: float
+    accel_factor: float
+    max_speed_rps: float
+    max_accel_rps2: float
+    default_accel_rps2: float
+    quick_stop_decel_rps2: float
+    standstill_rps: float
+    zero_method: str                # "homing" or "preset"
+    homing_method: int
+    registers: dict
+    units: dict
+
+    @classmethod
+    def load(cls, name_or_path: "str | os.PathLike | DriveMap" = "generic-cia402") -> "DriveMap":
+        """Load a shipped map by name or a YAML file by path (a DriveMap is returned as it is)."""
+        if isinstance(name_or_path, DriveMap):
+            return name_or_path
+        path = resolve_profile("drives", name_or_path)
+        return cls.from_section(load_yaml_section(path))
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "<dict>") -> "DriveMap":
+        return cls.from_section(Section(data, source))
+
+    @staticmethod
+    def available() -> list[str]:
+        return available_profiles("drives")
+
+    @classmethod
+    def from_section(cls, sec: Section) -> "DriveMap":
+        name = sec.getstr("name")
+        description = sec.getstr("description", "")
+        word_order = sec.getchoice("word_order", {"high_word_first": "big", "low_word_first": "little"})
+        cpr = sec.getint("counts_per_rev", minval=1, maxval=1 << 30)
+        gear = sec.getfloat("gear_ratio", 1.0, above=0.0, maxval=10_000.0)
+        u = sec.getsection("units")
+        pos_unit = u.getstr("position", "counts", choices=POSITION_UNITS)
+        pos_scale = u.getfloat("position_scale", 1.0, above=0.0)
+        vel_unit = u.getstr("velocity", choices=list(VELOCITY_UNITS))
+        vel_scale = u.getfloat("velocity_scale", 1.0, above=0.0)
+        acc_unit = u.getstr("acceleration", choices=list(ACCEL_UNITS))
+        acc_scale = u.getfloat("acceleration_scale", 1.0, above=0.0)
+        lim = sec.getsection("limits")
+        vmax = lim.getfloat("max_speed_rps", above=0.0, maxval=1000.0)
+        amax = lim.getfloat("max_accel_rps2", above=0.0, maxval=100_000.0)
+        adef = lim.getfloat("default_accel_rps2", min(1.0, amax), above=0.0, maxval=amax)
+        aqs = lim.getfloat("quick_stop_decel_rps2", amax, above=0.0, maxval=100_000.0)
+        still = lim.getfloat("standstill_rps", 0.002, above=0.0, maxval=1.0)
+        z = sec.getsection("zero")
+        zmethod = z.getstr("method", choices=["homing", "preset"])
+        hmethod = z.getint("homing_method", 35, minval=-128, maxval=127)
+        if zmethod == "homing" and hmethod not in HOMING_CURRENT_POSITION:
+            raise z.error("homing_method", f"zeroing homes on the current position: method 35 (DSP 402) or 37 "
+                                           f"(IEC 61800-7-201), got {hmethod}")
+        regs_sec = sec.getsection("registers")
+        registers: dict[str, Register] = {}
+        for rname in regs_sec.keys():
+            if rname not in REGISTER_KINDS:
+                regs_sec.get(rname)
+                raise regs_sec.error(rname, f"unknown register name; known: {', '.join(REGISTER_KINDS)}")
+            r = regs_sec.getsection(rname)
+            kind, access = REGISTER_KINDS[rname]
+            addr = r.getint("address", minval=0, maxval=65535)
+            obj = r.getint("object", addr if addr >= 0x1000 else 0, minval=0, maxval=0xFFFF)
+            table = r.getstr("type", "holding", choices=["holding", "input"])
+            data = r.getstr("data", choices=list(DATA_TYPES))
+            if access == "rw" and table == "input":
+                raise r.error("type", f"{rname} is written by the host, so it must be a holding register "
+                                      f"(input registers are read-only)")
+            reg = Register(rname, obj, addr, table, data, kind, access)
+            if addr + reg.words - 1 > 65535:
+                raise r.error("address", f"{rname} ({reg.words} words) runs past address 65535")
+            registers[rname] = reg
+        sec.check_unused()
+        missing = [r for r in REQUIRED_REGISTERS if r not in registers]
+        if zmethod == "homing":
+            missing += [r for r in ("modes_of_operation", "homing_method", "home_offset") if r not in registers]
+        else:
+            missing += [r for r in ("position_preset",) if r not in registers]
+        if missing:
+            raise sec.error("registers", f"missing register(s) {', '.join(missing)} (needed for profile velocity "
+                                         f"and zero.method {zmethod!r}); see firmware_protocol/DRIVES.md")
+        # overlapping registers within one table are a typo
+        spans = sorted((r.table, r.address, r.address + r.words, r.name) for r in registers.values())
+        for a, b in zip(spans, spans[1:]):
+            if a[0] == b[0] and b[1] < a[2]:
+                raise regs_sec.error(b[3], f"address {b[1]} overlaps {a[3]} ({a[0]} registers {a[1]}..{a[2] - 1})")
+        counts_per_turn = cpr * gear
+        pos_f = pos_scale / counts_per_turn
+        vf = VELOCITY_UNITS[vel_unit]
+        vel_f = vel_scale / counts_per_turn if vf is None else vel_scale * vf / gear
+        af = ACCEL_UNITS[acc_unit]
+        acc_f = acc_scale / counts_per_turn if af is None else acc_scale * af / gear
+        return cls(name=name, description=description, source=sec.source, word_order=word_order,
+                   counts_per_rev=cpr, gear_ratio=gear, position_factor=pos_f, velocity_factor=vel_f,
+                   accel_factor=acc_f, max_speed_rps=vmax, max_accel_rps2=amax, default_accel_rps2=adef,
+                   quick_stop_decel_rps2=aqs, standstill_rps=still, zero_method=zmethod, homing_method=hmethod,
+                   registers=registers,
+                   units={"position": pos_unit, "position_scale": pos_scale, "velocity": vel_unit,
+                          "velocity_scale": vel_scale, "acceleration": acc_unit, "acceleration_scale": acc_scale})
+
+    # -- conversions ---------------------------------------------------------------
+    def factor(self, reg: "Register | str") -> float:
+        """Lead-screw units (turns, turns/s, turns/s^2) per raw register LSB; 1.0 for raw registers."""
+        reg = self.registers[reg] if isinstance(reg, str) else reg
+        return {"position": self.position_factor, "velocity": self.velocity_factor,
+                "acceleration": self.accel_factor}.get(reg.kind, 1.0)
+
+    def to_raw(self, reg: "Register | str", value: float) -> int:
+        """A physical value (turns, turns/s, turns/s^2, or the raw number) -> the register's integer value."""
+        reg = self.registers[reg] if isinstance(reg, str) else reg
+        raw = int(round(value / self.factor(reg)))
+        bits = 16 * reg.words
+        lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if reg.signed else (0, (1 << bits) - 1)
+        if not lo <= raw <= hi:
+            raise DriveLimitError(f"{value!r} is {raw} in {reg.describe()}, outside {lo}..{hi}; "
+                                  f"check the units in {self.source}")
+        return raw
+
+    def from_raw(self, reg: "Register | str", raw: int) -> float:
+        reg = self.registers[reg] if isinstance(reg, str) else reg
+        return raw * self.factor(reg) if reg.kind != "raw" else raw
+
+    def encode(self, reg: "Register | str", raw: int) -> list[int]:
+        """Integer value -> register words in the map's word order."""
+        reg = self.registers[reg] if isinstance(reg, str) else reg
+        return _encode_words(raw, reg.data, self.word_order)
+
+    def decode(self, reg: "Register | str", words) -> int:
+        reg = self.registers[reg] if isinstance(reg, str) else reg
+        return _decode_words(list(words), reg.data, self.word_order)
+
+    def blocks(self, names) -> list[tuple[str, int, int, list[Register]]]:
+        """Group registers into as few reads as possible: [(table, address, count, [registers])].
+
+        Two registers share a read when every address between them belongs to another mapped
+        register of the same table (a real drive may reject reads that touch unmapped addresses)."""
+        covered = {(r.table, r.address + i) for r in self.registers.values() for i in range(r.words)}
+        regs = sorted((self.registers[n] for n in names), key=lambda r: (r.table, r.address))
+        out: list[list] = []
+        for r in regs:
+            if out and out[-1][0] == r.table and all((r.table, a) in covered
+                                                     for a in range(out[-1][1] + out[-1][2], r.address)):
+                b = out[-1]
+                b[2] = max(b[2], r.address + r.words - b[1])
+                b[3].append(r)
+            else:
+                out.append([r.table, r.address, r.words, [r]])
+        return [tuple(b) for b in out]
+
+
+def _pymodbus_dt(data: str):
+    from pymodbus.client import ModbusTcpClient
+    D = ModbusTcpClient.DATATYPE
+    return {"u16": D.UINT16, "i16": D.INT16, "u32": D.UINT32, "i32": D.INT32}[data]
+
+
+def _encode_words(raw: int, data: str, word_order: str) -> list[int]:
+    from pymodbus.client import ModbusTcpClient
+    return ModbusTcpClient.convert_to_registers(int(raw), _pymodbus_dt(data), word_order=word_order)
+
+
+def _decode_words(words: list[int], data: str, word_order: str) -> int:
+    from pymodbus.client import ModbusTcpClient
+    return int(ModbusTcpClient.convert_from_registers(words, _pymodbus_dt(data), word_order=word_order))
+
+
+def wrap_raw(raw: int, data: str) -> int:
+    """Wrap an integer into the range of the data type (multi-turn counters wrap like the drive's do)."""
+    bits = 16 * DATA_TYPES[data][0]
+    raw &= (1 << bits) - 1
+    if DATA_TYPES[data][1] and raw >= 1 << (bits - 1):
+        raw -= 1 << bits
+    return raw
+
+
+# ----------------------------------------------------------------------------------------------
+# The client
+# ----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DriveState:
+    """One poll sample. ``t_host`` is ``time.monotonic()`` when the answer arrived."""
+    turns: float
+    velocity_rps: float
+    statusword: int
+    state: str
+    fault: bool
+    t_host: float
+    position_counts: int = 0
+    connected: bool = True
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def parse_url(url: str) -> tuple[str, dict]:
+    """``tcp://host:port`` -> ("tcp", {host, port}); ``rtu://<pyserial url or device>?baudrate=..`` -> ("rtu", {...})."""
+    if not isinstance(url, str) or "://" not in url:
+        raise DriveError(f"drive url {url!r} is not tcp://HOST:PORT or rtu://DEVICE?baudrate=N "
+                         f"(e.g. tcp://127.0.0.1:5020, rtu:///dev/ttyUSB1?baudrate=115200)")
+    scheme, rest = url.split("://", 1)
+    if scheme == "tcp":
+        p = urllib.parse.urlsplit("tcp://" + rest)
+        if not p.hostname:
+            raise DriveError(f"drive url {url!r}: no host; use tcp://HOST:PORT")
+        try:
+            port = p.port or 502
+        except ValueError:
+            raise DriveError(f"drive url {url!r}: bad port; use tcp://HOST:PORT with 1..65535") from None
+        return "tcp", {"host": p.hostname, "port": port}
+    if scheme == "rtu":
+        dev, _, query = rest.partition("?")
+        q = urllib.parse.parse_qs(query)
+        opts = {"port": dev}
+        for key, conv in (("baudrate", int), ("bytesize", int), ("parity", str), ("stopbits", int)):
+            if key in q:
+                try:
+                    opts[key] = conv(q.pop(key)[0])
+                except ValueError:
+                    raise DriveError(f"drive url {url!r}: {key} must be a number") from None
+        if q:
+            raise DriveError(f"drive url {url!r}: unknown option(s) {', '.join(q)}; "
+                             f"known: baudrate, bytesize, parity, stopbits")
+        if not dev:
+            raise DriveError(f"drive url {url!r}: no serial device; use rtu:///dev/ttyUSB1?baudrate=115200")
+        return "rtu", opts
+    raise DriveError(f"drive url {url!r}: scheme {scheme!r} not supported; use tcp:// or rtu://")
+
+
+class DriveClient:
+    """Asyncio client for one CiA 402 drive (see the module docstring).
+
+    ``poll_hz`` samples per second of the status block (0 = as fast as the drive answers);
+    ``timeout_s`` per request; the link counts as lost after ``max_failed_polls`` failed polls in a
+    row or no good answer for ``link_timeout_s``; ``auto_reconnect`` re-opens a lost link every
+    ``reconnect_interval_s`` and reports it; ``safety_stop`` quick-stops a moving, enabled drive when
+    the watchdog trips and the link (still, or again) works.
+    """
+
+    def __init__(self, url: str, drive_map: "str | os.PathLike | DriveMap" = "generic-cia402",
+                 device_id: int = 1, poll_hz: float = 50, *, timeout_s: float = 0.5,
+                 max_failed_polls: int = 3, link_timeout_s: float | None = None,
+                 state_timeout_s: float = 2.0, auto_reconnect: bool = True,
+                 reconnect_interval_s: float = 0.25, safety_stop: bool = True,
+                 jump_tolerance_turns: float | None = 0.05):
+        self.url = url
+        self.kind, self._opts = parse_url(url)
+        self.map = DriveMap.load(drive_map)
+        if not (isinstance(device_id, int) and 0 <= device_id <= 247):
+            raise DriveError(f"device_id must be 0..247 (Modbus unit id), got {device_id!r}")
+        if not (poll_hz == 0 or 0.1 <= poll_hz <= 10_000):
+            raise DriveError(f"poll_hz must be 0 (as fast as possible) or 0.1..10000, got {poll_hz!r}")
+        self.device_id = device_id
+        self.poll_hz = float(poll_hz)
+        self.timeout_s = float(timeout_s)
+        self.max_failed_polls = int(max_failed_polls)
+        period = 1.0 / poll_hz if poll_hz else 0.0
+        self.link_timeout_s = float(link_timeout_s) if link_timeout_s else max(1.0, 5 * period, 2 * timeout_s)
+        self.state_timeout_s = float(state_timeout_s)
+        self.auto_reconnect = auto_reconnect
+        self.reconnect_interval_s = float(reconnect_interval_s)
+        self.safety_stop = safety_stop
+        self.jump_tolerance_turns = jump_tolerance_turns
+        self.state: DriveState | None = None
+        self.connected = False
+        self.polls = 0
+        self.failed_polls = 0
+        self.reconnects = 0
+        self._client = None
+        self._listeners: list[Callable] = []
+        self._poll_task: asyncio.Task | None = None
+        self._reconnect_task: asyncio.Task | None = None
+        self._sample_cond: asyncio.Condition | None = None
+        self._consecutive_fail = 0
+        self._last_good = time.monotonic()
+        self._closing = False
+        self._fault_seen = False
+        self._mode: int | None = None
+        self._status_blocks = self.map.blocks(["statusword", "position_actual", "velocity_actual"])
+
+    # -- events -------------------------------------------------------------------
+    def add_listener(self, cb: Callable[[dict], Any]) -> None:
+        self._listeners.append(cb)
+
+    def remove_listener(self, cb) -> None:
+        if cb in self._listeners:
+            self._listeners.remove(cb)
+
+    def _emit(self, type_: str, message: str, **kw) -> dict:
+        ev = {"type": type_, "message": message, "time": time.monotonic(), "url": self.url, **kw}
+        (log.warning if type_ in ("link_lost", "drive_fault", "quick_stop", "position_jump") else log.info)(
+            "drive %s: %s", type_, message)
+        for cb in list(self._listeners):
+            try:
+                r = cb(ev)
+                if inspect.isawaitable(r):
+                    asyncio.ensure_future(r)
+            except Exception:  # a listener's bug must not stop the watchdog
+                log.exception("drive event listener failed")
+        return ev
+
+    # -- link ---------------------------------------------------------------------
+    def _make_client(self):
+        from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
+        if self.kind == "tcp":
+            return AsyncModbusTcpClient(self._opts["host"], port=self._opts["port"], timeout=self.timeout_s,
+                                        retries=0, reconnect_delay=0, reconnect_delay_max=0)
+        o = dict(self._opts)
+        return AsyncModbusSerialClient(o.pop("port"), timeout=self.timeout_s, retries=0, reconnect_delay=0,
+                                       reconnect_delay_max=0, **o)
+
+    async def _open(self) -> None:
+        if self._client is not None:
+            self._client.close()
+        self._client = self._make_client()
+        try:
+            ok = await asyncio.wait_for(self._client.connect(), timeout=max(1.0, 2 * self.timeout_s))
+        except (asyncio.TimeoutError, OSError):
+            ok = False
+        if not ok:
+            self._client.close()
+            raise DriveCommError(f"cannot connect to the drive at {self.url}: nothing answers; check the address, "
+                                 f"the cable and that the drive (or helixhost-sim) is running")
+        # a real exchange proves the drive (not just a gateway or a socket) is there
+        sw = await self._read_reg("statusword")
+        self._fault_seen = bool(sw & SW_FAULT)
+
+    async def connect(self) -> None:
+        """Open the link, check the drive answers, and start the poll and watchdog."""
+        self._closing = False
+        if self._sample_cond is None:
+            self._sample_cond = asyncio.Condition()
+        await self._open()
+        self.connected = True
+        self._last_good = time.monotonic()
+        self._consecutive_fail = 0
+        await self._poll_once()
+        if self._poll_task is None or self._poll_task.done():
+            self._poll_task = asyncio.create_task(self._poll_loop(), name="drive-poll")
+
+    async def reconnect(self) -> None:
+        """Re-open a dropped link now and report it (``reconnected`` event)."""
+        await self._open()
+        was = self.connected
+        self.connected = True
+        self._consecutive_fail = 0
+        self._last_good = time.monotonic()
+        self.reconnects += 1
+        await self._poll_once()
+        if not was:
+            self._emit("reconnected", f"link to the drive at {self.url} is back (state {self.state.state})",
+                       state=self.state.state)
+        await self._after_trip_safety("link was lost")
+
+    async def close(self) -> None:
+        """Stop the poll and close the link (the drive keeps its state; its comm watchdog may trip)."""
+        self._closing = True
+        for t in (self._poll_task, self._reconnect_task):
+            if t is not None and not t.done():
+                t.cancel()
+                try:
+                    await t
+                except (asyncio.CancelledError, Exception):
+                    pass
+        self._poll_task = self._reconnect_task = None
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        self.connected = False
+
+    async def __aenter__(self):
+        await self.connect()
+        return self
+
+    async def __aexit__(self, *exc):
+        await self.close()
+
+    # -- register access ----------------------------------------------------------------
+    def _exc_error(self, op: str, regs: list[Register], code: int) -> ModbusExceptionError:
+        name, meaning = MODBUS_EXCEPTIONS.get(code, ("unknown exception", "not a standard Modbus exception"))
+        r = regs[0]
+        what = " / ".join(x.describe() for x in regs)
+        if code == 0x02:
+            meaning = (f"the drive has no register 0x{r.object_index:04X} at address {r.address}"
+                       f" ({r.table})")
+        msg = (f"drive {self.url} (device {self.device_id}) {op} {what}: exception 0x{code:02X} {name}: "
+               f"{meaning}; check {self.map.source}")
+        return ModbusExceptionError(msg, code, r.name)
+
+    async def _raw_read(self, table: str, address: int, count: int, regs: list[Register]) -> list[int]:
+        from pymodbus.exceptions import ModbusException
+        c = self._client
+        if c is None:
+            raise DriveCommError(f"drive {self.url}: not connected; call connect()")
+        fn = c.read_holding_registers if table == "holding" else c.read_input_registers
+        try:
+            rr = await asyncio.wait_for(fn(address, count=count, device_id=self.device_id),
+                                        timeout=self.timeout_s + 0.5)
+        except (ModbusException, asyncio.TimeoutError, OSError, AttributeError) as e:
+            raise DriveCommError(f"drive {self.url}: no answer reading {regs[0].describe()}: "
+                                 f"{type(e).__name__}: {e}") from None
+        if rr.isError():
+            raise self._exc_error("reading", regs, getattr(rr, "exception_code", 0))
+        if len(rr.registers) != count:
+            raise DriveCommError(f"drive {self.url}: asked for {count} registers at {address}, got "
+                                 f"{len(rr.registers)}")
+        return list(rr.registers)
+
+    async def _read_reg(self, name: str) -> int:
+        r = self.map.registers[name]
+        words = await self._raw_read(r.table, r.address, r.words, [r])
+        return self.map.decode(r, words)
+
+    async def read(self, name: str) -> float:
+        """Read one mapped register in physical units (turns, turns/s, turns/s^2, or raw)."""
+        if name not in self.map.registers:
+            raise DriveError(f"drive map {self.map.name} has no register {name!r}; it has "
+                             f"{', '.join(self.map.registers)}")
+        return self.map.from_raw(name, await self._read_reg(name))
+
+    async def _write_raw(self, name: str, raw: int) -> None:
+        from pymodbus.exceptions import ModbusException
+        r = self.map.registers.get(name)
+        if r is None:
+            raise DriveError(f"drive map {self.map.name} ({self.map.source}) has no register {name!r}")
+        c = self._client
+        if c is None:
+            raise DriveCommError(f"drive {self.url}: not connected; call connect()")
+        words = self.map.encode(r, raw)
+        try:
+            if len(words) == 1:
+                coro = c.write_register(r.address, words[0], device_id=self.device_id)
+            else:
+                coro = c.write_registers(r.address, words, device_id=self.device_id)
+            rr = await asyncio.wait_for(coro, timeout=self.timeout_s + 0.5)
+        except (ModbusException, asyncio.TimeoutError, OSError, AttributeError) as e:
+            raise DriveCommError(f"drive {self.url}: no answer writing {raw} to {r.describe()}: "
+                                 f"{type(e).__name__}: {e}") from None
+        if rr.isError():
+            raise self._exc_error(f"writing {raw} to", [r], getattr(rr, "exception_code", 0))
+
+    async def write(self, name: str, value: float) -> None:
+        """Write one mapped register from physical units (turns, turns/s, turns/s^2, or raw)."""
+        await self._write_raw(name, self.map.to_raw(name, value))
+
+    # -- polling and watchdog -------------------------------------------------------------
+    async def read_status(self) -> DriveState:
+        """One read of the status block (statusword, position, velocity) -> DriveState."""
+        vals: dict[str, int] = {}
+        for table, addr, count, regs in self._status_blocks:
+            words = await self._raw_read(table, addr, count, regs)
+            for r in regs:
+                o = r.address - addr
+                vals[r.name] = self.map.decode(r, words[o:o + r.words])
+        t = time.monotonic()
+        sw = vals["statusword"]
+        return DriveState(turns=vals["position_actual"] * self.map.position_factor,
+                          velocity_rps=vals["velocity_actual"] * self.map.velocity_factor,
+                          statusword=sw, state=cia402_state(sw), fault=bool(sw & SW_FAULT), t_host=t,
+                          position_counts=vals["position_actual"], connected=True)
+
+    async def _poll_once(self) -> DriveState:
+        st = await self.read_status()
+        prev = self.state
+        self.state = st
+        self.polls += 1
+        self._consecutive_fail = 0
+        self._last_good = st.t_host
+        async with self._sample_cond:
+            self._sample_cond.notify_all()
+        await self._check_sample(prev, st)
+        return st
+
+    async def _check_sample(self, prev: DriveState | None, st: DriveState) -> None:
+        if st.fault and not self._fault_seen:
+            self._fault_seen = True
+            code = None
+            if "error_code" in self.map.registers:
+                try:
+                    code = await self._read_reg("error_code")
+                except DriveError:
+                    pass
+            txt = f" error code 0x{code:04X}" if code is not None else ""
+            self._emit("drive_fault", f"the drive reports a fault ({st.state}, statusword 0x{st.statusword:04X}"
+                       f"{txt}); the print must stop; fix the cause, then fault_reset()",
+                       statusword=st.statusword, error_code=code, state=st.state)
+        elif not st.fault and self._fault_seen:
+            self._fault_seen = False
+            self._emit("fault_cleared", f"the drive left fault (now {st.state})", state=st.state)
+        if (self.jump_tolerance_turns is not None and prev is not None and prev.connected
+                and not prev.fault and not st.fault):
+            dt = st.t_host - prev.t_host
+            vmax = self.map.max_speed_rps
+            expect = 0.5 * (prev.velocity_rps + st.velocity_rps) * dt
+            dev = (st.turns - prev.turns) - expect
+            allowed = self.jump_tolerance_turns + vmax * 0.05 + self.map.max_accel_rps2 * dt * dt
+            if abs(dev) > allowed and self._expect_jump_until < time.monotonic():
+                self._emit("position_jump", f"the drive's position jumped by {dev:+.4f} turns between two polls "
+                           f"({dt * 1e3:.1f} ms apart) beyond what its velocity explains; encoder glitch?",
+                           jump_turns=dev)
+
+    _expect_jump_until = 0.0
+
+    async def _poll_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        period = 1.0 / self.poll_hz if self.poll_hz else 0.0
+        nxt = loop.time()
+        while not self._closing:
+            if self.connected:
+                try:
+                    await self._poll_once()
+                except ModbusExceptionError as e:
+                    self._poll_failed(str(e))
+                except DriveCommError as e:
+                    self._poll_failed(str(e))
+            if period:
+                nxt += period
+                now = loop.time()
+                if nxt < now:
+                    nxt = now
+                await asyncio.sleep(nxt - now)
+            else:
+                await asyncio.sleep(0)
+
+    def _poll_failed(self, why: str) -> None:
+        self.failed_polls += 1
+        self._consecutive_fail += 1
+        silent = time.monotonic() - self._last_good
+        if self.connected and (self._consecutive_fail >= self.max_failed_polls or silent > self.link_timeout_s):
+            self.connected = False
+            s = self.state
+            if s is not None:
+                self.state = dataclasses.replace(s, connected=False)
+            self._emit("link_lost", f"lost the link to the drive at {self.url}: {self._consecutive_fail} failed "
+                       f"polls, no good answer for {silent:.2f} s ({why}); the print must stop; "
+                       f"{'reconnecting' if self.auto_reconnect else 'call reconnect()'}",
+                       last_state=s.state if s else None, moving=bool(s and abs(s.velocity_rps) > self.map.standstill_rps))
+            if self._client is not None:
+                self._client.close()
+            if self.auto_reconnect and (self._reconnect_task is None or self._reconnect_task.done()):
+                self._reconnect_task = asyncio.create_task(self._reconnect_loop(), name="drive-reconnect")
+
+    async def _reconnect_loop(self) -> None:
+        while not self._closing and not self.connected:
+            try:
+                await self.reconnect()
+                return
+            except DriveError as e:
+                log.debug("drive reconnect failed: %s", e)
+                await asyncio.sleep(self.reconnect_interval_s)
+
+    async def _after_trip_safety(self, why: str) -> None:
+        """The watchdog tripped while the link was down: quick-stop a drive that still runs."""
+        s = self.state
+        if self.safety_stop and s is not None and s.state == OPERATION_ENABLED:
+            try:
+                await self._write_raw("controlword", CW_QUICK_STOP)
+                self._emit("quick_stop", f"quick stop sent to the drive because the {why} while it was enabled",
+                           reason=why)
+            except DriveError as e:
+                log.error("quick stop after watchdog trip failed: %s", e)
+
+    async def wait_for(self, predicate: Callable[[DriveState], bool], timeout: float, what: str) -> DriveState:
+        """Wait for a poll sample satisfying ``predicate``; DriveError naming ``what`` and the last state on timeout."""
+        deadline = time.monotonic() + timeout
+        while True:
+            s = self.state
+            if s is not None and s.connected and predicate(s):
+                return s
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise DriveStateError(f"drive {self.url}: timed out after {timeout:.2f} s waiting for {what}; "
+                                      f"last state: {s.state if s else 'none'}"
+                                      f"{'' if s is None else f', velocity {s.velocity_rps:.4f} rps'}"
+                                      f"{'' if s is None or s.connected else ' (link lost)'}")
+            async with self._sample_cond:
+                try:
+                    await asyncio.wait_for(self._sample_cond.wait(), timeout=min(left, 0.5))
+                except asyncio.TimeoutError:
+                    pass
+
+    async def next_sample(self, timeout: float = 2.0) -> DriveState:
+        """The next poll sample after now."""
+        t0 = time.monotonic()
+        return await self.wait_for(lambda s: s.t_host > t0, timeout, "the next poll sample")
+
+    # -- CiA 402 commands -------------------------------------------------------------------
+    def _need_link(self):
+        if not self.connected or self._client is None:
+            raise DriveCommError(f"drive {self.url}: the link is down; wait for the reconnect or call reconnect()")
+
+    async def _state_now(self) -> tuple[int, str]:
+        sw = await self._read_reg("statusword")
+        return sw, cia402_state(sw)
+
+    async def _step(self, cw: int, cw_name: str, want: str, timeout: float | None = None) -> int:
+        await self._write_raw("controlword", cw)
+        deadline = time.monotonic() + (timeout or self.state_timeout_s)
+        while True:
+            sw, st = await self._state_now()
+            if st == want:
+                return sw
+            if time.monotonic() > deadline:
+                raise DriveStateError(
+                    f"drive {self.url}: after controlword 0x{cw:02X} ({cw_name}) the drive is stuck in "
+                    f"'{st}' (statusword 0x{sw:04X}) for {timeout or self.state_timeout_s:.1f} s; expected '{want}'"
+                    + ("; it is in fault: call fault_reset()" if sw & SW_FAULT else ""))
+            await asyncio.sleep(0.005)
+
+    async def enable(self) -> None:
+        """CiA 402 power-up: shutdown 0x06 -> switch on 0x07 -> enable operation 0x0F, each step checked."""
+        self._need_link()
+        sw, st = await self._state_now()
+        if st == OPERATION_ENABLED:
+            return
+        if sw & SW_FAULT:
+            code = await self._read_reg("error_code") if "error_code" in self.map.registers else None
+            raise DriveStateError(f"drive {self.url} is in '{st}' (statusword 0x{sw:04X}"
+                                  f"{'' if code is None else f', error code 0x{code:04X}'}); "
+                                  f"fix the cause and call fault_reset() before enable()")
+        # start at standstill in profile velocity mode with the default ramps
+        await self._write_raw("target_velocity", 0)
+        await self._set_ramps(self.map.default_accel_rps2, self.map.default_accel_rps2)
+        await self.write("quick_stop_deceleration", self.map.quick_stop_decel_rps2)
+        await self._set_mode(MODE_PROFILE_VELOCITY)
+        if st == QUICK_STOP_ACTIVE:
+            await self._step(CW_DISABLE_VOLTAGE, "disable voltage", SWITCH_ON_DISABLED)
+            st = SWITCH_ON_DISABLED
+        if st in (SWITCH_ON_DISABLED, NOT_READY):
+            await self._step(CW_SHUTDOWN, "shutdown", READY_TO_SWITCH_ON)
+            st = READY_TO_SWITCH_ON
+        if st == READY_TO_SWITCH_ON:
+            await self._step(CW_SWITCH_ON, "switch on", SWITCHED_ON)
+            st = SWITCHED_ON
+        if st == SWITCHED_ON:
+            await self._step(CW_ENABLE_OPERATION, "enable operation", OPERATION_ENABLED)
+            await self._poll_once()
+            return
+        raise DriveStateError(f"drive {self.url}: cannot enable from state '{st}' (statusword 0x{sw:04X})")
+
+    async def fault_reset(self) -> None:
+        """Clear a drive fault: controlword bit 7 from 0 to 1 (no-op if there is no fault)."""
+        self._need_link()
+        sw, st = await self._state_now()
+        if not sw & SW_FAULT:
+            return
+        await self._write_raw("controlword", 0x00)
+        await self._write_raw("controlword", CW_FAULT_RESET)
+        deadline = time.monotonic() + self.state_timeout_s
+        while True:
+            sw, st = await self._state_now()
+            if not sw & SW_FAULT:
+                await self._write_raw("controlword", 0x00)
+                await self._poll_once()
+                return
+            if time.monotonic() > deadline:
+                code = await self._read_reg("error_code") if "error_code" in self.map.registers else None
+                raise DriveStateError(f"drive {self.url}: the fault persists after fault reset (state '{st}', "
+                                      f"statusword 0x{sw:04X}{'' if code is None else f', error code 0x{code:04X}'})"
+                                      f"; its cause is still present: check the drive")
+            await asyncio.sleep(0.01)
+
+    async def quick_stop(self, wait: bool = True) -> None:
+        """Quick stop (controlword 0x02): the drive stops on its quick-stop ramp (0x6085)."""
+        self._need_link()
+        await self._write_raw("controlword", CW_QUICK_STOP)
+        self._emit("quick_stop", "quick stop commanded by the host", reason="host")
+        if wait:
+            v = abs(self.state.velocity_rps) if self.state else self.map.max_speed_rps
+            await self._poll_once()
+            await self.wait_for(lambda s: abs(s.velocity_rps) <= self.map.standstill_rps,
+                                v / self.map.quick_stop_decel_rps2 + 1.0 + 4.0 / max(self.poll_hz, 1),
+                                "standstill after quick stop")
+
+    async def _set_mode(self, mode: int) -> None:
+        if "modes_of_operation" in self.map.registers and self._mode != mode:
+            await self._write_raw("modes_of_operation", mode)
+            self._mode = mode
+
+    async def _set_ramps(self, accel: float, decel: float) -> None:
+        await self.write("profile_acceleration", accel)
+        await self.write("profile_deceleration", decel)
+
+    def _check_accel(self, a: float | None, what: str) -> float:
+        if a is None:
+            return self.map.default_accel_rps2
+        if not (isinstance(a, (int, float)) and math.isfinite(a) and a > 0):
+            raise DriveLimitError(f"{what} must be a positive number of turns/s^2, got {a!r}")
+        if a > self.map.max_accel_rps2:
+            raise DriveLimitError(f"{what} {a} turns/s^2 is beyond the drive map's limit "
+                                  f"{self.map.max_accel_rps2} turns/s^2 ({self.map.source}: limits.max_accel_rps2)")
+        return float(a)
+
+    async def set_velocity(self, rps: float, accel_rps2: float | None = None, wait: bool = False) -> None:
+        """Profile velocity (mode 3): ramp to ``rps`` lead-screw turns/s at ``accel_rps2`` (both ramps).
+
+        Refuses speeds and accelerations beyond the map's limits (DriveLimitError). ``wait`` waits
+        until the drive reports the speed (within 1 %)."""
+        if not (isinstance(rps, (int, float)) and math.isfinite(rps)):
+            raise DriveLimitError(f"velocity must be a finite number of turns/s, got {rps!r}")
+        if abs(rps) > self.map.max_speed_rps:
+            raise DriveLimitError(f"velocity {rps} turns/s is beyond the drive map's limit "
+                                  f"{self.map.max_speed_rps} turns/s ({self.map.source}: limits.max_speed_rps)")
+        a = self._check_accel(accel_rps2, "acceleration")
+        self._need_link()
+        sw, st = await self._state_now()
+        if st != OPERATION_ENABLED:
+            raise DriveStateError(f"drive {self.url} is in '{st}' (statusword 0x{sw:04X}), not 'operation enabled'; "
+                                  f"call enable() first" + (" (and fault_reset(): it is in fault)" if sw & SW_FAULT else ""))
+        await self._set_mode(MODE_PROFILE_VELOCITY)
+        await self._set_ramps(a, a)
+        await self.write("target_velocity", rps)
+        if wait:
+            v0 = self.state.velocity_rps if self.state else 0.0
+            tol = max(abs(rps) * 0.01, self.map.standstill_rps)
+            await self.wait_for(lambda s: abs(s.velocity_rps - rps) <= tol, abs(rps - v0) / a + 1.0,
+                                f"velocity {rps} turns/s")
+
+    async def stop(self, decel_rps2: float | None = None, timeout: float | None = None) -> DriveState:
+        """Controlled stop: ramp to 0 at ``decel_rps2`` and wait for standstill."""
+        d = self._check_accel(decel_rps2, "deceleration")
+        self._need_link()
+        sw, st = await self._state_now()
+        if st == OPERATION_ENABLED:
+            await self.write("profile_deceleration", d)
+            await self._write_raw("target_velocity", 0)
+        v = abs(self.state.velocity_rps) if self.state else self.map.max_speed_rps
+        return await self.wait_for(lambda s: abs(s.velocity_rps) <= self.map.standstill_rps,
+                                   timeout or (v / d * 1.2 + 1.0 + 4.0 / max(self.poll_hz, 1)), "standstill")
+
+    async def disable(self) -> None:
+        """Stop (controlled, if moving) and switch the power stage off (shutdown 0x06 -> 'ready to switch on')."""
+        self._need_link()
+        sw, st = await self._state_now()
+        if st == OPERATION_ENABLED and self.state and abs(self.state.velocity_rps) > self.map.standstill_rps:
+            await self.stop()
+        if not (sw & SW_FAULT or st in (SWITCH_ON_DISABLED, READY_TO_SWITCH_ON, NOT_READY)):
+            await self._step(CW_SHUTDOWN, "shutdown", READY_TO_SWITCH_ON)
+        await self._poll_once()
+
+    async def zero(self, turns: float = 0.0) -> None:
+        """Set the machine's z reference: the current position becomes ``turns`` lead-screw turns.
+
+        ``zero.method: homing`` (map): homing mode 6, method 35/37 (current position) with home
+        offset ``turns``; needs 'operation enabled' and standstill.  ``preset``: writes the position
+        preset register (the drive sets its actual position to it)."""
+        self._need_link()
+        if not (isinstance(turns, (int, float)) and math.isfinite(turns)):
+            raise DriveError(f"zero(turns): turns must be a finite number, got {turns!r}")
+        sw, st = await self._state_now()
+        if self.state and abs(self.state.velocity_rps) > self.map.standstill_rps:
+            raise DriveStateError(f"drive {self.url}: zeroing needs standstill; the screw turns at "
+                                  f"{self.state.velocity_rps:.4f} turns/s: stop() first")
+        self._expect_jump_until = time.monotonic() + 1.0
+        if self.map.zero_method == "preset":
+            await self.write("position_preset", turns)
+        else:
+            if st != OPERATION_ENABLED:
+                raise DriveStateError(f"drive {self.url} is in '{st}': homing (zero) needs 'operation enabled'; "
+                                      f"call enable() first")
+            await self._write_raw("homing_method", self.map.homing_method)
+            await self.write("home_offset", turns)
+            await self._set_mode(MODE_HOMING)
+            await self._write_raw("controlword", CW_ENABLE_OPERATION)
+            await self._write_raw("controlword", CW_ENABLE_OPERATION | CW_HOMING_START)
+            deadline = time.monotonic() + self.state_timeout_s
+            while True:
+                sw = await self._read_reg("statusword")
+                if sw & SW_BIT13:
+                    raise DriveStateError(f"drive {self.url}: homing error (statusword 0x{sw:04X}); "
+                                          f"check homing method {self.map.homing_method} in {self.map.source}")
+                if sw & SW_BIT12 and sw & SW_TARGET_REACHED:
+                    break
+                if time.monotonic() > deadline:
+                    raise DriveStateError(f"drive {self.url}: homing did not complete in {self.state_timeout_s} s "
+                                          f"(statusword 0x{sw:04X}, state '{cia402_state(sw)}')")
+                await asyncio.sleep(0.005)
+            await self._write_raw("controlword", CW_ENABLE_OPERATION)
+            await self._write_raw("target_velocity", 0)
+            await self._set_mode(MODE_PROFILE_VELOCITY)
+        got = await self.read("position_actual")
+        tol = 2 * self.map.position_factor + 1e-9
+        if abs(got - turns) > tol + 0.001:
+            raise DriveError(f"drive {self.url}: after zeroing the position reads {got:.6f} turns, expected {turns}")
+        await self._poll_once()
+        self._expect_jump_until = time.monotonic() + 0.2
+
+    # -- geometry ------------------------------------------------------------------------
+    def position(self, machine) -> tuple[int, int, float, float]:
+        """Latest position as (revolution, line, angle_rad, z_mm) on ``machine`` (a helixhost.machine.Machine)."""
+        if self.state is None:
+            raise DriveError("no poll sample yet: call connect()")
+        return machine.turns_to_position(self.state.turns)
+
+    def status(self) -> dict:
+        s = self.state
+        return {"url": self.url, "map": self.map.name, "connected": self.connected,
+                "state": s.state if s else None, "fault": s.fault if s else None,
+                "turns": s.turns if s else None, "velocity_rps": s.velocity_rps if s else None,
+                "statusword": s.statusword if s else None, "polls": self.polls,
+                "failed_polls": self.failed_polls, "reconnects": self.reconnects}

@@ -1,0 +1,138 @@
+"""The simulator's control port: JSON lines over TCP on 127.0.0.1.
+
+Requests (one JSON object per line; each gets exactly one JSON line back):
+
+- ``{"op": "status"}`` -> ``{"ok": true, "drive": {...}, "inkjet": {...} | null}``
+- ``{"op": "inject", "target": "drive" | "inkjet", "fault": NAME, ...params}`` -> ``{"ok": true, "result": {...}}``
+- ``{"op": "clear"}`` -> undo injected link/encoder faults on both devices
+- ``{"op": "shutdown"}`` -> ``{"ok": true}``, then the simulator stops
+
+A bad request gets ``{"ok": false, "error": "..."}`` and never stops the simulator.
+"""
+from __future__ import annotations
+
+import asyncio
+import inspect
+import json
+import logging
+from typing import Any, Callable
+
+log = logging.getLogger("helixsim.control")
+MAX_LINE = 64 * 1024
+
+
+class ControlServer:
+    """``ControlServer(drive, inkjet=None, on_shutdown=None)``; ``await serve(host, port) -> port``."""
+
+    def __init__(self, drive, inkjet=None, on_shutdown: Callable[[], Any] | None = None):
+        self.drive = drive
+        self.inkjet = inkjet
+        self.on_shutdown = on_shutdown
+        self._server: asyncio.AbstractServer | None = None
+        self._conns: set[asyncio.StreamWriter] = set()
+        self.port: int | None = None
+
+    async def serve(self, host: str = "127.0.0.1", port: int = 0) -> int:
+        if host not in ("127.0.0.1", "localhost"):
+            raise ValueError(f"the control port binds loopback only, got host {host!r}")
+        self._server = await asyncio.start_server(self._handle, "127.0.0.1", port, limit=MAX_LINE)
+        self.port = self._server.sockets[0].getsockname()[1]
+        return self.port
+
+    async def close(self) -> None:
+        if self._server is not None:
+            self._server.close()
+            for w in list(self._conns):
+                w.close()
+            try:
+                await asyncio.wait_for(self._server.wait_closed(), 2.0)
+            except asyncio.TimeoutError:
+                pass
+            self._server = None
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self._conns.add(writer)
+        try:
+            while True:
+                try:
+                    line = await reader.readline()
+                except (asyncio.LimitOverrunError, ValueError):
+                    writer.write(b'{"ok": false, "error": "request line longer than 65536 bytes"}\n')
+                    await writer.drain()
+                    break
+                if not line:
+                    break
+                if not line.strip():
+                    continue
+                answer, stop = await self.handle_line(line)
+                writer.write((json.dumps(answer, default=_jsonable) + "\n").encode())
+                await writer.drain()
+                if stop and self.on_shutdown is not None:
+                    r = self.on_shutdown()
+                    if inspect.isawaitable(r):
+                        await r
+                    break
+        except (ConnectionError, asyncio.CancelledError):
+            pass
+        finally:
+            self._conns.discard(writer)
+            writer.close()
+
+    async def handle_line(self, line: bytes) -> tuple[dict, bool]:
+        try:
+            req = json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            return {"ok": False, "error": f"not a JSON line: {e}; send e.g. {{\"op\": \"status\"}}"}, False
+        if not isinstance(req, dict):
+            return {"ok": False, "error": "the request must be a JSON object with an \"op\""}, False
+        op = req.pop("op", None)
+        try:
+            if op == "status":
+                return {"ok": True, "drive": self.drive.status(),
+                        "inkjet": self.inkjet.status() if self.inkjet is not None else None}, False
+            if op == "inject":
+                target = req.pop("target", None)
+                fault = req.pop("fault", None)
+                if not isinstance(fault, str):
+                    return {"ok": False, "error": "inject needs \"fault\": a fault name"}, False
+                if target == "drive":
+                    res = await self.drive.inject_async(fault, **req)
+                elif target == "inkjet":
+                    if self.inkjet is None:
+                        return {"ok": False, "error": "no inkjet driver in this simulator (started without "
+                                                      "--inkjet-port/--inkjet-pty or helixsim.inkjet missing)"}, False
+                    res = self.inkjet.inject(fault, **req)
+                    if inspect.isawaitable(res):
+                        res = await res
+                else:
+                    return {"ok": False, "error": f"inject target must be \"drive\" or \"inkjet\", got {target!r}"}, False
+                return {"ok": True, "result": res}, False
+            if op == "clear":
+                await self.drive.clear()
+                if self.inkjet is not None and hasattr(self.inkjet, "clear"):
+                    r = self.inkjet.clear()
+                    if inspect.isawaitable(r):
+                        await r
+                return {"ok": True}, False
+            if op == "shutdown":
+                return {"ok": True}, True
+            return {"ok": False, "error": f"unknown op {op!r}; known: status, inject, clear, shutdown"}, False
+        except (ValueError, TypeError, KeyError) as e:
+            return {"ok": False, "error": f"{op}: {e}"}, False
+        except Exception as e:  # the sim must survive any request
+            log.exception("control request failed")
+            return {"ok": False, "error": f"{op}: internal error {type(e).__name__}: {e}"}, False
+
+
+def _jsonable(o):
+    try:
+        import numpy as np
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+    except ImportError:
+        pass
+    if isinstance(o, (set, tuple)):
+        return list(o)
+    return str(o)
