@@ -136,6 +136,9 @@ class FiringPlanner:
       warnings       list[str]     work of disabled nozzles that could not be placed, etc.
     """
 
+    #: a run copied by a Python slice costs about as much as masking this many bytes of a chunk
+    LOOP_COST_BYTES = 10000
+
     def __init__(self, machine, period_lines: int = 4096, max_shift_pitches: int = 4):
         if not isinstance(period_lines, (int, np.integer)) or period_lines < 16:
             raise DatapathError(f"period_lines must be a whole number >= 16, got {period_lines!r}")
@@ -316,9 +319,25 @@ class FiringPlanner:
         i0, i1 = int(offsets[k0]), int(offsets[k1])
         if i0 == i1:
             return np.zeros((count, N), dtype=np.uint8)
+        nb = i1 - i0
+        if nb * self.LOOP_COST_BYTES < count * N:
+            # few runs for the chunk's size: copy each run's schedule bytes (no full-chunk mask)
+            out = np.zeros((count, N), dtype=np.uint8)
+            P, a0 = self.period, n * self.L + k0
+            tile = self.tile
+            offs = offsets[k0:k1 + 1].tolist()
+            st, sp = start[i0:i1].tolist(), stop[i0:i1].tolist()
+            for i in range(count):
+                lo_, hi_ = offs[i] - i0, offs[i + 1] - i0
+                if lo_ == hi_:
+                    continue
+                trow = tile[(a0 + i) % P]
+                orow = out[i]
+                for q in range(lo_, hi_):
+                    orow[st[q]:sp[q]] = trow[st[q]:sp[q]]
+            return out
         rows = np.repeat(np.arange(count, dtype=np.int64), np.diff(offsets[k0:k1 + 1]))
         base = rows * N
-        nb = i1 - i0
         bounds = np.empty(2 * nb + 2, dtype=np.int64)
         bounds[0] = 0
         bounds[1:-1:2] = base + start[i0:i1]

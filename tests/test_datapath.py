@@ -373,3 +373,18 @@ def test_with_real_slicer_propeller(mini):
     ok = cov.sum(axis=0) > 200
     per_area = v[ok].sum() / area[ok].sum()
     assert per_area == pytest.approx(p.density_pl_mm2, rel=0.05)
+
+
+def test_run_copy_and_mask_paths_agree(mini):
+    """Sparse chunks copy run by run, dense ones use a byte mask: both give the same bytes."""
+    m, _ = mini
+    cov = _half_disk_band(m)
+    cov[::7] = False                                        # some empty lines too
+    s = CoverageSlicer(m, cov)
+    loop, mask = FiringPlanner(m), FiringPlanner(m)
+    loop.LOOP_COST_BYTES = 0.0                              # always copy runs one by one
+    mask.LOOP_COST_BYTES = float("inf")                     # always build the mask
+    for chunk in (1, 333, 4096):
+        a = np.concatenate([lev for _, lev in loop.revolution(s, 1, chunk_lines=chunk)])
+        b = np.concatenate([lev for _, lev in mask.revolution(s, 1, chunk_lines=chunk)])
+        assert np.array_equal(a, b) and np.array_equal(a, loop.levels_from_coverage(cov, 1))
