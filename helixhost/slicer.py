@@ -158,6 +158,9 @@ class HelixSlicer:
         self._prepare_mesh(mesh)
         self._prepare_machine()
         self._revolutions = None
+        #: figures of the last runs()/coverage() call: faces meeting the band, (face, line) pairs
+        #: tested and ray crossings found, summed over ray groups (for benchmarks and diagnostics)
+        self.last_stats = {"faces": 0, "pairs": 0, "crossings": 0}
 
     # ------------------------------------------------------------------ setup
     def _prepare_mesh(self, mesh: trimesh.Trimesh) -> None:
@@ -359,6 +362,7 @@ class HelixSlicer:
         L, N = m.lines_per_rev, m.num_nozzles
         lo, hi = self._rev_bounds()
         lines, starts, stops = [], [], []
+        self.last_stats = {"faces": 0, "pairs": 0, "crossings": 0}
         if lo <= n < hi:
             for g in self._groups:
                 k, r, sg = self._crossings(g, n)
@@ -427,6 +431,7 @@ class HelixSlicer:
         empty = (np.empty(0, np.int64), np.empty(0, np.float64), np.empty(0, np.int8))
         if len(faces) == 0:
             return empty
+        self.last_stats["faces"] += len(faces)
         klo = np.searchsorted(zl, self._f_zmin[faces], "left")     # first line with z_k >= zmin
         khi = np.searchsorted(zl, self._f_zmax[faces], "left")     # first line with z_k >= zmax
         scale = L / (2 * math.pi)
@@ -448,6 +453,7 @@ class HelixSlicer:
         if len(face) == 0:
             return empty
         cum = np.cumsum(cnt)
+        self.last_stats["pairs"] += int(cum[-1])
         out_k, out_r, out_s = [], [], []
         i = 0
         npieces = len(cnt)
@@ -463,7 +469,9 @@ class HelixSlicer:
             out_r.append(rr)
             out_s.append(sr)
             i = j
-        return np.concatenate(out_k), np.concatenate(out_r), np.concatenate(out_s)
+        k = np.concatenate(out_k)
+        self.last_stats["crossings"] += len(k)
+        return k, np.concatenate(out_r), np.concatenate(out_s)
 
     def _kernel(self, g: _Group, zl, tri, k):
         """(triangle, line) pairs (P,) -> crossings beyond the group's innermost nozzle."""
