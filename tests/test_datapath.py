@@ -388,3 +388,13 @@ def test_run_copy_and_mask_paths_agree(mini):
         a = np.concatenate([lev for _, lev in loop.revolution(s, 1, chunk_lines=chunk)])
         b = np.concatenate([lev for _, lev in mask.revolution(s, 1, chunk_lines=chunk)])
         assert np.array_equal(a, b) and np.array_equal(a, loop.levels_from_coverage(cov, 1))
+
+
+def test_planner_pickles_for_worker_processes(mini):
+    import pickle
+    m, p = mini
+    cov = _half_disk_band(m)
+    q = pickle.loads(pickle.dumps(p))
+    assert np.array_equal(q.firing(CoverageSlicer(q.machine, cov), 2), p.firing(CoverageSlicer(m, cov), 2))
+    with pytest.raises(DatapathError, match="period_lines"):
+        FiringPlanner(m, period_lines=3)
