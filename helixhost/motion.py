@@ -720,10 +720,11 @@ class DriveClient:
         if (self.jump_tolerance_turns is not None and prev is not None and prev.connected
                 and not prev.fault and not st.fault):
             dt = st.t_host - prev.t_host
-            vmax = self.map.max_speed_rps
             expect = 0.5 * (prev.velocity_rps + st.velocity_rps) * dt
             dev = (st.turns - prev.turns) - expect
-            allowed = self.jump_tolerance_turns + vmax * 0.05 + self.map.max_accel_rps2 * dt * dt
+            # what ramps and answer-time jitter (10 ms at the higher of the two speeds) can explain
+            allowed = (self.jump_tolerance_turns + self.map.max_accel_rps2 * dt * dt
+                       + 0.01 * max(abs(prev.velocity_rps), abs(st.velocity_rps)))
             if abs(dev) > allowed and self._expect_jump_until < time.monotonic():
                 self._emit("position_jump", f"the drive's position jumped by {dev:+.4f} turns between two polls "
                            f"({dt * 1e3:.1f} ms apart) beyond what its velocity explains; encoder glitch?",
@@ -780,9 +781,11 @@ class DriveClient:
                 await asyncio.sleep(self.reconnect_interval_s)
 
     async def _after_trip_safety(self, why: str) -> None:
-        """The watchdog tripped while the link was down: quick-stop a drive that still runs."""
+        """The watchdog tripped while the link was down: quick-stop a drive that still moves (an enabled
+        drive at standstill stays enabled, so a short drop does not end a paused machine's state)."""
         s = self.state
-        if self.safety_stop and s is not None and s.state == OPERATION_ENABLED:
+        if (self.safety_stop and s is not None and s.state == OPERATION_ENABLED
+                and abs(s.velocity_rps) > self.map.standstill_rps):
             try:
                 await self._write_raw("controlword", CW_QUICK_STOP)
                 self._emit("quick_stop", f"quick stop sent to the drive because the {why} while it was enabled",
