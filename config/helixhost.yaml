@@ -1,0 +1,47 @@
+# helixhost daemon settings (shipped default). Copy to /etc/helixhost/helixhost.yaml and change what
+# you need; keys left out take the values shown here. Unknown keys are refused at start, with the file
+# and key named. Relative paths are relative to this file's folder, except log_file and
+# print.record_dir, which are relative to server.data_dir.
+
+server:
+  host: 127.0.0.1          # interface to listen on; 127.0.0.1 = this PC only, 0.0.0.0 = every network
+  port: 7126               # TCP port of the HTTP + WebSocket API and the dashboard (0 = any free port)
+  # api_key: ...           # literal API key for X-Api-Key (at least 8 characters); prefer api_key_file
+  # api_key_file: /etc/helixhost/api_key   # file with the key on its first line
+  #                        # with neither set, a key is generated on first start into data_dir/api_key
+  #                        # (mode 0600) and printed once to the log
+  data_dir: ~/.local/share/helixhost   # jobs database, uploaded files, previews, log; $HELIXHOST_DATA_DIR
+  #                        # or --data-dir override it (the systemd unit uses /var/lib/helixhost)
+  upload_limit_mb: 200     # largest model or job file accepted by POST /api/files, in MiB
+  log_file: helixhost.log  # rotating log file (relative to data_dir); empty = stdout only
+  log_max_bytes: 5000000   # rotate the log file at this size, bytes
+  log_backups: 5           # rotated log files kept (helixhost.log.1 ... .5)
+  log_level: INFO          # DEBUG, INFO, WARNING or ERROR
+  log_ring_lines: 2000     # log lines kept in memory for GET /api/logs and the WebSocket
+  cors_origins: []         # browser origins allowed to call the API from other pages, e.g.
+  #                        # ["http://192.168.1.20:8080"]; "*" allows any (the API key is still required)
+  status_hz: 4             # WebSocket status messages per second (2 .. 50)
+  control_timeout_s: 30    # longest an API call waits for the print engine to confirm start/pause/...
+
+machine:
+  profile: helix-mini      # machine profile: a shipped name (helix-mini, helix-ref) or a .yaml path
+
+inkjet:
+  url: socket://127.0.0.1:7200   # inkjet driver link (pyserial URL): /dev/ttyACM0, socket://host:port
+  baudrate: 3000000        # serial baud rate (ignored by socket:// links)
+
+drive:
+  url: tcp://127.0.0.1:5020      # lead-screw servo drive: tcp://host:port or rtu:///dev/ttyUSB1?baudrate=115200
+  map: generic-cia402      # drive register map, config/drives/<map>.yaml
+  device_id: 1             # Modbus device (unit) id of the drive
+  poll_hz: 50              # drive status polls per second
+
+print:
+  lookahead_revs: 3        # revolutions sliced and encoded ahead of the arm
+  workers: 2               # worker processes for slicing and encoding
+  sync_tolerance_lines: 8  # largest allowed gap between the driver's fired line and the drive position
+  prefill_lines: 2000      # lines put into the driver's buffer before the arm starts
+  accel_rps2: 0.5          # arm acceleration and deceleration, revolutions per second squared
+  speed_margin: 0.8        # print at this fraction of the speed the host can sustain (0 .. 1]
+  record_dir:              # if set, write every sent revolution as a PNG here (relative to data_dir)
+  auto_resume: true        # after a crash or power loss, resume an interrupted print when it is safe

@@ -1,0 +1,139 @@
+"""``helixhost serve``: the asyncio daemon that wires settings, logging, store, engine and API.
+
+``run(settings, verbose=0) -> int`` (async) runs until SIGTERM/SIGINT; ``serve(settings) -> int``
+is the blocking entry point.  Order: logging (stdout + rotating file + ring), API key (generated
+into ``data_dir/api_key``, mode 0600, on first start), machine profile, job store
+(``data_dir/helixhost.db``), HTTP server on ``server.host:server.port`` (one line
+``helixhost: listening on http://HOST:PORT`` on stdout when ready, and ``READY=1`` to systemd),
+then the print engine starts in the background (it recovers an interrupted print).  On a signal:
+the engine closes first (it stops the machine safely), then the server, then the store.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import signal
+import socket
+import sys
+
+from aiohttp import web
+
+from . import __version__
+from .api import Engine, make_app
+from .config import ConfigError
+from .logs import setup_logging
+from .settings import API_KEY_FILE, Settings
+from .store import JobStore, StoreError
+
+log = logging.getLogger("helixhost.daemon")
+
+
+def sd_notify(state: str) -> bool:
+    """Tell systemd (Type=notify) our state; a no-op without $NOTIFY_SOCKET."""
+    addr = os.environ.get("NOTIFY_SOCKET")
+    if not addr:
+        return False
+    if addr.startswith("@"):
+        addr = "\0" + addr[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.connect(addr)
+            s.sendall(state.encode())
+        return True
+    except OSError as e:
+        log.warning("cannot notify systemd (%s): %s", addr, e)
+        return False
+
+
+async def run(settings: Settings, verbose: int = 0, engine_factory=None) -> int:
+    """Run the daemon until SIGTERM/SIGINT. Returns the exit code (0 clean, 1 cannot serve, 2 config)."""
+    ring = setup_logging(settings, verbose)
+    log.info("helixhost %s starting; settings %s; data in %s", __version__, settings.source, settings.data_dir)
+    try:
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        key, generated = settings.ensure_api_key()
+    except ConfigError as e:
+        print(f"helixhost: configuration error: {e}", file=sys.stderr, flush=True)
+        return 2
+    except OSError as e:
+        print(f"helixhost: cannot use data_dir {settings.data_dir}: {e.strerror or e}; set server.data_dir "
+              f"or --data-dir to a writable folder", file=sys.stderr, flush=True)
+        return 2
+    if generated:
+        log.warning("generated a new API key: %s  (stored in %s, mode 0600; clients send it as X-Api-Key)",
+                    key, settings.data_dir / API_KEY_FILE)
+    try:
+        from .machine import Machine
+        machine = Machine.load(settings.machine.profile)
+    except ConfigError as e:
+        print(f"helixhost: configuration error: machine.profile: {e}", file=sys.stderr, flush=True)
+        return 2
+    log.info("machine %s", machine.summary())
+    try:
+        store = JobStore(settings.data_dir / "helixhost.db")
+    except StoreError as e:
+        print(f"helixhost: {e}", file=sys.stderr, flush=True)
+        return 2
+    n = store.release_stale_claims()
+    if n:
+        log.info("released %d stale start claim(s) of a previous run", n)
+    engine = Engine(settings, store, machine, factory=engine_factory)
+    app = make_app(settings, store, key, machine=machine, engine=engine, ring=ring)
+    runner = web.AppRunner(app, access_log=logging.getLogger("aiohttp.access"), handle_signals=False,
+                           shutdown_timeout=5.0)
+    await runner.setup()
+    site = web.TCPSite(runner, settings.server.host, settings.server.port, reuse_address=True)
+    try:
+        await site.start()
+    except OSError as e:
+        print(f"helixhost: cannot listen on {settings.server.host}:{settings.server.port}: {e.strerror or e}; "
+              f"is another helixhost running? change server.port or use --port", file=sys.stderr, flush=True)
+        await runner.cleanup()
+        store.close()
+        return 1
+    port = settings.server.port
+    try:
+        port = site._server.sockets[0].getsockname()[1]      # the real port when port 0 was asked for
+    except (AttributeError, IndexError, TypeError):
+        pass
+    host = settings.server.host
+    shown = f"[{host}]" if ":" in host else host
+    print(f"helixhost: listening on http://{shown}:{port}", flush=True)
+    log.info("listening on http://%s:%d (dashboard at /, API at /api, WebSocket at /websocket)", shown, port)
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        log.warning("listening on %s: other computers can reach the API (the API key is still required)", host)
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+        except (NotImplementedError, RuntimeError):
+            pass
+    engine_task = asyncio.ensure_future(engine.start())
+    sd_notify("READY=1\nSTATUS=listening on port %d" % port)
+    try:
+        await stop.wait()
+    finally:
+        log.info("shutting down: stopping the print engine first")
+        sd_notify("STOPPING=1")
+        if not engine_task.done():
+            engine_task.cancel()
+            try:
+                await engine_task
+            except (asyncio.CancelledError, Exception):
+                pass
+        await engine.close(timeout=max(60.0, settings.server.control_timeout_s))
+        await runner.cleanup()
+        store.close()
+        log.info("stopped")
+    return 0
+
+
+def serve(settings: Settings, verbose: int = 0) -> int:
+    """Blocking entry point of ``helixhost serve``."""
+    try:
+        return asyncio.run(run(settings, verbose))
+    except KeyboardInterrupt:
+        return 0

@@ -1,0 +1,119 @@
+"""Daemon logging: plain lines to stdout and a rotating file, and an in-memory ring for the API.
+
+``setup_logging(settings, verbose=0) -> RingBufferHandler`` configures the root logger:
+
+* stdout: ``2026-12-14 10:00:00,123 INFO helixhost.daemon: message``
+* ``settings.server.log_file`` (if set): the same lines, ``RotatingFileHandler`` with
+  ``log_max_bytes`` / ``log_backups``
+* a :class:`RingBufferHandler` keeping the last ``log_ring_lines`` lines for ``GET /api/logs`` and
+  streaming new ones to WebSocket subscribers (thread-safe: records from any thread).
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import logging.handlers
+import sys
+import threading
+import time
+
+FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+class RingBufferHandler(logging.Handler):
+    """Keeps the last ``capacity`` formatted records; ``lines(n)``; ``subscribe()`` for live lines.
+
+    Each entry is a dict ``{"time": float epoch, "level": "INFO", "logger": name, "line": text}``.
+    """
+
+    def __init__(self, capacity: int = 2000, level=logging.NOTSET):
+        super().__init__(level)
+        self.setFormatter(logging.Formatter(FORMAT))
+        self._buf: collections.deque = collections.deque(maxlen=int(capacity))
+        self._lock2 = threading.Lock()
+        self._subs: list[tuple[asyncio.AbstractEventLoop, asyncio.Queue]] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            entry = {"time": record.created, "level": record.levelname, "logger": record.name,
+                     "line": self.format(record)}
+        except Exception:
+            self.handleError(record)
+            return
+        with self._lock2:
+            self._buf.append(entry)
+            subs = list(self._subs)
+        for loop, q in subs:
+            try:
+                loop.call_soon_threadsafe(_put_nowait_drop, q, entry)
+            except RuntimeError:       # loop closed
+                self.unsubscribe(q)
+
+    def lines(self, n: int | None = None) -> list[dict]:
+        """The last ``n`` entries (all if None), oldest first."""
+        with self._lock2:
+            items = list(self._buf)
+        if n is not None:
+            items = items[-max(0, int(n)):] if n > 0 else []
+        return items
+
+    def subscribe(self, maxsize: int = 1000) -> asyncio.Queue:
+        """A queue receiving every new entry (call from the event loop; slow readers lose lines)."""
+        q: asyncio.Queue = asyncio.Queue(maxsize)
+        with self._lock2:
+            self._subs.append((asyncio.get_running_loop(), q))
+        return q
+
+    def unsubscribe(self, q: asyncio.Queue) -> None:
+        with self._lock2:
+            self._subs = [(lp, qq) for lp, qq in self._subs if qq is not q]
+
+
+def _put_nowait_drop(q: asyncio.Queue, item) -> None:
+    try:
+        q.put_nowait(item)
+    except asyncio.QueueFull:
+        pass
+
+
+_installed: list[logging.Handler] = []
+
+
+def setup_logging(settings=None, verbose: int = 0, stream=None) -> RingBufferHandler:
+    """Install stdout, rotating-file and ring handlers on the root logger (replacing earlier ones
+    installed by this function or ``logging.basicConfig``). Returns the ring handler."""
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        root.removeHandler(h)
+        if h in _installed:
+            try:
+                h.close()
+            except Exception:
+                pass
+    _installed.clear()
+    level_name = getattr(getattr(settings, "server", None), "log_level", "INFO")
+    level = logging.DEBUG if verbose >= 2 else getattr(logging, level_name, logging.INFO)
+    if verbose == 1:
+        level = min(level, logging.INFO)
+    root.setLevel(level)
+    fmt = logging.Formatter(FORMAT)
+    out = logging.StreamHandler(stream or sys.stdout)
+    out.setFormatter(fmt)
+    handlers: list[logging.Handler] = [out]
+    srv = getattr(settings, "server", None)
+    if srv is not None and srv.log_file is not None:
+        srv.log_file.parent.mkdir(parents=True, exist_ok=True)
+        fh = logging.handlers.RotatingFileHandler(srv.log_file, maxBytes=srv.log_max_bytes,
+                                                  backupCount=srv.log_backups, encoding="utf-8")
+        fh.setFormatter(fmt)
+        handlers.append(fh)
+    ring = RingBufferHandler(srv.log_ring_lines if srv is not None else 2000)
+    handlers.append(ring)
+    for h in handlers:
+        root.addHandler(h)
+        _installed.append(h)
+    logging.Formatter.converter = time.localtime
+    # aiohttp's access log is noisy at INFO (one line per status poll): keep it at WARNING
+    logging.getLogger("aiohttp.access").setLevel(logging.WARNING)
+    return ring

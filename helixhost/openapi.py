@@ -1,0 +1,202 @@
+"""OpenAPI 3.1 description of the daemon's HTTP API (served at ``GET /api/openapi.json``).
+
+Written as data; ``tests/test_api.py`` checks that every route registered in the aiohttp app is
+described here and every path here is registered.
+"""
+from __future__ import annotations
+
+import copy
+
+from . import __version__
+
+
+def _err(desc: str) -> dict:
+    return {"description": desc, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}}
+
+
+def _json(desc: str, ref: str | None = None, schema: dict | None = None) -> dict:
+    sch = {"$ref": f"#/components/schemas/{ref}"} if ref else (schema or {"type": "object"})
+    return {"description": desc, "content": {"application/json": {"schema": sch}}}
+
+
+def _png(desc: str) -> dict:
+    return {"description": desc, "content": {"image/png": {"schema": {"type": "string", "format": "binary"}}}}
+
+
+AUTH_ERRORS = {"401": _err("X-Api-Key header missing"), "403": _err("X-Api-Key wrong")}
+JOB_ID = {"name": "id", "in": "path", "required": True, "schema": {"type": "integer", "minimum": 1},
+          "description": "job number"}
+
+
+def _op(summary: str, responses: dict, *, tag: str, auth: bool = True, params=None, body=None,
+        description: str | None = None) -> dict:
+    op = {"summary": summary, "tags": [tag], "responses": dict(responses)}
+    if description:
+        op["description"] = description
+    if auth:
+        op["responses"].update(AUTH_ERRORS)
+    else:
+        op["security"] = []
+    if params:
+        op["parameters"] = params
+    if body:
+        op["requestBody"] = body
+    return op
+
+
+def _control(verb: str, extra: str = "") -> dict:
+    return {"post": _op(f"{verb.capitalize()} the job{extra}", {
+        "200": _json("done", "JobResult"),
+        "202": _json("accepted; the print engine is still working on it (follow the WebSocket)", "JobResult"),
+        "404": _err("no such job"),
+        "409": _err("not allowed in the job's state, or another client got there first"),
+        "503": _err("print engine unavailable or not answering")}, tag="jobs", params=[JOB_ID])}
+
+
+SPEC: dict = {
+    "openapi": "3.1.0",
+    "info": {"title": "helixhost print host API", "version": __version__,
+             "description": "HTTP + WebSocket API of the helix binder-jet print host (OctoPrint/Moonraker "
+                            "conventions). Every /api route except /api/version needs the X-Api-Key header. "
+                            "Errors are {\"error\": {\"code\", \"message\"}}."},
+    "servers": [{"url": "/"}],
+    "security": [{"ApiKey": []}],
+    "tags": [{"name": n} for n in ("server", "printer", "files", "jobs", "dashboard")],
+    "paths": {
+        "/": {"get": _op("The operator's dashboard (HTML)", {"200": {"description": "HTML page",
+                                                                     "content": {"text/html": {}}}},
+                         tag="dashboard", auth=False)},
+        "/{filename}": {"get": _op("A top-level dashboard file (style.css, app.js, ...)", {
+            "200": {"description": "the file"}, "404": _err("no such file")}, tag="dashboard", auth=False,
+            params=[{"name": "filename", "in": "path", "required": True, "schema": {"type": "string"}}])},
+        "/static/{path}": {"get": _op("A dashboard file under helixhost/web/", {
+            "200": {"description": "the file"}, "404": _err("no such file")}, tag="dashboard", auth=False,
+            params=[{"name": "path", "in": "path", "required": True, "schema": {"type": "string"}}])},
+        "/api/version": {"get": _op("Server and API version (no key needed)", {"200": _json("versions", "Version")},
+                                    tag="server", auth=False)},
+        "/api/openapi.json": {"get": _op("This description", {"200": _json("OpenAPI 3.1 document")}, tag="server")},
+        "/api/logs": {"get": _op("Last log lines", {"200": _json("log lines", schema={
+            "type": "object", "properties": {"lines": {"type": "array", "items": {"$ref": "#/components/schemas/LogLine"}}}}),
+            "400": _err("bad lines parameter")}, tag="server",
+            params=[{"name": "lines", "in": "query", "schema": {"type": "integer", "minimum": 1, "default": 200}}])},
+        "/api/printer": {"get": _op("Machine status", {"200": _json("status", "PrinterStatus")}, tag="printer")},
+        "/api/printer/emergency_stop": {"post": _op("Emergency stop: stop the arm and firing now", {
+            "200": _json("stopped"), "503": _err("print engine unavailable")}, tag="printer")},
+        "/api/printer/live/{kind}.png": {"get": _op("Live picture of the revolution being printed", {
+            "200": _png("disk (projection with the arm) or strip (flattened revolution)"),
+            "404": _err("unknown kind"), "503": _err("print engine unavailable")}, tag="printer",
+            params=[{"name": "kind", "in": "path", "required": True, "schema": {"enum": ["disk", "strip"]}}])},
+        "/api/files": {
+            "get": _op("Uploaded files", {"200": _json("files", schema={
+                "type": "object", "properties": {"files": {"type": "array", "items": {"$ref": "#/components/schemas/File"}}}})},
+                tag="files"),
+            "post": _op("Upload a model (STL/OBJ/PLY/3MF/...) or job (.yaml) file; it is validated", {
+                "201": _json("stored under the returned name (never overwrites: a clash gets a new name)", "Upload"),
+                "400": _err("not a multipart upload with a 'file' field, or a bad file name"),
+                "413": _err("larger than server.upload_limit_mb"),
+                "422": _err("the model or job cannot be printed (the mesh or placement error)")},
+                tag="files", body={"required": True, "content": {"multipart/form-data": {"schema": {
+                    "type": "object", "required": ["file"], "properties": {
+                        "file": {"type": "string", "format": "binary"},
+                        "units": {"type": "string", "description": "units of a bare mesh file (mm, cm, m, inch)"}}}}}}),
+        },
+        "/api/files/{name}": {
+            "get": _op("One file's record", {"200": _json("file", "File"), "404": _err("no such file")}, tag="files",
+                       params=[{"name": "name", "in": "path", "required": True, "schema": {"type": "string"}}]),
+            "delete": _op("Delete a file", {"200": _json("deleted"), "404": _err("no such file"),
+                                            "409": _err("an unfinished job uses it")}, tag="files",
+                          params=[{"name": "name", "in": "path", "required": True, "schema": {"type": "string"}}]),
+        },
+        "/api/jobs": {
+            "get": _op("Jobs, newest first", {"200": _json("jobs", schema={
+                "type": "object", "properties": {"jobs": {"type": "array", "items": {"$ref": "#/components/schemas/Job"}}}}),
+                "400": _err("unknown state")}, tag="jobs",
+                params=[{"name": "state", "in": "query", "schema": {"type": "string"},
+                         "description": "comma-separated states to list"}]),
+            "post": _op("Queue a job for an uploaded file (or builtin:propeller)", {
+                "201": _json("queued", "JobResult"), "400": _err("bad request body"),
+                "404": _err("no such file"), "422": _err("the model cannot be printed")}, tag="jobs",
+                body={"required": True, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/NewJob"}}}}),
+        },
+        "/api/jobs/{id}": {
+            "get": _op("One job", {"200": _json("job", "JobResult"), "404": _err("no such job")}, tag="jobs",
+                       params=[JOB_ID]),
+            "delete": _op("Delete a job that is not printing", {"200": _json("deleted"), "404": _err("no such job"),
+                                                                "409": _err("printing or paused")},
+                          tag="jobs", params=[JOB_ID]),
+        },
+        "/api/jobs/{id}/preview.png": {"get": _op("Preview picture of the job's model on the machine", {
+            "200": _png("preview"), "404": _err("no such job"), "422": _err("the model cannot be sliced"),
+            "503": _err("slicer/preview module unavailable")}, tag="jobs", params=[JOB_ID])},
+        "/api/jobs/{id}/start": _control("start", " (exactly one of several racing clients wins)"),
+        "/api/jobs/{id}/pause": _control("pause", " (decelerate, stop at a recorded line)"),
+        "/api/jobs/{id}/resume": _control("resume", " (re-sync from the recorded line)"),
+        "/api/jobs/{id}/abort": _control("abort", " (quick stop; a queued job is just cancelled)"),
+        "/api/history": {"get": _op("Finished jobs, most recent first", {"200": _json("history", schema={
+            "type": "object", "properties": {"jobs": {"type": "array", "items": {"$ref": "#/components/schemas/Job"}},
+                                             "events": {"type": "array", "items": {"$ref": "#/components/schemas/Event"}}}})},
+            tag="jobs", params=[{"name": "limit", "in": "query", "schema": {"type": "integer", "minimum": 1, "default": 50}}])},
+        "/websocket": {"get": _op("WebSocket stream", {"101": {"description": "switching protocols"}}, tag="server",
+                                  params=[{"name": "api_key", "in": "query", "schema": {"type": "string"},
+                                           "description": "the API key (or the X-Api-Key header)"}],
+                                  description="Server -> client JSON messages: {type: hello}, {type: status, ...PrinterStatus} "
+                                              "at server.status_hz (>= 2 Hz), {type: job, event, job}, {type: log, line, level, "
+                                              "time}, and the print engine's events ({type: ...}). Client -> server: "
+                                              "{op: ping} -> {type: pong}.")},
+    },
+    "components": {
+        "securitySchemes": {"ApiKey": {"type": "apiKey", "in": "header", "name": "X-Api-Key"}},
+        "schemas": {
+            "Error": {"type": "object", "required": ["error"], "properties": {"error": {
+                "type": "object", "required": ["code", "message"],
+                "properties": {"code": {"type": "string"}, "message": {"type": "string"}}}}},
+            "Version": {"type": "object", "properties": {"server": {"type": "string"}, "api": {"type": "string"},
+                                                         "version": {"type": "string"}, "text": {"type": "string"}}},
+            "File": {"type": "object", "properties": {"name": {"type": "string"}, "original": {"type": "string"},
+                                                      "size": {"type": "integer"}, "sha256": {"type": "string"},
+                                                      "uploaded": {"type": "number"}}},
+            "Upload": {"type": "object", "properties": {"file": {"$ref": "#/components/schemas/File"},
+                                                        "validated": {"type": "boolean"},
+                                                        "report": {"type": ["object", "null"]}}},
+            "NewJob": {"type": "object", "required": ["file"], "properties": {
+                "file": {"type": "string"}, "name": {"type": "string"}, "units": {"type": "string"},
+                "options": {"type": "object"}}},
+            "Job": {"type": "object", "properties": {
+                "id": {"type": "integer"}, "name": {"type": "string"}, "file": {"type": "string"},
+                "machine": {"type": ["string", "null"]}, "options": {"type": "object"},
+                "state": {"enum": ["queued", "printing", "paused", "completed", "aborted", "failed", "interrupted"]},
+                "message": {"type": ["string", "null"]}, "created": {"type": "number"},
+                "started": {"type": ["number", "null"]}, "finished": {"type": ["number", "null"]},
+                "progress": {"type": "number"}, "last_line": {"type": ["integer", "null"]},
+                "revolutions": {"type": ["integer", "null"]}, "owner": {"type": ["string", "null"]}}},
+            "JobResult": {"type": "object", "properties": {"job": {"$ref": "#/components/schemas/Job"},
+                                                           "message": {"type": "string"}}},
+            "Event": {"type": "object", "properties": {"id": {"type": "integer"}, "job_id": {"type": ["integer", "null"]},
+                                                       "time": {"type": "number"}, "kind": {"type": "string"},
+                                                       "message": {"type": "string"}}},
+            "LogLine": {"type": "object", "properties": {"time": {"type": "number"}, "level": {"type": "string"},
+                                                         "logger": {"type": "string"}, "line": {"type": "string"}}},
+            "PrinterStatus": {"type": "object", "description": "helixhost.printer.PrintController.status() plus "
+                                                               "engine and job; state 'unavailable' without an engine",
+                              "properties": {
+                                  "state": {"type": "string"}, "job_id": {"type": ["integer", "null"]},
+                                  "revolution": {"type": ["integer", "null"]}, "revolutions_total": {"type": ["integer", "null"]},
+                                  "line": {"type": ["integer", "null"]}, "z_mm": {"type": ["number", "null"]},
+                                  "angle_deg": {"type": ["number", "null"]}, "speed_rps": {"type": ["number", "null"]},
+                                  "buffer_fill": {"type": ["number", "null"]}, "buffer_lines": {"type": ["integer", "null"]},
+                                  "link": {"type": "object"}, "drive": {"type": "object"},
+                                  "progress": {"type": ["number", "null"]}, "time_left_s": {"type": ["number", "null"]},
+                                  "loop_lag_ms": {"type": ["number", "null"]}, "message": {"type": ["string", "null"]},
+                                  "engine": {"type": "object", "properties": {
+                                      "available": {"type": "boolean"}, "state": {"type": "string"},
+                                      "error": {"type": ["string", "null"]}}},
+                                  "job": {"oneOf": [{"$ref": "#/components/schemas/Job"}, {"type": "null"}]},
+                                  "machine": {"type": "string"}}},
+        },
+    },
+}
+
+
+def spec() -> dict:
+    """A fresh copy of the OpenAPI document."""
+    return copy.deepcopy(SPEC)

@@ -1,0 +1,276 @@
+"""Daemon settings: ``config/helixhost.yaml`` validated like a machine profile.
+
+``Settings.load(path=None, overrides=None)`` reads the shipped default (``config/helixhost.yaml``,
+package ``helixhost.profiles``) or the file given (``--config``); keys missing from the file take the
+defaults below, so an operator's file only needs what it changes.  Every value is read through a
+typed, bounded :class:`helixhost.config.Section` getter and unknown keys are rejected, each error a
+:class:`ConfigError` naming the file and the key.
+
+Attribute access, frozen dataclasses::
+
+    s = Settings.load()
+    s.server.port, s.server.data_dir, s.print.lookahead_revs, s.drive.url, s.inkjet.baudrate
+
+Precedence for the data folder: ``overrides["data_dir"]`` (``--data-dir``) > ``$HELIXHOST_DATA_DIR``
+> ``server.data_dir``.  Relative paths in the file are taken relative to the file's folder;
+``log_file`` and ``print.record_dir`` relative to ``data_dir``.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from .config import ConfigError, Section, config_dir, load_yaml
+
+log = logging.getLogger("helixhost.settings")
+
+DEFAULT_PORT = 7126
+API_KEY_FILE = "api_key"          # name of the generated key file inside data_dir
+
+
+def default_config_path() -> Path:
+    """The shipped default settings file (``config/helixhost.yaml``)."""
+    return config_dir() / "helixhost.yaml"
+
+
+@dataclass(frozen=True)
+class ServerSettings:
+    host: str = "127.0.0.1"
+    port: int = DEFAULT_PORT
+    api_key: str | None = None          # literal key (prefer api_key_file)
+    api_key_file: Path | None = None    # file holding the key (first line)
+    data_dir: Path = Path("~/.local/share/helixhost").expanduser()
+    upload_limit_mb: float = 200.0
+    log_file: Path | None = None        # absolute path, or None: no log file
+    log_max_bytes: int = 5_000_000
+    log_backups: int = 5
+    log_level: str = "INFO"
+    log_ring_lines: int = 2000          # log lines kept in memory for GET /api/logs and the WebSocket
+    cors_origins: tuple = ()
+    status_hz: float = 4.0              # WebSocket status rate
+    control_timeout_s: float = 30.0     # longest an API control call waits for the print engine
+
+    @property
+    def upload_limit_bytes(self) -> int:
+        return int(self.upload_limit_mb * 1024 * 1024)
+
+    @property
+    def url(self) -> str:
+        """Where a local client reaches the daemon."""
+        host = self.host
+        if host in ("0.0.0.0", "", "::"):
+            host = "127.0.0.1"
+        if ":" in host:
+            host = f"[{host}]"
+        return f"http://{host}:{self.port}"
+
+
+@dataclass(frozen=True)
+class MachineSettings:
+    profile: str = "helix-mini"
+
+
+@dataclass(frozen=True)
+class InkjetSettings:
+    url: str = "socket://127.0.0.1:7200"
+    baudrate: int = 3_000_000
+
+
+@dataclass(frozen=True)
+class DriveSettings:
+    url: str = "tcp://127.0.0.1:5020"
+    map: str = "generic-cia402"
+    device_id: int = 1
+    poll_hz: float = 50.0
+
+
+@dataclass(frozen=True)
+class PrintSettings:
+    lookahead_revs: int = 3
+    workers: int = 2
+    sync_tolerance_lines: int = 8
+    prefill_lines: int = 2000
+    accel_rps2: float = 0.5
+    speed_margin: float = 0.8
+    record_dir: Path | None = None
+    auto_resume: bool = True
+
+
+@dataclass(frozen=True)
+class Settings:
+    server: ServerSettings = field(default_factory=ServerSettings)
+    machine: MachineSettings = field(default_factory=MachineSettings)
+    inkjet: InkjetSettings = field(default_factory=InkjetSettings)
+    drive: DriveSettings = field(default_factory=DriveSettings)
+    print: PrintSettings = field(default_factory=PrintSettings)
+    source: str = "<defaults>"
+
+    # -- loading -------------------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | os.PathLike | None = None, overrides: dict | None = None) -> "Settings":
+        """Read and validate a settings file (None: the shipped default).
+
+        overrides: ``{"port": int, "data_dir": path, "host": str}`` from the command line.
+        Raises ConfigError naming the file and key.
+        """
+        p = Path(path) if path is not None else default_config_path()
+        data = load_yaml(p)
+        return cls.from_dict(data, source=str(p), base_dir=p.resolve().parent, overrides=overrides)
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str = "<settings>", base_dir: str | os.PathLike = ".",
+                  overrides: dict | None = None) -> "Settings":
+        top = Section(data, source)
+        base = Path(base_dir)
+        ov = dict(overrides or {})
+
+        def path_of(sec: Section, key: str, default, rel_to: Path) -> Path | None:
+            v = sec.getstr(key, default)
+            if v is None or v == "":
+                return None
+            q = Path(os.path.expandvars(v)).expanduser()
+            if "$" in str(q):
+                raise sec.error(key, f"path {v!r} names an environment variable that is not set")
+            return q if q.is_absolute() else (rel_to / q)
+
+        # server -----------------------------------------------------------------------------
+        s = top.getsection("server", {})
+        host = s.getstr("host", "127.0.0.1")
+        if not host.strip():
+            raise s.error("host", "must not be empty; use 127.0.0.1 (this PC only) or 0.0.0.0 (every interface)")
+        port = s.getint("port", DEFAULT_PORT, minval=0, maxval=65535)
+        api_key = s.getstr("api_key", None)
+        if api_key is not None and len(api_key.strip()) < 8:
+            raise s.error("api_key", "must be at least 8 characters (or leave it out to have one generated)")
+        api_key_file = path_of(s, "api_key_file", None, base)
+        if api_key is not None and api_key_file is not None:
+            raise s.error("api_key", "set either api_key or api_key_file, not both")
+        data_dir = path_of(s, "data_dir", "~/.local/share/helixhost", base)
+        env_dd = os.environ.get("HELIXHOST_DATA_DIR")
+        if env_dd:
+            data_dir = Path(env_dd).expanduser()
+        if ov.get("data_dir") is not None:
+            data_dir = Path(ov["data_dir"]).expanduser()
+        data_dir = data_dir.absolute()
+        upload_limit_mb = s.getfloat("upload_limit_mb", 200.0, above=0.0, maxval=10_000.0)
+        log_file = path_of(s, "log_file", "helixhost.log", data_dir)
+        log_max_bytes = s.getint("log_max_bytes", 5_000_000, minval=10_000, maxval=10_000_000_000)
+        log_backups = s.getint("log_backups", 5, minval=0, maxval=100)
+        log_level = s.getstr("log_level", "INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+        log_ring_lines = s.getint("log_ring_lines", 2000, minval=10, maxval=1_000_000)
+        cors = s.getlist("cors_origins", [], item=_origin)
+        status_hz = s.getfloat("status_hz", 4.0, minval=2.0, maxval=50.0)
+        control_timeout_s = s.getfloat("control_timeout_s", 30.0, minval=1.0, maxval=600.0)
+        if ov.get("port") is not None:
+            port = int(ov["port"])
+            if not 0 <= port <= 65535:
+                raise ConfigError(f"--port {port}: must be between 0 and 65535")
+        if ov.get("host"):
+            host = str(ov["host"])
+        server = ServerSettings(host=host, port=port, api_key=api_key, api_key_file=api_key_file,
+                                data_dir=data_dir, upload_limit_mb=upload_limit_mb, log_file=log_file,
+                                log_max_bytes=log_max_bytes, log_backups=log_backups, log_level=log_level,
+                                log_ring_lines=log_ring_lines, cors_origins=tuple(cors),
+                                status_hz=status_hz, control_timeout_s=control_timeout_s)
+
+        # machine ----------------------------------------------------------------------------
+        m = top.getsection("machine", {})
+        profile = m.getstr("profile", "helix-mini")
+        if not profile.strip():
+            raise m.error("profile", "must name a machine profile (helix-mini, helix-ref) or a .yaml path")
+        if profile.endswith((".yaml", ".yml")) and not Path(profile).expanduser().is_absolute():
+            profile = str(base / Path(profile).expanduser())
+        machine = MachineSettings(profile=profile)
+
+        # inkjet -----------------------------------------------------------------------------
+        i = top.getsection("inkjet", {})
+        inkjet = InkjetSettings(url=_url(i, "url", InkjetSettings.url,
+                                         ("socket://", "tcp://", "rfc2217://", "loop://", "spy://", "/", "COM")),
+                                baudrate=i.getint("baudrate", 3_000_000, minval=9600, maxval=100_000_000))
+
+        # drive ------------------------------------------------------------------------------
+        d = top.getsection("drive", {})
+        drive = DriveSettings(url=_url(d, "url", DriveSettings.url, ("tcp://", "rtu://")),
+                              map=d.getstr("map", "generic-cia402"),
+                              device_id=d.getint("device_id", 1, minval=0, maxval=247),
+                              poll_hz=d.getfloat("poll_hz", 50.0, minval=1.0, maxval=1000.0))
+
+        # print ------------------------------------------------------------------------------
+        pr = top.getsection("print", {})
+        prt = PrintSettings(
+            lookahead_revs=pr.getint("lookahead_revs", 3, minval=1, maxval=64),
+            workers=pr.getint("workers", 2, minval=1, maxval=64),
+            sync_tolerance_lines=pr.getint("sync_tolerance_lines", 8, minval=0, maxval=100_000),
+            prefill_lines=pr.getint("prefill_lines", 2000, minval=0, maxval=10_000_000),
+            accel_rps2=pr.getfloat("accel_rps2", 0.5, above=0.0, maxval=100.0),
+            speed_margin=pr.getfloat("speed_margin", 0.8, above=0.0, maxval=1.0),
+            record_dir=path_of(pr, "record_dir", None, data_dir),
+            auto_resume=pr.getbool("auto_resume", True))
+
+        top.check_unused()
+        return cls(server=server, machine=machine, inkjet=inkjet, drive=drive, print=prt, source=source)
+
+    # -- derived -------------------------------------------------------------------------------
+    @property
+    def data_dir(self) -> Path:
+        return self.server.data_dir
+
+    def with_server(self, **kw) -> "Settings":
+        """A copy with some server fields changed (e.g. the port actually bound)."""
+        return replace(self, server=replace(self.server, **kw))
+
+    def read_api_key(self) -> str | None:
+        """The key if one is configured or was generated before; None if none exists yet. Never creates."""
+        if self.server.api_key:
+            return self.server.api_key.strip()
+        f = self.server.api_key_file or (self.data_dir / API_KEY_FILE)
+        try:
+            key = f.read_text(encoding="utf-8").strip().splitlines()
+        except FileNotFoundError:
+            if self.server.api_key_file is not None:
+                raise ConfigError(f"{self.source}: server.api_key_file: {f} does not exist; create it "
+                                  f"with the key on its first line, or remove the setting to have one generated")
+            return None
+        except OSError as e:
+            raise ConfigError(f"{self.source}: server.api_key_file: cannot read {f}: {e.strerror or e}")
+        if not key or len(key[0].strip()) < 8:
+            raise ConfigError(f"{f}: the API key file is empty or its key is shorter than 8 characters; "
+                              f"put a key on its first line (or delete the file to have one generated)")
+        return key[0].strip()
+
+    def ensure_api_key(self) -> tuple[str, bool]:
+        """The API key, generating ``data_dir/api_key`` (mode 0600) if none is configured.
+
+        Returns ``(key, generated)``; ``generated`` is True the one time a new key was written.
+        """
+        key = self.read_api_key()
+        if key is not None:
+            return key, False
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        f = self.data_dir / API_KEY_FILE
+        key = secrets.token_urlsafe(24)
+        try:
+            fd = os.open(f, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except FileExistsError:         # another process generated it just now
+            return self.read_api_key(), False
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(key + "\n")
+        os.chmod(f, 0o600)
+        return key, True
+
+
+def _origin(x, where):
+    if not isinstance(x, str) or not (x == "*" or x.startswith(("http://", "https://"))):
+        raise ConfigError(f"{where}: must be an origin like 'http://192.168.1.20:8080' or '*', got {x!r}")
+    return x.rstrip("/")
+
+
+def _url(sec: Section, key: str, default: str, schemes: tuple) -> str:
+    v = sec.getstr(key, default)
+    if not v.startswith(schemes):
+        raise sec.error(key, f"{v!r} is not a supported URL; it must start with one of: {', '.join(schemes)}")
+    return v
