@@ -38,9 +38,15 @@ def coverage_image(cov) -> Image.Image:
         raise ValueError(f"coverage must be a bool array (True = binder), got dtype {cov.dtype}; "
                          f"for drop levels use levels_image()")
     L, N = cov.shape
-    rows = np.ascontiguousarray(~cov.T[::-1])           # (N, L): row y = N-1-j; True = white in mode "1"
-    packed = np.packbits(rows, axis=1)                  # (N, ceil(L/8)), MSB first as PIL expects
-    return Image.frombytes("1", (L, N), packed.tobytes())
+    # Pack each line (contiguous in cov) as one row of an (N wide, L high) 1-bit picture, then let
+    # PIL turn it 90 degrees counter-clockwise: source (x=j, y=k) -> (x=k, y=N-1-j).  Blocks of
+    # lines keep memory small (helix-ref: L*N = 270 M samples); True = white in mode "1".
+    packed = np.empty((L, (N + 7) // 8), np.uint8)      # MSB first, as PIL expects
+    B = 4096
+    for k0 in range(0, L, B):
+        packed[k0:k0 + B] = np.packbits(np.logical_not(cov[k0:k0 + B]), axis=1)
+    src = Image.frombytes("1", (N, L), packed.tobytes())
+    return src.transpose(Image.Transpose.ROTATE_90)
 
 
 def levels_image(levels, bits_per_pixel: int) -> Image.Image:
@@ -75,6 +81,41 @@ def _nearest_nozzle(machine, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return j, ok
 
 
+_MAP_CACHE: dict = {}
+
+
+def _disk_map(machine, size: int, supersample: int):
+    """Inverse polar mapping of a disk picture, cached per machine geometry and size.
+
+    Returns (k, j, ok, edge), each (S, S) with S = size*supersample: the line and nozzle sampled
+    by each output sample, whether that radius is printed at all, and the annulus edge mask.
+    """
+    key = (machine.name, machine.lines_per_rev, machine.phi0_rad, machine.nozzle_radius_mm.tobytes(),
+           machine.nozzle_phase_rad.tobytes(), size, supersample)
+    hit = _MAP_CACHE.get(key)
+    if hit is not None:
+        return hit
+    L = machine.lines_per_rev
+    S = size * supersample
+    R = machine.r_max_mm * 1.03
+    c = (np.arange(S) + 0.5) / S * 2 * R - R                   # sample centres, mm
+    x = c[None, :]
+    y = -c[:, None]                                            # row 0 is the top (+y)
+    r = np.hypot(x, y)                                         # (S, S)
+    th = np.arctan2(y, x)
+    j, ok = _nearest_nozzle(machine, r)
+    ph = np.asarray(machine.nozzle_phase_rad)[j]
+    k = np.rint((th - machine.phi0_rad - ph) * (L / (2 * math.pi))).astype(np.int64) % L
+    w = 2 * R / S * 1.5 * supersample                          # faint annulus edges, ~1.5 px wide
+    edge = (np.abs(r - machine.r_min_mm) < w) | (np.abs(r - machine.r_max_mm) < w)
+    k = k.astype(np.int32)
+    j = j.astype(np.int32)
+    if len(_MAP_CACHE) >= 4:
+        _MAP_CACHE.pop(next(iter(_MAP_CACHE)))
+    _MAP_CACHE[key] = (k, j, ok, edge)
+    return k, j, ok, edge
+
+
 def disk_array(values, machine, size: int = 1024, supersample: int = 2) -> np.ndarray:
     """Projection disk as a grey uint8 (size, size) array (row 0 = +y top, column 0 = -x).
 
@@ -88,25 +129,14 @@ def disk_array(values, machine, size: int = 1024, supersample: int = 2) -> np.nd
     if L != machine.lines_per_rev or N != machine.num_nozzles:
         raise ValueError(f"array shape {values.shape} does not match machine {machine.name}: "
                          f"(L={machine.lines_per_rev}, N={machine.num_nozzles})")
+    k, j, ok, edge = _disk_map(machine, int(size), int(supersample))
+    v = values[k, j]                                           # gather first: never a float copy of (L, N)
     if values.dtype == bool:
-        dark = values.astype(np.float32)
+        dark = v.astype(np.float32)
     else:
         top = max(int(machine.levels) - 1, 1)
-        dark = np.clip(values.astype(np.float32) / top, 0, 1)
-    S = int(size) * int(supersample)
-    R = machine.r_max_mm * 1.03
-    c = (np.arange(S) + 0.5) / S * 2 * R - R                   # sample centres, mm
-    x = c[None, :]
-    y = -c[:, None]                                            # row 0 is the top (+y)
-    r = np.hypot(x, y)                                         # (S, S)
-    th = np.arctan2(y, x)
-    j, ok = _nearest_nozzle(machine, r)
-    ph = np.asarray(machine.nozzle_phase_rad)[j]
-    k = np.rint((th - machine.phi0_rad - ph) * (L / (2 * math.pi))).astype(np.int64) % L
-    img = np.where(ok, 1.0 - dark[k, j], 1.0)                  # 1 = white
-    # faint annulus edges, where nothing is printed
-    w = 2 * R / S * 1.5 * supersample
-    edge = (np.abs(r - machine.r_min_mm) < w) | (np.abs(r - machine.r_max_mm) < w)
+        dark = np.clip(v.astype(np.float32) / top, 0, 1)
+    img = np.where(ok, 1.0 - dark, 1.0)                        # 1 = white
     img = np.where(edge & (img > 0.99), EDGE_GREY / 255.0, img)
     img = img.reshape(size, supersample, size, supersample).mean(axis=(1, 3))
     return np.clip(np.rint(img * 255), 0, 255).astype(np.uint8)
