@@ -441,6 +441,22 @@ class Api:
                                                 f"machine's hardware E-stop") from None
         return web.json_response({"stopped": True, "status": self.printer_status()})
 
+    async def reset(self, request):
+        ctl = await self.engine.get(timeout=1.0)
+        fn = getattr(ctl, "reset", None)
+        if fn is None:
+            raise ApiError(503, "engine_unavailable", "this print engine has no reset")
+        try:
+            await asyncio.wait_for(fn(), self.timeout)
+        except asyncio.TimeoutError:
+            raise ApiError(503, "engine_timeout", f"the reset did not finish within {self.timeout:g} s") from None
+        except Exception as e:
+            raise ApiError(503, "machine_unreachable", f"reset failed: {type(e).__name__}: {e}; check the machine "
+                                                       f"and the inkjet/drive settings") from None
+        self.engine.error = None
+        log.info("printer reset through the API")
+        return web.json_response({"reset": True, "status": self.printer_status()})
+
     async def live_png(self, request):
         kind = request.match_info["kind"]
         if kind not in ("disk", "strip"):
@@ -696,6 +712,15 @@ class Api:
                                                         f"{type(e).__name__}: {e}; check inkjet.url and drive.url "
                                                         f"in the settings and that the machine is powered")
         msg = str(e) or type(e).__name__
+        try:
+            st = self.engine.status() or {}
+        except Exception:
+            st = {}
+        if (st.get("link") or {}).get("connected") is False or (st.get("drive") or {}).get("connected") is False:
+            return ApiError(503, "machine_unreachable", f"cannot {op} job {jid}: {msg} (inkjet.url "
+                                                        f"{self.settings.inkjet.url}, drive.url "
+                                                        f"{self.settings.drive.url}; POST /api/printer/reset "
+                                                        f"reconnects)")
         return ApiError(409, "refused", f"the print engine refused to {op} job {jid}: {msg}")
 
     async def _start(self, jid: int) -> web.Response:
@@ -946,6 +971,7 @@ class Api:
         r.add_get("/api/logs", self.logs)
         r.add_get("/api/printer", self.printer)
         r.add_post("/api/printer/emergency_stop", self.emergency_stop)
+        r.add_post("/api/printer/reset", self.reset)
         r.add_get("/api/printer/live/{kind}.png", self.live_png)
         r.add_get("/api/files", self.list_files)
         r.add_post("/api/files", self.upload)

@@ -82,6 +82,9 @@ SPEC: dict = {
         "/api/printer": {"get": _op("Machine status", {"200": _json("status", "PrinterStatus")}, tag="printer")},
         "/api/printer/emergency_stop": {"post": _op("Emergency stop: stop the arm and firing now", {
             "200": _json("stopped"), "503": _err("print engine unavailable")}, tag="printer")},
+        "/api/printer/reset": {"post": _op("Leave emergency stop or error: reconnect, reset a drive fault", {
+            "200": _json("reset"), "503": _err("print engine unavailable or the machine does not answer")},
+            tag="printer")},
         "/api/printer/live/{kind}.png": {"get": _op("Live picture of the revolution being printed", {
             "200": _png("disk (projection with the arm) or strip (flattened revolution)"),
             "404": _err("unknown kind"), "503": _err("print engine unavailable")}, tag="printer",

@@ -1,0 +1,104 @@
+"""Daemon settings: shipped default valid, typed/bounded getters, unknown keys refused, file and key named."""
+from __future__ import annotations
+
+import os
+import stat
+
+import pytest
+import yaml
+
+from helixhost.config import ConfigError
+from helixhost.settings import Settings, default_config_path
+
+
+def write(tmp_path, data, name="helixhost.yaml"):
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(data) if not isinstance(data, str) else data)
+    return p
+
+
+def test_shipped_default_is_valid_and_every_key_commented():
+    s = Settings.load()
+    assert s.server.host == "127.0.0.1"
+    assert 1 <= s.server.port <= 65535
+    assert s.print.lookahead_revs >= 1 and s.drive.poll_hz > 0 and s.inkjet.baudrate > 0
+    text = default_config_path().read_text()
+    for line in text.splitlines():
+        stripped = line.strip()
+        if stripped and not stripped.startswith("#") and ":" in stripped and not stripped.endswith(":"):
+            assert "#" in line, f"uncommented key in the shipped settings: {line!r}"
+
+
+def test_partial_file_takes_defaults_and_relative_paths(tmp_path):
+    p = write(tmp_path, {"server": {"port": 8123, "data_dir": "data"}, "print": {"record_dir": "rec"}})
+    s = Settings.load(p)
+    assert s.server.port == 8123
+    assert s.server.data_dir == (tmp_path / "data").absolute()
+    assert s.server.log_file == s.server.data_dir / "helixhost.log"
+    assert s.print.record_dir == s.server.data_dir / "rec"
+    assert s.drive.map == "generic-cia402"
+
+
+def test_overrides_and_env(tmp_path, monkeypatch):
+    p = write(tmp_path, {"server": {"data_dir": str(tmp_path / "a")}})
+    monkeypatch.setenv("HELIXHOST_DATA_DIR", str(tmp_path / "b"))
+    assert Settings.load(p).data_dir == tmp_path / "b"
+    s = Settings.load(p, overrides={"data_dir": str(tmp_path / "c"), "port": 0})
+    assert s.data_dir == tmp_path / "c" and s.server.port == 0
+
+
+@pytest.mark.parametrize("data, needle", [
+    ({"server": {"prot": 80}}, "'prot'"),
+    ({"srever": {}}, "'srever'"),
+    ({"print": {"lookahead_revs": 0}}, "print.lookahead_revs"),
+    ({"server": {"port": 70000}}, "server.port"),
+    ({"server": {"port": "http"}}, "server.port"),
+    ({"print": {"speed_margin": 1.5}}, "print.speed_margin"),
+    ({"drive": {"url": "http://x"}}, "drive.url"),
+    ({"server": {"cors_origins": ["example.com"]}}, "server.cors_origins[0]"),
+    ({"server": {"api_key": "short"}}, "server.api_key"),
+    ({"print": {"auto_resume": "yes"}}, "print.auto_resume"),
+])
+def test_bad_values_name_file_and_key(tmp_path, data, needle):
+    p = write(tmp_path, data)
+    with pytest.raises(ConfigError) as ei:
+        Settings.load(p)
+    msg = str(ei.value)
+    assert str(p) in msg and needle in msg
+
+
+def test_missing_file_and_bad_yaml(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        Settings.load(tmp_path / "nope.yaml")
+    p = write(tmp_path, "server: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        Settings.load(p)
+
+
+def test_api_key_generated_once_0600(tmp_path):
+    s = Settings.load(write(tmp_path, {"server": {"data_dir": str(tmp_path / "d")}}))
+    assert s.read_api_key() is None
+    key, gen = s.ensure_api_key()
+    assert gen and len(key) >= 24
+    f = tmp_path / "d" / "api_key"
+    assert stat.S_IMODE(os.stat(f).st_mode) == 0o600
+    key2, gen2 = s.ensure_api_key()
+    assert key2 == key and not gen2
+
+
+def test_api_key_file_and_literal(tmp_path):
+    kf = tmp_path / "key.txt"
+    kf.write_text("secret-key-123\n")
+    s = Settings.load(write(tmp_path, {"server": {"api_key_file": "key.txt", "data_dir": str(tmp_path)}}))
+    assert s.ensure_api_key() == ("secret-key-123", False)
+    s = Settings.load(write(tmp_path, {"server": {"api_key": "literal-key-1"}}, "b.yaml"))
+    assert s.read_api_key() == "literal-key-1"
+    s = Settings.load(write(tmp_path, {"server": {"api_key_file": "missing.txt"}}, "c.yaml"))
+    with pytest.raises(ConfigError, match="missing.txt"):
+        s.read_api_key()
+
+
+def test_settings_are_frozen():
+    s = Settings.load()
+    with pytest.raises(Exception):
+        s.server.port = 1
