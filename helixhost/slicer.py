@@ -304,12 +304,13 @@ class HelixSlicer:
         inside the model.  The dense expansion of :meth:`runs`."""
         offsets, start, stop = self.runs(n)
         L, N = self.machine.lines_per_rev, self.machine.num_nozzles
-        out = np.zeros(L * N + 1, dtype=np.int8)
+        out = np.zeros(L * N + 1, dtype=np.int8)          # one byte per sample, built in place
         if len(start):
             line = np.repeat(np.arange(L, dtype=np.int64), np.diff(offsets))
             np.add.at(out, line * N + start, 1)
             np.add.at(out, line * N + stop, -1)
-        return np.cumsum(out[:-1], dtype=np.int8).reshape(L, N).astype(bool)
+            np.cumsum(out, out=out)                        # runs are disjoint: values are 0 or 1
+        return out[:-1].reshape(L, N).view(bool)
 
     def points(self, n: int, lines=None, nozzles=None) -> np.ndarray:
         """Sample positions float64 (len(lines), len(nozzles), 3) in mm, by the machine's contract."""

@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import given, settings, strategies as st
 
 from helixhost.machine import Machine
 from helixhost.slicer import HelixSlicer, SlicerError
@@ -26,6 +27,9 @@ def small_machine(lines=720, heads=None, phi0_deg=0.0) -> Machine:
         "name": "test-small", "layer_mm": 0.4, "z0_mm": 0.0, "phi0_deg": phi0_deg, "lines_per_rev": lines,
         "line_rate_hz": 10000, "bits_per_pixel": 1, "drop_volumes_pl": [0, 10], "build_height_mm": 200,
         "heads": heads})
+
+
+_LATTICE_MACHINE = None
 
 
 def samples(m: Machine, n: int) -> np.ndarray:
@@ -312,3 +316,67 @@ def test_bad_input_is_refused_clearly(mini, tmp_path):
     sl = HelixSlicer(trimesh.creation.box(bounds=[[40.0, 0.0, 0.0], [60.0, 10.0, 1.0]]), mini)
     with pytest.raises(SlicerError, match="whole number"):
         sl.runs(1.5)
+
+
+def test_revolved_solid_with_vertices_on_every_sample_ray():
+    """A coaxial ring whose vertices sit on the sample rays of lines 0, 4, 8, ... and whose rim heights
+    are sample heights: rays through vertices and along edges must still count crossings consistently."""
+    m = small_machine(lines=360, heads=[{"nozzles": 600, "pitch_mm": 0.1, "radius_mm": 20.0}])
+    s, L = m.layer_mm, m.lines_per_rev
+    z_lo, z_hi = 1 * s + 40 * s / L, 3 * s + 100 * s / L      # exactly heights of lines 40 and 100
+    ring = revolved([(30.0, z_lo), (70.0, z_lo), (70.0, z_hi), (30.0, z_hi)], sections=L // 4)
+    sl = HelixSlicer(ring, m)
+    assert sl.revolutions == range(1, 4)
+    sec = L // 4
+    for n in (0, 1, 2, 3, 4):
+        cov = sl.coverage(n)
+        p = samples(m, n)
+        r, z = np.hypot(p[..., 0], p[..., 1]), p[..., 2]
+        # inscribed polygon: the samples between the inscribed and the circumscribed radius are close
+        # to a facet; all others are decided exactly, z half-open
+        c = math.cos(math.pi / sec)
+        clear = ((r < 30.0 * c - 1e-9) | ((r > 30.0 + 1e-9) & (r < 70.0 * c - 1e-9)) | (r > 70.0 + 1e-9))
+        ref = (r > 30.0) & (r < 70.0) & (z >= z_lo) & (z < z_hi)
+        assert np.array_equal(cov[clear], ref[clear]), n
+        # on the rays through the vertices (every 4th line) the polygon's radius is exact
+        on_vertex = np.zeros_like(clear)
+        on_vertex[::4] = True
+        exact = on_vertex & (np.abs(r - 30.0) > 1e-9) & (np.abs(r - 70.0) > 1e-9)
+        assert np.array_equal(cov[exact], ref[exact]), n
+    assert sl.coverage(1)[40:, 150:450].all() and not sl.coverage(1)[:40].any()
+
+
+lattice = st.integers(-8, 8)
+_LATTICE_MACHINE = small_machine(lines=96, heads=[
+    {"nozzles": 400, "pitch_mm": 0.25, "radius_mm": 10.0, "phase_deg": 0.0},
+    {"nozzles": 200, "pitch_mm": 0.25, "radius_mm": 60.0, "phase_deg": 3.75, "dz_mm": 0.1}])
+
+
+@settings(max_examples=30, deadline=None)
+@given(boxes=st.lists(st.tuples(lattice, lattice, lattice, st.integers(1, 6), st.integers(1, 6),
+                                st.integers(1, 12)), min_size=1, max_size=3))
+def test_random_lattice_boxes_match_exact_inside_test(boxes):
+    """Unions of axis-aligned boxes whose faces sit on lattice planes through the axis, through sample
+    rays and at sample heights (quarter revolutions): exact agreement off the vertical faces."""
+    m = _LATTICE_MACHINE
+    s, L = m.layer_mm, m.lines_per_rev
+    meshes, spec = [], []
+    for (ix, iy, iz, wx, wy, hz) in boxes:
+        x0, y0 = 40.0 + 5.0 * ix, 5.0 * iy
+        x1, y1 = x0 + 5.0 * wx, y0 + 5.0 * wy
+        z0 = (iz + 8) * s / 4
+        z1 = z0 + hz * s / 4
+        meshes.append(trimesh.creation.box(bounds=[[x0, y0, z0], [x1, y1, z1]]))
+        spec.append((x0, x1, y0, y1, z0, z1))
+    sl = HelixSlicer(trimesh.util.concatenate(meshes), m)
+    for n in sl.revolutions:
+        cov = sl.coverage(n)
+        p = samples(m, n)
+        x, y, z = p[..., 0], p[..., 1], p[..., 2]
+        ref = np.zeros(x.shape, dtype=bool)
+        on = np.zeros(x.shape, dtype=bool)
+        for (x0, x1, y0, y1, z0, z1) in spec:
+            ref |= (x > x0) & (x < x1) & (y > y0) & (y < y1) & (z >= z0) & (z < z1)
+            on |= (np.abs(x - x0) < 1e-9) | (np.abs(x - x1) < 1e-9) | (np.abs(y - y0) < 1e-9) | (np.abs(y - y1) < 1e-9)
+        assert np.array_equal(cov[~on], ref[~on]), n
+        check_runs_invariants(sl.runs(n), L, m.num_nozzles)
