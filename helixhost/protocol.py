@@ -1,0 +1,880 @@
+"""Host codec of the inkjet-driver wire protocol (spec: ``firmware_protocol/PROTOCOL.md``).
+
+Frames (all integers little-endian)::
+
+    0  u8   0xA5          sync 0
+    1  u8   0x5A          sync 1
+    2  u8   type          message id (messages.yaml)
+    3  u8   flags         bit 0 = SEQUENCED (reliable, in-order, acked); other bits 0
+    4  u16  seq           sequence number of a sequenced frame (0 otherwise)
+    6  u16  ack           driver->host: next sequence number the driver expects; host->driver: 0
+    8  u16  len           payload length, 0..MAX_PAYLOAD
+    10 u16  hcrc          crc32(frame[2:10]) & 0xFFFF (header check: fast rejection, fast resync)
+    12 ...  payload[len]
+    12+len  u32 crc       crc32(frame[2:12+len]) (zlib CRC-32, IEEE 802.3)
+
+* :func:`encode` turns a message dataclass into one frame.
+* :class:`FrameDecoder` turns any byte stream into messages; it never raises,
+  resynchronises at the next good frame and counts what it threw away in ``.stats``.
+* :func:`encode_line_blocks` packs and compresses drop levels into self-contained
+  :class:`LineBlock` messages; :func:`decode_line_block` is the reference decoder
+  (what the firmware does; the simulator uses it).
+"""
+from __future__ import annotations
+
+import dataclasses
+import struct
+import zlib
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+SYNC = b"\xA5\x5A"
+HEADER_LEN = 12
+TRAILER_LEN = 4
+OVERHEAD = HEADER_LEN + TRAILER_LEN
+MAX_PAYLOAD = 16384            # hard limit of the spec; a driver may announce less in HelloReply
+DEFAULT_PAYLOAD = 4096         # default payload budget of a line block
+FLAG_SEQUENCED = 0x01
+VERSION = (1, 0)
+NO_LINE = -(2 ** 31)           # "no line" in i32 line fields
+CODEC_DRLE = 1                 # the only line codec of protocol 1.x
+BLOCK_HEADER_LEN = 12
+BLOCK_MAX_LINES = 2048         # default cap of lines per block (credit granularity)
+
+_HDR = struct.Struct("<2sBBHHHH")
+_CRC = struct.Struct("<I")
+
+
+class ProtocolError(ValueError):
+    """A message or a line block cannot be encoded or decoded; the message says what and where."""
+
+
+# --------------------------------------------------------------------------------------------
+# driver states, fault bits, error codes
+# --------------------------------------------------------------------------------------------
+class State:
+    IDLE = 0        # no job configured
+    ACTIVE = 1      # job configured: fires buffered lines as the encoder crosses them
+    STOPPED = 2     # stop_at line fired: fires nothing more until CONFIGURE
+    DONE = 3        # last line of the job fired
+    UNDERRUN = 4    # the encoder reached the next job line before it was buffered: fires nothing until CONFIGURE
+    HOST_LOST = 5   # no frame from the host for host_timeout: fires nothing until CONFIGURE
+    ABORTED = 6     # ABORT received: buffer flushed, fires nothing until CONFIGURE
+    NAMES = {0: "IDLE", 1: "ACTIVE", 2: "STOPPED", 3: "DONE", 4: "UNDERRUN", 5: "HOST_LOST", 6: "ABORTED"}
+
+
+class Fault:
+    UNDERRUN = 0x0001       # latched: a line was due and not buffered
+    HOST_LOST = 0x0002      # latched: host heartbeat timeout
+    OVERRUN = 0x0004        # latched: host sent beyond its credit (block dropped)
+    BAD_DATA = 0x0008       # latched: a line block was rejected (see Error)
+    HEAD = 0x0010           # head hardware fault (reserved for real boards)
+    NAMES = {0x0001: "UNDERRUN", 0x0002: "HOST_LOST", 0x0004: "OVERRUN", 0x0008: "BAD_DATA", 0x0010: "HEAD"}
+
+    @classmethod
+    def names(cls, bits: int) -> list[str]:
+        return [n for b, n in cls.NAMES.items() if bits & b]
+
+
+class ErrorCode:
+    BAD_MESSAGE = 1     # unknown type, wrong payload length, wrong flags
+    BAD_CONFIG = 2      # CONFIGURE values unsupported (nozzles, bpp, line range)
+    BAD_BLOCK = 3       # line block does not decode, or its nozzles/bpp differ from the job
+    OUT_OF_RANGE = 4    # block beyond last_line, or leaves a gap after the buffered lines
+    NO_JOB = 5          # LINES / STOP_AT with no job configured (or the job was aborted)
+    OVERRUN = 6         # block does not fit the free buffer (host ignored the credits)
+    VERSION = 7         # protocol major version not supported
+    NAMES = {1: "BAD_MESSAGE", 2: "BAD_CONFIG", 3: "BAD_BLOCK", 4: "OUT_OF_RANGE", 5: "NO_JOB",
+             6: "OVERRUN", 7: "VERSION"}
+
+
+# --------------------------------------------------------------------------------------------
+# messages
+# --------------------------------------------------------------------------------------------
+_REGISTRY: dict[int, type] = {}
+
+
+def _message(cls):
+    _REGISTRY[cls.TYPE] = cls
+    return cls
+
+
+@dataclass(frozen=True)
+class Message:
+    TYPE: ClassVar[int] = -1
+    SEQUENCED: ClassVar[bool] = False
+    FMT: ClassVar[struct.Struct] = struct.Struct("<")
+    FIELDS: ClassVar[tuple] = ()
+    TEXT: ClassVar[str | None] = None        # name of a trailing variable-length field, if any
+
+    def _pack(self) -> bytes:
+        head = self.FMT.pack(*(getattr(self, f) for f in self.FIELDS))
+        if self.TEXT is None:
+            return head
+        tail = getattr(self, self.TEXT)
+        if isinstance(tail, str):
+            tail = tail.encode("utf-8", "replace")
+        return head + bytes(tail)
+
+    @classmethod
+    def _unpack(cls, payload: bytes, seq: int, ack: int):
+        n = cls.FMT.size
+        if cls.TEXT is None and len(payload) != n:
+            raise ProtocolError(f"{cls.__name__}: payload is {len(payload)} bytes, must be {n}")
+        if len(payload) < n:
+            raise ProtocolError(f"{cls.__name__}: payload is {len(payload)} bytes, must be at least {n}")
+        vals = dict(zip(cls.FIELDS, cls.FMT.unpack_from(payload, 0)))
+        if cls.TEXT is not None:
+            tail = bytes(payload[n:])
+            vals[cls.TEXT] = tail.decode("utf-8", "replace") if cls._text_is_str() else tail
+        return cls(**vals, seq=seq, ack=ack)
+
+    @classmethod
+    def _text_is_str(cls) -> bool:
+        return True
+
+
+@_message
+@dataclass(frozen=True)
+class Hello(Message):
+    """host -> driver, unsequenced: start (or restart) a session; the driver answers HelloReply."""
+    TYPE: ClassVar[int] = 0x01
+    FMT: ClassVar[struct.Struct] = struct.Struct("<BBHI")
+    FIELDS: ClassVar[tuple] = ("version_major", "version_minor", "max_payload", "nonce")
+    version_major: int = VERSION[0]
+    version_minor: int = VERSION[1]
+    max_payload: int = MAX_PAYLOAD
+    nonce: int = 0
+    seq: int = 0
+    ack: int = 0
+
+
+@_message
+@dataclass(frozen=True)
+class Configure(Message):
+    """host -> driver, sequenced: set up a job; flushes the line buffer, clears faults, stop_line = last_line."""
+    TYPE: ClassVar[int] = 0x02
+    SEQUENCED: ClassVar[bool] = True
+    FMT: ClassVar[struct.Struct] = struct.Struct("<IiiIHBB")
+    FIELDS: ClassVar[tuple] = ("job_id", "first_line", "last_line", "lines_per_rev", "nozzles",
+                               "bits_per_pixel", "reserved")
+    job_id: int = 0
+    first_line: int = 0
+    last_line: int = 0
+    lines_per_rev: int = 0
+    nozzles: int = 0
+    bits_per_pixel: int = 2
+    reserved: int = 0
+    seq: int = 0
+    ack: int = 0
+
+
+@_message
+@dataclass(frozen=True)
+class LineBlock(Message):
+    """host -> driver, sequenced: ``count`` consecutive absolute lines from ``first_line``, compressed.
+
+    ``data`` is the code stream (PROTOCOL.md "Line codec"); it is self-contained (its first line is coded
+    against an empty line), so a block can be decoded and a job resumed at any block boundary.
+    ``payload`` (block header + data) is what a credit of ``len(payload)`` bytes pays for.
+    """
+    TYPE: ClassVar[int] = 0x03
+    SEQUENCED: ClassVar[bool] = True
+    FMT: ClassVar[struct.Struct] = struct.Struct("<iHHBBH")
+    FIELDS: ClassVar[tuple] = ("first_line", "count", "nozzles", "bits_per_pixel", "codec", "reserved")
+    TEXT: ClassVar[str | None] = "data"
+    first_line: int = 0
+    count: int = 0
+    nozzles: int = 0
+    bits_per_pixel: int = 2
+    codec: int = CODEC_DRLE
+    reserved: int = 0
+    data: bytes = b""
+    seq: int = 0
+    ack: int = 0
+
+    @classmethod
+    def _text_is_str(cls) -> bool:
+        return False
+
+    @property
+    def last_line(self) -> int:
+        return self.first_line + self.count - 1
+
+    @property
+    def payload(self) -> bytes:
+        return self._pack()
+
+    @property
+    def nbytes(self) -> int:
+        """Credit cost in bytes: the LINES payload length (block header + code stream)."""
+        return BLOCK_HEADER_LEN + len(self.data)
+
+
+@_message
+@dataclass(frozen=True)
+class StopAt(Message):
+    """host -> driver, sequenced: fire up to and including ``line``, then nothing (pause)."""
+    TYPE: ClassVar[int] = 0x04
+    SEQUENCED: ClassVar[bool] = True
+    FMT: ClassVar[struct.Struct] = struct.Struct("<i")
+    FIELDS: ClassVar[tuple] = ("line",)
+    line: int = 0
+    seq: int = 0
+    ack: int = 0
+
+
+@_message
+@dataclass(frozen=True)
+class Abort(Message):
+    """host -> driver, unsequenced (acted on at once): stop firing, flush; discard every sequenced
+    frame with seq before ``through_seq`` (sent before the abort). ``job_id`` 0 = whatever job."""
+    TYPE: ClassVar[int] = 0x05
+    FMT: ClassVar[struct.Struct] = struct.Struct("<IHH")
+    FIELDS: ClassVar[tuple] = ("job_id", "through_seq", "reserved")
+    job_id: int = 0
+    through_seq: int = 0
+    reserved: int = 0
+    seq: int = 0
+    ack: int = 0
+
+
+@_message
+@dataclass(frozen=True)
+class Heartbeat(Message):
+    """host -> driver, unsequenced, every 100 ms: the host is alive."""
+    TYPE: ClassVar[int] = 0x06
+    FMT: ClassVar[struct.Struct] = struct.Struct("<I")
+    FIELDS: ClassVar[tuple] = ("host_ms",)
+    host_ms: int = 0
+    seq: int = 0
+    ack: int = 0
+
+
+@_message
+@dataclass(frozen=True)
+class HelloReply(Message):
+    """driver -> host: answer to Hello; ``next_seq`` is the sequence number the driver expects next."""
+    TYPE: ClassVar[int] = 0x81
+    FMT: ClassVar[struct.Struct] = struct.Struct("<BBHIIHBBIH")
+    FIELDS: ClassVar[tuple] = ("version_major", "version_minor", "max_payload", "buffer_lines",
+                               "buffer_bytes", "max_nozzles", "bpp_mask", "reserved", "nonce", "next_seq")
+    TEXT: ClassVar[str | None] = "firmware"
+    version_major: int = VERSION[0]
+    version_minor: int = VERSION[1]
+    max_payload: int = MAX_PAYLOAD
+    buffer_lines: int = 0
+    buffer_bytes: int = 0
+    max_nozzles: int = 0
+    bpp_mask: int = 0b10110      # bit b set = b bits per pixel supported (1, 2, 4)
+    reserved: int = 0
+    nonce: int = 0
+    next_seq: int = 0
+    firmware: str = ""
+    seq: int = 0
+    ack: int = 0
+
+
+@_message
+@dataclass(frozen=True)
+class Status(Message):
+    """driver -> host, every 50 ms and at once after each batch of sequenced frames (that is the ack)."""
+    TYPE: ClassVar[int] = 0x82
+    FMT: ClassVar[struct.Struct] = struct.Struct("<BBHIiiiiiIIIIII")
+    FIELDS: ClassVar[tuple] = ("state", "flags", "faults", "job_id", "last_fired", "next_line",
+                               "buffered_end", "stop_line", "encoder_line", "free_lines", "free_bytes",
+                               "underruns", "lines_fired", "crc_errors", "uptime_ms")
+    FLAG_NAK: ClassVar[int] = 0x01       # sent because a sequenced frame arrived out of order
+    state: int = State.IDLE
+    flags: int = 0
+    faults: int = 0
+    job_id: int = 0
+    last_fired: int = NO_LINE
+    next_line: int = NO_LINE
+    buffered_end: int = NO_LINE
+    stop_line: int = NO_LINE
+    encoder_line: int = 0
+    free_lines: int = 0
+    free_bytes: int = 0
+    underruns: int = 0
+    lines_fired: int = 0
+    crc_errors: int = 0
+    uptime_ms: int = 0
+    seq: int = 0
+    ack: int = 0
+
+    @property
+    def state_name(self) -> str:
+        return State.NAMES.get(self.state, f"STATE_{self.state}")
+
+    @property
+    def fault_names(self) -> list[str]:
+        return Fault.names(self.faults)
+
+    @property
+    def buffered(self) -> int:
+        if self.next_line == NO_LINE or self.buffered_end == NO_LINE:
+            return 0
+        return max(0, self.buffered_end - self.next_line)
+
+    def as_dict(self) -> dict:
+        d = {f: getattr(self, f) for f in self.FIELDS}
+        d.update(state=self.state_name, faults=self.fault_names, ack=self.ack, buffered=self.buffered)
+        return d
+
+
+@_message
+@dataclass(frozen=True)
+class Error(Message):
+    """driver -> host: a frame was received intact but refused; ``ref_seq``/``ref_type`` name it."""
+    TYPE: ClassVar[int] = 0x83
+    FMT: ClassVar[struct.Struct] = struct.Struct("<HHBB")
+    FIELDS: ClassVar[tuple] = ("code", "ref_seq", "ref_type", "reserved")
+    TEXT: ClassVar[str | None] = "text"
+    code: int = 0
+    ref_seq: int = 0
+    ref_type: int = 0
+    reserved: int = 0
+    text: str = ""
+    seq: int = 0
+    ack: int = 0
+
+    @property
+    def code_name(self) -> str:
+        return ErrorCode.NAMES.get(self.code, f"ERROR_{self.code}")
+
+
+@dataclass(frozen=True)
+class BadMessage:
+    """An intact frame (CRC good) whose content is not a valid message: unknown type, wrong length, wrong flags.
+    Not an error of the link: the receiver answers it (driver: Error BAD_MESSAGE) and, if sequenced, acks it."""
+    type_id: int
+    seq: int
+    ack: int
+    flags: int
+    reason: str
+    payload: bytes = b""
+
+
+MESSAGE_TYPES: dict[int, type] = dict(_REGISTRY)
+
+
+# --------------------------------------------------------------------------------------------
+# frames
+# --------------------------------------------------------------------------------------------
+def encode(message: Message, seq: int | None = None, ack: int | None = None) -> bytes:
+    """One frame for ``message`` (its own ``seq``/``ack`` unless given here)."""
+    if not isinstance(message, Message) or type(message).TYPE not in _REGISTRY:
+        raise ProtocolError(f"encode: {type(message).__name__} is not a protocol message")
+    seq = message.seq if seq is None else seq
+    ack = message.ack if ack is None else ack
+    try:
+        payload = message._pack()
+    except struct.error as e:
+        raise ProtocolError(f"encode {type(message).__name__}: a field is out of range for its type ({e}); "
+                            f"fields: {message}") from None
+    if len(payload) > MAX_PAYLOAD:
+        raise ProtocolError(f"encode {type(message).__name__}: payload {len(payload)} bytes exceeds the "
+                            f"protocol limit {MAX_PAYLOAD}")
+    flags = FLAG_SEQUENCED if message.SEQUENCED else 0
+    if not message.SEQUENCED:
+        seq = 0
+    head = struct.pack("<BBHHH", message.TYPE, flags, seq & 0xFFFF, ack & 0xFFFF, len(payload))
+    hcrc = zlib.crc32(head) & 0xFFFF
+    body = head + struct.pack("<H", hcrc) + payload
+    return SYNC + body + _CRC.pack(zlib.crc32(body))
+
+
+def frame_len(message: Message) -> int:
+    """Bytes on the wire for ``message`` (framing included)."""
+    if isinstance(message, LineBlock):
+        return OVERHEAD + message.nbytes
+    return OVERHEAD + len(message._pack())
+
+
+class FrameDecoder:
+    """Incremental frame decoder: ``feed(bytes) -> list`` of messages (and :class:`BadMessage`).
+
+    Never raises on any input. A frame whose header check or CRC fails is dropped and the search for
+    the next sync restarts one byte after the bad frame's sync, so a good frame right behind garbage,
+    a truncated frame or a corrupted frame is found. ``stats``: frames, bytes, skipped (bytes thrown
+    away while hunting for sync), header_errors, crc_errors, too_long, bad_messages.
+    """
+
+    def __init__(self, max_payload: int = MAX_PAYLOAD):
+        self.max_payload = int(max_payload)
+        self._buf = bytearray()
+        self.stats = {"frames": 0, "bytes": 0, "skipped": 0, "header_errors": 0, "crc_errors": 0,
+                      "too_long": 0, "bad_messages": 0}
+
+    @property
+    def errors(self) -> int:
+        s = self.stats
+        return s["header_errors"] + s["crc_errors"] + s["too_long"]
+
+    def pending(self) -> int:
+        return len(self._buf)
+
+    def feed(self, data) -> list:
+        out = []
+        try:
+            self._feed(data, out)
+        except Exception:     # defensive: a decoder bug must never kill a link; drop the buffer
+            self.stats["skipped"] += len(self._buf)
+            self._buf.clear()
+        return out
+
+    def _feed(self, data, out: list) -> None:
+        buf = self._buf
+        buf += data
+        self.stats["bytes"] += len(data)
+        pos = 0
+        n = len(buf)
+        st = self.stats
+        while True:
+            i = buf.find(SYNC, pos)
+            if i < 0:
+                keep = 1 if n > pos and buf[n - 1] == 0xA5 else 0
+                st["skipped"] += n - pos - keep
+                pos = n - keep
+                break
+            if i > pos:
+                st["skipped"] += i - pos
+            pos = i
+            if n - i < HEADER_LEN:
+                break
+            typ, flags, seq, ack, ln, hcrc = struct.unpack_from("<BBHHHH", buf, i + 2)
+            if zlib.crc32(memoryview(buf)[i + 2:i + 10]) & 0xFFFF != hcrc:
+                st["header_errors"] += 1
+                st["skipped"] += 1
+                pos = i + 1
+                continue
+            if ln > self.max_payload:
+                st["too_long"] += 1
+                st["skipped"] += 1
+                pos = i + 1
+                continue
+            end = i + HEADER_LEN + ln + TRAILER_LEN
+            if n < end:
+                break
+            mv = memoryview(buf)
+            (crc,) = _CRC.unpack_from(buf, end - 4)
+            if zlib.crc32(mv[i + 2:end - 4]) != crc:
+                st["crc_errors"] += 1
+                st["skipped"] += 1
+                pos = i + 1
+                continue
+            payload = bytes(mv[i + HEADER_LEN:end - 4])
+            mv.release()
+            pos = end
+            st["frames"] += 1
+            out.append(self._message(typ, flags, seq, ack, payload))
+        if pos:
+            del buf[:pos]
+
+    def _message(self, typ, flags, seq, ack, payload):
+        cls = _REGISTRY.get(typ)
+        if cls is None:
+            self.stats["bad_messages"] += 1
+            return BadMessage(typ, seq, ack, flags, f"unknown message type 0x{typ:02x}", payload)
+        want = FLAG_SEQUENCED if cls.SEQUENCED else 0
+        if flags != want:
+            self.stats["bad_messages"] += 1
+            return BadMessage(typ, seq, ack, flags, f"{cls.__name__}: flags 0x{flags:02x}, must be 0x{want:02x}",
+                              payload)
+        try:
+            return cls._unpack(payload, seq, ack)
+        except (ProtocolError, struct.error, TypeError) as e:
+            self.stats["bad_messages"] += 1
+            return BadMessage(typ, seq, ack, flags, str(e), payload)
+
+
+# --------------------------------------------------------------------------------------------
+# line packing
+# --------------------------------------------------------------------------------------------
+def line_bytes(nozzles: int, bits_per_pixel: int) -> int:
+    """Bytes of one packed line: N*bpp bits padded to a whole 32-bit word."""
+    return -(-nozzles * bits_per_pixel // 32) * 4
+
+
+def _check_bpp(bpp) -> int:
+    if bpp not in (1, 2, 4):
+        raise ProtocolError(f"bits_per_pixel must be 1, 2 or 4, got {bpp!r}")
+    return int(bpp)
+
+
+def pack_lines(levels: np.ndarray, bits_per_pixel: int) -> np.ndarray:
+    """Drop levels uint8 (count, N) -> packed lines uint8 (count, W), W = line_bytes(N, bpp).
+
+    Nozzle j sits in byte ``j*bpp // 8`` at bit ``(j*bpp) % 8`` (LSB first); pad bits are 0.
+    Levels must be < 2**bpp (not checked here; see encode_line_blocks).
+    """
+    bpp = _check_bpp(bits_per_pixel)
+    lv = np.asarray(levels, dtype=np.uint8)
+    count, n = lv.shape
+    per = 8 // bpp
+    W = line_bytes(n, bpp)
+    npad = W * per
+    if npad != n or not lv.flags.c_contiguous:
+        p = np.zeros((count, npad), np.uint8)
+        p[:, :n] = lv
+        lv = p
+    if per == 1:
+        return lv.reshape(count, W).copy()
+    dt = {2: np.uint16, 4: np.uint32, 8: np.uint64}[per]
+    x = lv.view(dt).reshape(count, W)
+    acc = x.copy()
+    sh = 8 - bpp
+    for i in range(1, per):
+        acc |= x >> dt(i * sh)
+    return (acc & dt(0xFF)).astype(np.uint8)
+
+
+def unpack_lines(packed: np.ndarray, nozzles: int, bits_per_pixel: int) -> np.ndarray:
+    """Inverse of :func:`pack_lines`: uint8 (count, W) -> uint8 (count, nozzles)."""
+    bpp = _check_bpp(bits_per_pixel)
+    p = np.asarray(packed, dtype=np.uint8)
+    per = 8 // bpp
+    mask = (1 << bpp) - 1
+    out = np.empty((p.shape[0], p.shape[1], per), np.uint8)
+    for i in range(per):
+        out[:, :, i] = (p >> (i * bpp)) & mask
+    return out.reshape(p.shape[0], -1)[:, :nozzles]
+
+
+# --------------------------------------------------------------------------------------------
+# line codec (DRLE: per-line delta/literal skip-copy runs + runs of empty/repeated lines)
+# --------------------------------------------------------------------------------------------
+# line codes
+OP_REPEAT = 0x00     # 0x00..0x3F: previous line again, (H & 0x3F) + 1 times
+OP_ZERO = 0x40       # 0x40..0x7F: (H & 0x3F) + 1 empty lines
+OP_DELTA = 0x80      # skip/copy commands applied to a copy of the previous line, then 0x00
+OP_LITERAL = 0x81    # skip/copy commands applied to an empty line, then 0x00
+_T_ZERO, _T_REPEAT, _T_DELTA, _T_LITERAL = 0, 1, 2, 3
+
+
+def _ext_len(v: np.ndarray) -> np.ndarray:
+    """Extension bytes of a 4-bit count field holding v (15 = escape: v = 15 + sum of ext bytes)."""
+    return np.where(v < 15, 0, (v - 15) // 255 + 1)
+
+
+def _runs(mask: np.ndarray, c0: int):
+    """Literal runs of a (R, W) bool mask, gaps of 1 byte merged.
+
+    Returns (row, start, length, skip, cost) int64 arrays, one entry per run, sorted by (row, start);
+    start is relative to the window (byte c0 of the line), skip relative to the end of the previous run
+    of the row (first run: from line byte 0). cost = bytes of the command incl. extensions and literals.
+    """
+    R, W = mask.shape
+    m = mask.copy()
+    if W >= 3:
+        m[:, 1:-1] |= mask[:, :-2] & mask[:, 2:]
+    pad = np.zeros((R, W + 2), np.int8)
+    pad[:, 1:-1] = m
+    d = np.diff(pad, axis=1)                      # (R, W+1)
+    st = np.flatnonzero(d == 1)
+    en = np.flatnonzero(d == -1)
+    row = st // (W + 1)
+    start = st % (W + 1)
+    length = en % (W + 1) - start
+    prev_end = np.empty_like(start)
+    if start.size:
+        prev_end[0] = -c0
+        prev_end[1:] = start[:-1] + length[:-1]
+        first = np.ones(start.size, bool)
+        first[1:] = row[1:] != row[:-1]
+        prev_end[first] = -c0
+    skip = start - prev_end
+    cost = 1 + _ext_len(skip) + _ext_len(length) + length
+    return row, start, length, skip, cost
+
+
+def encode_line_blocks(first_abs_line: int, levels: np.ndarray, bits_per_pixel: int,
+                       max_payload: int = DEFAULT_PAYLOAD, max_lines: int = BLOCK_MAX_LINES) -> list[LineBlock]:
+    """Pack and compress drop levels into self-contained line blocks.
+
+    levels: uint8 (count, N), line i is absolute line ``first_abs_line + i``; values < 2**bits_per_pixel.
+    Each block's payload (12-byte block header + codes) is <= max_payload bytes and holds <= max_lines
+    lines; its first line is coded against an empty line, so every block decodes on its own.
+    Vectorised over all lines (numpy); cost is dominated by the non-empty lines.
+    """
+    bpp = _check_bpp(bits_per_pixel)
+    lv = np.asarray(levels)
+    if lv.ndim != 2:
+        raise ProtocolError(f"levels must be a 2-D array (lines, nozzles), got shape {lv.shape}")
+    if lv.dtype != np.uint8:
+        raise ProtocolError(f"levels must be uint8 drop levels, got dtype {lv.dtype}")
+    count, N = lv.shape
+    if N < 1 or N > 65535:
+        raise ProtocolError(f"nozzles N={N} out of range 1..65535")
+    if not (NO_LINE < first_abs_line and first_abs_line + count - 1 < 2 ** 31):
+        raise ProtocolError(f"absolute lines {first_abs_line}..{first_abs_line + count - 1} do not fit int32")
+    if not (BLOCK_HEADER_LEN + 8 <= max_payload <= MAX_PAYLOAD):
+        raise ProtocolError(f"max_payload {max_payload} out of range {BLOCK_HEADER_LEN + 8}..{MAX_PAYLOAD}")
+    max_lines = int(min(max(1, max_lines), 65535))
+    if count == 0:
+        return []
+    W = line_bytes(N, bpp)
+    lv = np.ascontiguousarray(lv)
+    # -- empty lines, repeated lines ------------------------------------------------------------
+    if N % 8 == 0:
+        V = lv.view(np.uint64)
+    elif N % 4 == 0:
+        V = lv.view(np.uint32)
+    else:
+        V = lv
+    nonzero = V.max(axis=1) != 0
+    act = np.flatnonzero(nonzero)                 # active (non-empty) lines
+    T = np.zeros(count, np.int8)                  # _T_ZERO
+    cost = np.ones(count, np.int64)               # upper bound for Z/R lines: 1 byte
+    lcost = np.ones(count, np.int64)              # cost when forced literal (block start)
+    if act.size:
+        sub = lv[act]
+        mx = int(sub.max())
+        if mx >= (1 << bpp):
+            bad = act[np.flatnonzero(sub.max(axis=1) >= (1 << bpp))[0]]
+            raise ProtocolError(f"drop level {mx} at absolute line {first_abs_line + int(bad)} exceeds the "
+                                f"{bpp}-bit range 0..{(1 << bpp) - 1}; check bits_per_pixel of the machine profile")
+        has_prev = np.zeros(act.size, bool)
+        has_prev[1:] = act[1:] == act[:-1] + 1
+        rep = np.zeros(act.size, bool)
+        hp = np.flatnonzero(has_prev)
+        if hp.size:
+            rep[hp] = (V[act[hp]] == V[act[hp] - 1]).all(axis=1)
+        P = pack_lines(sub, bpp)                  # (A, W)
+        colany = np.flatnonzero(P.max(axis=0))
+        c0, c1 = int(colany[0]), int(colany[-1]) + 1
+        Pw = P[:, c0:c1]
+        # literal runs for every active line (needed when a block starts on it)
+        rL = _runs(Pw != 0, c0)
+        costL = np.bincount(rL[0], weights=rL[4], minlength=act.size).astype(np.int64) + 2
+        # delta runs for active lines whose previous line is active and different
+        dd = np.flatnonzero(has_prev & ~rep)
+        costD = np.full(act.size, np.iinfo(np.int64).max // 4, np.int64)
+        rD = None
+        if dd.size:
+            rD = _runs(Pw[dd] != Pw[dd - 1], c0)
+            costD[dd] = np.bincount(rD[0], weights=rD[4], minlength=dd.size).astype(np.int64) + 2
+        useD = costD < costL
+        tA = np.where(rep, _T_REPEAT, np.where(useD, _T_DELTA, _T_LITERAL)).astype(np.int8)
+        T[act] = tA
+        cA = np.where(rep, 1, np.minimum(costD, costL))
+        cost[act] = cA
+        lcost[act] = costL
+    # -- split into blocks ----------------------------------------------------------------------
+    budget = max_payload - BLOCK_HEADER_LEN
+    cum = np.zeros(count + 1, np.int64)
+    np.cumsum(cost, out=cum[1:])
+    starts = []
+    s = 0
+    while s < count:
+        fc = int(lcost[s]) if T[s] in (_T_REPEAT, _T_DELTA) else int(cost[s])
+        if fc > budget:
+            raise ProtocolError(f"line {first_abs_line + s} codes to {fc} bytes, more than the block budget "
+                                f"{budget} (max_payload {max_payload} - {BLOCK_HEADER_LEN}); raise max_payload to "
+                                f">= {fc + BLOCK_HEADER_LEN}")
+        e = int(np.searchsorted(cum, cum[s + 1] + budget - fc, side="right")) - 1
+        e = max(s + 1, min(e, s + max_lines, count))
+        starts.append(s)
+        s = e
+    bstart = np.array(starts, np.int64)
+    bend = np.append(bstart[1:], count)
+    # force block starts to be self-contained
+    Tf = T.copy()
+    fs = bstart[(T[bstart] == _T_REPEAT) | (T[bstart] == _T_DELTA)]
+    Tf[fs] = _T_LITERAL
+    # -- items: Z/R groups of <= 64 lines, one item per D/L line --------------------------------
+    is_run = (Tf == _T_ZERO) | (Tf == _T_REPEAT)
+    newseg = np.ones(count, bool)
+    newseg[1:] = Tf[1:] != Tf[:-1]
+    newseg[bstart] = True
+    seg_id = np.cumsum(newseg) - 1
+    seg_start = np.flatnonzero(newseg)
+    pos_in_seg = np.arange(count) - seg_start[seg_id]
+    item_start = newseg | ~is_run | (pos_in_seg % 64 == 0)
+    items = np.flatnonzero(item_start)            # first line of each item
+    nitem = items.size
+    item_end = np.append(items[1:], count)
+    itype = Tf[items]
+    isize = np.ones(nitem, np.int64)
+    # runs of coded lines
+    runs_parts = []
+    if act.size:
+        rowpos = np.full(count, -1, np.int64)
+        rowpos[act] = np.arange(act.size)
+        coded_lines = items[(itype == _T_DELTA) | (itype == _T_LITERAL)]
+        ar = rowpos[coded_lines]                  # active rows of coded lines
+        choseD = Tf[coded_lines] == _T_DELTA
+        item_of_line = np.full(count, -1, np.int64)
+        item_of_line[items] = np.arange(nitem)
+        # literal-coded rows
+        selL = np.zeros(act.size, bool)
+        selL[ar[~choseD]] = True
+        kL = selL[rL[0]]
+        runs_parts.append((act[rL[0][kL]], rL[1][kL], rL[2][kL], rL[3][kL], rL[4][kL], Pw, rL[0][kL]))
+        if rD is not None and choseD.any():
+            selD = np.zeros(dd.size, bool)
+            dpos = np.full(act.size, -1, np.int64)
+            dpos[dd] = np.arange(dd.size)
+            selD[dpos[ar[choseD]]] = True
+            kD = selD[rD[0]]
+            prow = dd[rD[0][kD]]                  # active row index of the line
+            runs_parts.append((act[prow], rD[1][kD], rD[2][kD], rD[3][kD], rD[4][kD], Pw, prow))
+        isize_lines = np.zeros(count, np.int64)
+        for (ln, _st, _le, _sk, cst, _src, _pr) in runs_parts:
+            isize_lines += np.bincount(ln, weights=cst, minlength=count).astype(np.int64)
+        isize[(itype == _T_DELTA) | (itype == _T_LITERAL)] = 2 + isize_lines[coded_lines]
+    ioff = np.zeros(nitem + 1, np.int64)
+    np.cumsum(isize, out=ioff[1:])
+    out = np.zeros(int(ioff[-1]), np.uint8)
+    glen = item_end - items
+    hdr = np.where(itype == _T_ZERO, OP_ZERO | (glen - 1),
+                   np.where(itype == _T_REPEAT, OP_REPEAT | (glen - 1),
+                            np.where(itype == _T_DELTA, OP_DELTA, OP_LITERAL)))
+    out[ioff[:-1]] = hdr.astype(np.uint8)
+    if runs_parts:
+        ln = np.concatenate([p[0] for p in runs_parts])
+        st = np.concatenate([p[1] for p in runs_parts])
+        le = np.concatenate([p[2] for p in runs_parts])
+        sk = np.concatenate([p[3] for p in runs_parts])
+        cs = np.concatenate([p[4] for p in runs_parts])
+        pr = np.concatenate([p[6] for p in runs_parts])
+        order = np.lexsort((st, ln))
+        ln, st, le, sk, cs, pr = ln[order], st[order], le[order], sk[order], cs[order], pr[order]
+        if ln.size:
+            # byte offset of each run: item offset + 1 + exclusive cumsum of costs within the line
+            cc = np.cumsum(cs)
+            firstrun = np.ones(ln.size, bool)
+            firstrun[1:] = ln[1:] != ln[:-1]
+            base = np.maximum.accumulate(np.where(firstrun, cc - cs, -1))
+            roff = ioff[item_of_line[ln]] + 1 + (cc - cs - base)
+            es, el = _ext_len(sk), _ext_len(le)
+            out[roff] = ((np.minimum(sk, 15) << 4) | np.minimum(le, 15)).astype(np.uint8)
+            for ext, val, at in ((es, sk, roff + 1), (el, le, roff + 1 + es)):
+                k = np.flatnonzero(ext)
+                if k.size:
+                    n_ext = ext[k]
+                    tot = int(n_ext.sum())
+                    rep_start = np.repeat(at[k], n_ext)
+                    within = np.arange(tot) - np.repeat(np.cumsum(n_ext) - n_ext, n_ext)
+                    out[rep_start + within] = 255
+                    last = at[k] + n_ext - 1
+                    out[last] = ((val[k] - 15) - 255 * (n_ext - 1)).astype(np.uint8)
+            lit_at = roff + 1 + es + el
+            tot = int(le.sum())
+            within = np.arange(tot) - np.repeat(np.cumsum(le) - le, le)
+            src = np.repeat(pr * Pw.shape[1] + st, le) + within
+            out[np.repeat(lit_at, le) + within] = Pw.reshape(-1)[src]
+    # -- cut into LineBlocks ----------------------------------------------------------------------
+    boff = ioff[np.searchsorted(items, bstart)]
+    boff_end = np.append(boff[1:], ioff[-1])
+    blocks = []
+    raw = out.tobytes()
+    for b in range(bstart.size):
+        s0, s1 = int(bstart[b]), int(bend[b])
+        blocks.append(LineBlock(first_line=int(first_abs_line + s0), count=s1 - s0, nozzles=N,
+                                bits_per_pixel=bpp, codec=CODEC_DRLE, data=raw[int(boff[b]):int(boff_end[b])]))
+    return blocks
+
+
+def _read_count(data, pos: int, field_val: int, end: int, what: str):
+    v = field_val
+    if v == 15:
+        while True:
+            if pos >= end:
+                raise ProtocolError(f"{what}: code stream ends inside a count extension at byte {pos}")
+            b = data[pos]
+            pos += 1
+            v += b
+            if b != 255:
+                break
+    return v, pos
+
+
+def decode_line_block(block_payload, nozzles: int, bits_per_pixel: int) -> np.ndarray:
+    """Reference decoder: a LINES payload (block header + codes, or a LineBlock) -> uint8 (count, nozzles).
+
+    Raises :class:`ProtocolError` naming the byte offset when the block is inconsistent (wrong N/bpp,
+    a command past the end of the line, missing or extra lines, non-zero pad bits, REPEAT/DELTA first).
+    """
+    if isinstance(block_payload, LineBlock):
+        block_payload = block_payload.payload
+    data = bytes(block_payload)
+    bpp = _check_bpp(bits_per_pixel)
+    if len(data) < BLOCK_HEADER_LEN:
+        raise ProtocolError(f"line block: {len(data)} bytes, shorter than its {BLOCK_HEADER_LEN}-byte header")
+    first, count, n, b, codec, _ = LineBlock.FMT.unpack_from(data, 0)
+    if n != nozzles or b != bpp:
+        raise ProtocolError(f"line block at line {first}: coded for {n} nozzles at {b} bpp, the job has "
+                            f"{nozzles} nozzles at {bpp} bpp")
+    if codec != CODEC_DRLE:
+        raise ProtocolError(f"line block at line {first}: unknown codec {codec} (this decoder knows {CODEC_DRLE})")
+    W = line_bytes(nozzles, bpp)
+    out = np.zeros((count, W), np.uint8)
+    cur = bytearray(W)
+    zero = bytes(W)
+    pos, end = BLOCK_HEADER_LEN, len(data)
+    i = 0
+    have_prev = False
+    what = f"line block at line {first}"
+    while i < count:
+        if pos >= end:
+            raise ProtocolError(f"{what}: code stream ends after {i} of {count} lines")
+        h = data[pos]
+        pos += 1
+        if h < 0x80:
+            m = (h & 0x3F) + 1
+            if i + m > count:
+                raise ProtocolError(f"{what}: run of {m} lines at byte {pos - 1} overruns the block's {count} lines")
+            if h < 0x40:
+                if not have_prev:
+                    raise ProtocolError(f"{what}: REPEAT at byte {pos - 1} with no previous line in this block")
+                out[i:i + m] = np.frombuffer(bytes(cur), np.uint8)
+            else:
+                cur[:] = zero
+                have_prev = True
+            i += m
+            continue
+        if h == OP_DELTA:
+            if not have_prev:
+                raise ProtocolError(f"{what}: DELTA at byte {pos - 1} with no previous line in this block")
+        elif h == OP_LITERAL:
+            cur[:] = zero
+        else:
+            raise ProtocolError(f"{what}: unknown line code 0x{h:02x} at byte {pos - 1}")
+        x = 0
+        while True:
+            if pos >= end:
+                raise ProtocolError(f"{what}: code stream ends inside line {first + i}")
+            c = data[pos]
+            pos += 1
+            if c == 0:
+                break
+            skip, pos = _read_count(data, pos, c >> 4, end, what)
+            n_lit, pos = _read_count(data, pos, c & 15, end, what)
+            x += skip
+            if x + n_lit > W or pos + n_lit > end:
+                raise ProtocolError(f"{what}: command at byte {pos} writes bytes {x}..{x + n_lit} of line "
+                                    f"{first + i}, which has {W} bytes (or the stream is short)")
+            cur[x:x + n_lit] = data[pos:pos + n_lit]
+            pos += n_lit
+            x += n_lit
+        out[i] = np.frombuffer(bytes(cur), np.uint8)
+        have_prev = True
+        i += 1
+    if pos != end:
+        raise ProtocolError(f"{what}: {end - pos} bytes left after its {count} lines")
+    levels = unpack_lines(out, nozzles, bpp)
+    if nozzles * bpp != W * 8:
+        per = 8 // bpp
+        full = unpack_lines(out, W * per, bpp)
+        if full[:, nozzles:].any():
+            raise ProtocolError(f"{what}: non-zero pad bits beyond nozzle {nozzles - 1}")
+    return levels
+
+
+def raw_line_bytes(count: int, nozzles: int, bits_per_pixel: int) -> int:
+    """Bytes of ``count`` lines packed without compression (the reference for compression ratios)."""
+    return count * line_bytes(nozzles, bits_per_pixel)

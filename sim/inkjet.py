@@ -1,0 +1,640 @@
+"""The simulated inkjet driver board: the device side of ``firmware_protocol/PROTOCOL.md``, as firmware would do it.
+
+``InkjetSim(clock, encoder, record_dir=None, buffer_lines=16384, buffer_bytes=8 MiB, baudrate=3_000_000)``
+
+* One host connection at a time, over TCP (``await serve_tcp(host, port) -> port``; a new connection
+  replaces the old one, as a USB re-plug would) or a pseudo-terminal (``open_pty() -> slave path``).
+* The link's byte rate is modelled in *simulated* seconds: received bytes are taken from the socket/pty
+  at ``baudrate / 10`` bytes per simulated second (8N1) and no faster, so the host sees real back-pressure.
+* Line buffer: ``buffer_lines`` lines and ``buffer_bytes`` bytes of compressed line data (the credits the
+  status reports). Defaults: 16384 lines = 1.6 s at 10 kHz (the host may stall that long without an
+  underrun) and 8 MiB = a typical SDRAM on a driver board; 8 MiB holds ~5,400 uncompressed helix-ref lines.
+* Firing: every ``poll_s`` (1 ms wall) the encoder is read; ``A = floor(turns * L)``; every buffered line
+  crossed since the last poll moving forward fires (in numpy batches), exactly once. Lines before the
+  buffer head, or crossed moving backwards, fire nothing. A crossing of the next job line while it is not
+  buffered is an UNDERRUN (fault latched; nothing fires until CONFIGURE).
+* Host-quiet watchdog in *wall* seconds (``host_timeout_s``): state HOST_LOST, nothing fires, last_fired
+  keeps being reported so a restarted host can resume at last_fired + 1.
+* Record: every fired line (``fired_ranges()``, ``fired_levels()``) and, with ``record_dir``,
+  ``printed/rev_NNNNN.png`` per completed revolution (or at job end/abort/re-configure for a partial one):
+  x = line k, y = N-1-j (outermost nozzle on top), level 0 white .. max level black, mode "L".
+* Faults: ``inject("drop_link")``, ``inject("corrupt", bytes=N, direction="rx"|"tx")``,
+  ``inject("stall", duration_s=...)``, ``inject("mute", duration_s=...)``; ``clear()``.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import os
+import random
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+from helixhost import protocol as P
+
+log = logging.getLogger("helixsim.inkjet")
+
+FAULTS = ("drop_link", "corrupt", "stall", "mute")
+FIRMWARE = "helixsim-inkjet 1.0"
+SEQ_MOD = 1 << 16
+
+
+class _TcpConn(asyncio.Protocol):
+    def __init__(self, sim):
+        self.sim = sim
+        self.transport = None
+        self.paused = False
+
+    def connection_made(self, transport):
+        self.transport = transport
+        self.sim._attach(self)
+
+    def data_received(self, data):
+        self.sim._rx_raw(self, data)
+
+    def connection_lost(self, exc):
+        self.sim._detach(self)
+
+    def write(self, data: bytes):
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.write(data)
+
+    def pause(self):
+        if not self.paused and self.transport is not None:
+            self.paused = True
+            self.transport.pause_reading()
+
+    def resume(self):
+        if self.paused and self.transport is not None and not self.transport.is_closing():
+            self.paused = False
+            self.transport.resume_reading()
+
+    def close(self):
+        if self.transport is not None:
+            self.transport.close()
+
+
+class _PtyConn:
+    def __init__(self, sim, master: int, loop):
+        self.sim, self.fd, self.loop = sim, master, loop
+        self.paused = True
+        self._txq = bytearray()
+        self.resume()
+
+    def _readable(self):
+        try:
+            data = os.read(self.fd, 65536)
+        except BlockingIOError:
+            return
+        except OSError:          # EIO: no process has the slave open right now
+            return
+        if data:
+            self.sim._rx_raw(self, data)
+
+    def write(self, data: bytes):
+        self._txq += data
+        self._flush()
+
+    def _flush(self):
+        while self._txq:
+            try:
+                n = os.write(self.fd, self._txq)
+            except (BlockingIOError, OSError):
+                return           # nobody reads the slave: drop nothing, retry on the next write
+            del self._txq[:n]
+        if len(self._txq) > 1 << 20:      # no reader for a long time: a UART would have lost these
+            self._txq.clear()
+
+    def pause(self):
+        if not self.paused:
+            self.paused = True
+            self.loop.remove_reader(self.fd)
+
+    def resume(self):
+        if self.paused:
+            self.paused = False
+            self.loop.add_reader(self.fd, self._readable)
+
+    def close(self):
+        self._txq.clear()
+
+
+class InkjetSim:
+    """The simulated driver board (see the module docstring)."""
+
+    def __init__(self, clock, encoder, record_dir=None, buffer_lines: int = 16384,
+                 buffer_bytes: int = 8 << 20, baudrate: int = 3_000_000, max_nozzles: int = 65535,
+                 host_timeout_s: float = 1.0, status_interval_s: float = 0.05, poll_s: float = 0.001,
+                 keep_levels: bool | None = None, max_payload: int = P.MAX_PAYLOAD):
+        if buffer_lines < 1 or buffer_bytes < P.MAX_PAYLOAD:
+            raise ValueError(f"buffer_lines must be >= 1 and buffer_bytes >= {P.MAX_PAYLOAD} (one frame), "
+                             f"got {buffer_lines}, {buffer_bytes}")
+        if baudrate <= 0:
+            raise ValueError(f"baudrate must be > 0, got {baudrate}")
+        self.clock, self.encoder = clock, encoder
+        self.record_dir = Path(record_dir) if record_dir else None
+        self.buffer_lines, self.buffer_bytes = int(buffer_lines), int(buffer_bytes)
+        self.baudrate = int(baudrate)
+        self.max_nozzles = int(max_nozzles)
+        self.host_timeout_s = float(host_timeout_s)
+        self.status_interval_s = float(status_interval_s)
+        self.poll_s = float(poll_s)
+        self.max_payload = int(max_payload)
+        self.keep_levels = (self.record_dir is not None) if keep_levels is None else bool(keep_levels)
+        self._t_boot = time.monotonic()
+        self._dec = P.FrameDecoder(max_payload=self.max_payload)
+        self._conn = None
+        self._server = None
+        self._task = None
+        self._pty = None
+        self._rx = bytearray()
+        self._rx_allow = 0.0
+        self._last_sim = None
+        self._tx_pending_status = False
+        self._last_status_wall = 0.0
+        self._last_host_wall = None
+        self._expected = 0
+        self._discard_before = None
+        self._nak = False
+        # faults
+        self._corrupt = {"rx": 0, "tx": 0}
+        self._stall_until = 0.0
+        self._mute_until = 0.0
+        self._pty_drop_until = 0.0
+        # job
+        self.job = None                    # Configure message
+        self.state = P.State.IDLE
+        self.faults = 0
+        self.next_line = P.NO_LINE
+        self.buffered_end = P.NO_LINE
+        self.stop_line = P.NO_LINE
+        self.last_fired = P.NO_LINE
+        self.enc_line = 0
+        self._segs: deque = deque()        # [first_line, levels (count, N), nbytes]
+        self._buf_lines = 0
+        self._buf_bytes = 0
+        # counters
+        self.underruns = 0
+        self.lines_fired = 0
+        self.bytes_rx = 0
+        self.bytes_tx = 0
+        self.frames_rx = 0
+        self.errors_sent = []
+        self.connections = 0
+        # record
+        self._fired = []                   # [first_line, last_line] ranges in firing order (merged)
+        self._fired_levels = []            # (first_line, levels view) when keep_levels
+        self._rev_parts: dict[int, list] = {}
+        self.pngs_written = []
+        self._png_tasks = set()
+
+    # ------------------------------------------------------------------ transports
+    async def serve_tcp(self, host: str = "127.0.0.1", port: int = 0) -> int:
+        loop = asyncio.get_running_loop()
+        self._server = await loop.create_server(lambda: _TcpConn(self), host, port)
+        self._start()
+        return self._server.sockets[0].getsockname()[1]
+
+    def open_pty(self) -> str:
+        import termios
+        import tty
+        master, slave = os.openpty()
+        tty.setraw(slave, termios.TCSANOW)
+        os.set_blocking(master, False)
+        self._pty = (master, slave)
+        loop = asyncio.get_running_loop()
+        self._conn = _PtyConn(self, master, loop)
+        self._start()
+        return os.ttyname(slave)
+
+    def _start(self):
+        if self._task is None:
+            self._task = asyncio.get_running_loop().create_task(self._run(), name="inkjet-sim")
+
+    def _attach(self, conn):
+        old = self._conn
+        self._conn = conn
+        self.connections += 1
+        self._rx.clear()
+        self._dec = P.FrameDecoder(max_payload=self.max_payload)
+        if old is not None and old is not conn:
+            old.close()
+
+    def _detach(self, conn):
+        if self._conn is conn:
+            self._conn = None
+
+    def _rx_raw(self, conn, data: bytes):
+        if conn is not self._conn:
+            return
+        if isinstance(conn, _PtyConn) and time.monotonic() < self._pty_drop_until:
+            return
+        self._rx += data
+        if len(self._rx) > 256 * 1024:
+            conn.pause()
+
+    def _send(self, msg):
+        if self._conn is None:
+            return
+        frame = bytearray(P.encode(msg, ack=self._expected))
+        n = self._corrupt["tx"]
+        if n:
+            k = min(n, len(frame))
+            for i in range(k):
+                frame[i] ^= 1 << random.randrange(8)
+            self._corrupt["tx"] = n - k
+        self.bytes_tx += len(frame)
+        self._conn.write(bytes(frame))
+
+    async def close(self):
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except (asyncio.CancelledError, Exception):
+                pass
+            self._task = None
+        self._finish_record()
+        if self._png_tasks:
+            await asyncio.gather(*self._png_tasks, return_exceptions=True)
+        if self._conn is not None:
+            self._conn.close()
+            if isinstance(self._conn, _PtyConn):
+                self._conn.pause()
+            self._conn = None
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+            self._server = None
+        if self._pty is not None:
+            for fd in self._pty:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+            self._pty = None
+
+    # ------------------------------------------------------------------ faults
+    def inject(self, fault: str, **kw) -> dict:
+        now = time.monotonic()
+        if fault == "drop_link":
+            if isinstance(self._conn, _TcpConn):
+                self._conn.close()
+            elif isinstance(self._conn, _PtyConn):
+                self._pty_drop_until = now + float(kw.get("duration_s", 0.5))
+                self._rx.clear()
+        elif fault == "corrupt":
+            d = kw.get("direction", "rx")
+            if d not in ("rx", "tx"):
+                raise ValueError(f"corrupt: direction must be 'rx' or 'tx', got {d!r}")
+            self._corrupt[d] += int(kw.get("bytes", 1))
+        elif fault == "stall":
+            self._stall_until = now + float(kw.get("duration_s", 0.5))
+        elif fault == "mute":
+            d = kw.get("duration_s")
+            self._mute_until = math.inf if d is None else now + float(d)
+        else:
+            raise ValueError(f"unknown inkjet fault {fault!r}; known: {', '.join(FAULTS)}")
+        return {"fault": fault, **kw}
+
+    def clear(self) -> None:
+        self._corrupt = {"rx": 0, "tx": 0}
+        self._stall_until = self._mute_until = self._pty_drop_until = 0.0
+
+    # ------------------------------------------------------------------ main loop
+    async def _run(self):
+        try:
+            while True:
+                self._step()
+                await asyncio.sleep(self.poll_s)
+        except asyncio.CancelledError:
+            raise
+        except Exception:                       # a sim bug must be visible, not a silent hang
+            log.exception("inkjet sim loop crashed")
+            raise
+
+    def _step(self):
+        now_w = time.monotonic()
+        now_s = self.clock.now()
+        rate = self.baudrate / 10.0
+        if self._last_sim is None:
+            self._last_sim = now_s
+        self._rx_allow = min(self._rx_allow + (now_s - self._last_sim) * rate,
+                             rate * self.clock.time_scale * 0.01 + 4096)
+        self._last_sim = now_s
+        got_seq = False
+        if now_w >= self._stall_until and self._rx and self._rx_allow >= 1:
+            n = int(min(len(self._rx), self._rx_allow))
+            chunk = bytearray(self._rx[:n])
+            del self._rx[:n]
+            self._rx_allow -= n
+            c = self._corrupt["rx"]
+            if c:
+                k = min(c, n)
+                for i in range(k):
+                    chunk[i] ^= 1 << random.randrange(8)
+                self._corrupt["rx"] = c - k
+            self.bytes_rx += n
+            for msg in self._dec.feed(bytes(chunk)):
+                got_seq |= self._handle(msg, now_w)
+            if self._conn is not None and self._conn.paused and len(self._rx) < 64 * 1024:
+                self._conn.resume()
+        self._fire(now_s)
+        if (self._last_host_wall is not None and now_w - self._last_host_wall > self.host_timeout_s
+                and self.state in (P.State.ACTIVE, P.State.STOPPED)):
+            self.state = P.State.HOST_LOST
+            self.faults |= P.Fault.HOST_LOST
+            self._tx_pending_status = True
+            log.warning("host quiet for %.2f s: stopped firing at line %s", now_w - self._last_host_wall,
+                        self.last_fired)
+        if now_w >= self._mute_until and (got_seq or self._tx_pending_status
+                                          or now_w - self._last_status_wall >= self.status_interval_s):
+            self._send(self._status_msg())
+            self._last_status_wall = now_w
+            self._tx_pending_status = False
+            self._nak = False
+
+    # ------------------------------------------------------------------ protocol
+    def _error(self, code: int, msg, text: str):
+        seq = getattr(msg, "seq", 0)
+        typ = getattr(msg, "TYPE", getattr(msg, "type_id", 0))
+        self.errors_sent.append((P.ErrorCode.NAMES.get(code, code), text))
+        log.info("error %s: %s", P.ErrorCode.NAMES.get(code, code), text)
+        self._send(P.Error(code=code, ref_seq=seq & 0xFFFF, ref_type=typ & 0xFF, text=text[:200]))
+
+    def _handle(self, msg, now_w: float) -> bool:
+        """One decoded frame; returns True when it was sequenced (an ack is due now)."""
+        self._last_host_wall = now_w
+        self.frames_rx += 1
+        sequenced = (isinstance(msg, P.BadMessage) and msg.flags & P.FLAG_SEQUENCED) or \
+                    (isinstance(msg, P.Message) and msg.SEQUENCED)
+        if sequenced:
+            d = (msg.seq - self._expected) % SEQ_MOD
+            if d != 0:
+                if d > SEQ_MOD // 2:
+                    return True                     # duplicate of a frame already taken: ack again
+                self._nak = True                    # a gap: something was lost; NAK = this duplicate ack
+                return True
+            self._expected = (self._expected + 1) % SEQ_MOD
+            if self._discard_before is not None:
+                if 0 < (self._discard_before - msg.seq) % SEQ_MOD < SEQ_MOD // 2:
+                    if self._expected == self._discard_before:
+                        self._discard_before = None
+                    return True                     # sent before an ABORT: acked, not executed
+                self._discard_before = None
+        if isinstance(msg, P.BadMessage):
+            self._error(P.ErrorCode.BAD_MESSAGE, msg, msg.reason)
+            return bool(sequenced)
+        if isinstance(msg, P.Hello):
+            self._send(P.HelloReply(max_payload=self.max_payload, buffer_lines=self.buffer_lines,
+                                    buffer_bytes=self.buffer_bytes, max_nozzles=self.max_nozzles,
+                                    nonce=msg.nonce, next_seq=self._expected, firmware=FIRMWARE))
+            if msg.version_major != P.VERSION[0]:
+                self._error(P.ErrorCode.VERSION, msg, f"protocol {msg.version_major}.{msg.version_minor} not "
+                                                      f"supported; this driver speaks {P.VERSION[0]}.x")
+            self._tx_pending_status = True
+            return False
+        if isinstance(msg, P.Heartbeat):
+            return False
+        if isinstance(msg, P.Abort):
+            self._abort(msg)
+            return False
+        if isinstance(msg, P.Configure):
+            self._configure(msg)
+        elif isinstance(msg, P.LineBlock):
+            self._lines(msg)
+        elif isinstance(msg, P.StopAt):
+            if self.job is None or self.state == P.State.ABORTED:
+                self._error(P.ErrorCode.NO_JOB, msg, "STOP_AT with no job configured")
+            else:
+                self.stop_line = min(int(msg.line), self.job.last_line)
+                if self.next_line > self.stop_line and self.state == P.State.ACTIVE:
+                    self.state = P.State.STOPPED
+        elif isinstance(msg, P.Message):
+            self._error(P.ErrorCode.BAD_MESSAGE, msg, f"{type(msg).__name__} is not a host-to-driver message")
+        return bool(sequenced)
+
+    def _abort(self, msg):
+        self._finish_record()
+        self._flush()
+        if self.job is not None:
+            self.state = P.State.ABORTED
+        # frames sent before the abort and not yet taken (seq in [expected, through_seq)) are acked, not run
+        pending = (msg.through_seq - self._expected) % SEQ_MOD
+        self._discard_before = msg.through_seq if 0 < pending < SEQ_MOD // 2 else None
+        self._tx_pending_status = True
+
+    def _flush(self):
+        self._segs.clear()
+        self._buf_lines = self._buf_bytes = 0
+        if self.next_line != P.NO_LINE:
+            self.buffered_end = self.next_line
+
+    def _configure(self, c: P.Configure):
+        why = None
+        if not (1 <= c.nozzles <= self.max_nozzles):
+            why = f"nozzles {c.nozzles} out of range 1..{self.max_nozzles}"
+        elif c.bits_per_pixel not in (1, 2, 4):
+            why = f"bits_per_pixel {c.bits_per_pixel} not 1, 2 or 4"
+        elif c.lines_per_rev < 1:
+            why = "lines_per_rev must be >= 1"
+        elif c.last_line < c.first_line:
+            why = f"last_line {c.last_line} < first_line {c.first_line}"
+        elif P.line_bytes(c.nozzles, c.bits_per_pixel) + 64 > self.max_payload:
+            why = f"a line of {c.nozzles} nozzles at {c.bits_per_pixel} bpp does not fit one frame"
+        if why:
+            self._error(P.ErrorCode.BAD_CONFIG, c, why)
+            return
+        self._finish_record()
+        self.job = c
+        self._segs.clear()
+        self._buf_lines = self._buf_bytes = 0
+        self.next_line = self.buffered_end = c.first_line
+        self.stop_line = c.last_line
+        self.last_fired = c.first_line - 1
+        self.faults = 0
+        self.state = P.State.ACTIVE
+        self.enc_line = math.floor(self.encoder.turns_at(self.clock.now()) * c.lines_per_rev)
+        self._tx_pending_status = True
+
+    def _lines(self, b: P.LineBlock):
+        job = self.job
+        if job is None or self.state in (P.State.ABORTED, P.State.IDLE):
+            self._error(P.ErrorCode.NO_JOB, b, f"LINES {b.first_line}..{b.last_line} with no job configured")
+            return
+        try:
+            lv = P.decode_line_block(b.payload, job.nozzles, job.bits_per_pixel)
+        except P.ProtocolError as e:
+            self.faults |= P.Fault.BAD_DATA
+            self._error(P.ErrorCode.BAD_BLOCK, b, str(e))
+            return
+        if b.first_line > self.buffered_end:
+            self.faults |= P.Fault.BAD_DATA
+            self._error(P.ErrorCode.OUT_OF_RANGE, b, f"block starts at line {b.first_line}, after a gap: "
+                                                     f"lines from {self.buffered_end} are not buffered")
+            return
+        if b.last_line > job.last_line:
+            self.faults |= P.Fault.BAD_DATA
+            self._error(P.ErrorCode.OUT_OF_RANGE, b, f"block ends at line {b.last_line}, after the job's "
+                                                     f"last line {job.last_line}")
+            return
+        skip = self.buffered_end - b.first_line
+        if skip >= b.count:
+            return                                  # all lines already buffered or fired: a duplicate
+        lv = lv[skip:]
+        if lv.shape[0] > self.buffer_lines - self._buf_lines or b.nbytes > self.buffer_bytes - self._buf_bytes:
+            self.faults |= P.Fault.OVERRUN
+            self._error(P.ErrorCode.OVERRUN, b, f"block of {lv.shape[0]} lines / {b.nbytes} bytes does not fit "
+                                                f"the free {self.buffer_lines - self._buf_lines} lines / "
+                                                f"{self.buffer_bytes - self._buf_bytes} bytes")
+            return
+        self._segs.append([self.buffered_end, lv, b.nbytes])
+        self._buf_lines += lv.shape[0]
+        self._buf_bytes += b.nbytes
+        self.buffered_end += lv.shape[0]
+
+    # ------------------------------------------------------------------ firing
+    def _fire(self, now_s: float):
+        job = self.job
+        if job is None:
+            return
+        A = math.floor(self.encoder.turns_at(now_s) * job.lines_per_rev)
+        prev = self.enc_line
+        self.enc_line = A
+        if A <= prev or self.state != P.State.ACTIVE:
+            return
+        lo, hi = prev + 1, A
+        nl = self.next_line
+        if not (lo <= nl <= hi):
+            return                                  # the head line was not crossed (behind us, or ahead)
+        limit = min(hi, self.stop_line, job.last_line)
+        upto = min(limit, self.buffered_end - 1)
+        if upto >= nl:
+            self._emit(nl, upto)
+        if self.next_line > job.last_line:
+            self.state = P.State.DONE
+            self._finish_record()
+        elif self.next_line > self.stop_line:
+            self.state = P.State.STOPPED
+        elif upto < limit:
+            self.state = P.State.UNDERRUN
+            self.faults |= P.Fault.UNDERRUN
+            self.underruns += 1
+            log.warning("underrun: line %d due, buffered up to %d", self.buffered_end, self.buffered_end - 1)
+        self._tx_pending_status = self._tx_pending_status or self.state != P.State.ACTIVE
+
+    def _emit(self, a: int, b: int):
+        """Fire lines a..b (all buffered, a == next_line): pop them off the buffer, record them."""
+        while a <= b:
+            seg = self._segs[0]
+            first, lv, nbytes = seg
+            take = min(b, first + lv.shape[0] - 1) - a + 1
+            part = lv[:take]
+            self._record(a, part)
+            if take == lv.shape[0]:
+                self._segs.popleft()
+                self._buf_bytes -= nbytes
+            else:
+                seg[0] = first + take
+                seg[1] = lv[take:]
+            self._buf_lines -= take
+            self.lines_fired += take
+            a += take
+        self.last_fired = b
+        self.next_line = b + 1
+
+    def _record(self, a: int, lv: np.ndarray):
+        last = a + lv.shape[0] - 1
+        if self._fired and self._fired[-1][1] == a - 1:
+            self._fired[-1][1] = last
+        else:
+            self._fired.append([a, last])
+        if self.keep_levels:
+            self._fired_levels.append((a, lv))
+        if self.record_dir is not None:
+            L = self.job.lines_per_rev
+            a0 = a
+            while a <= last:
+                n = a // L
+                e = min(last, (n + 1) * L - 1)
+                self._rev_parts.setdefault(n, []).append((a - n * L, lv[a - a0:e - a0 + 1]))
+                if e == (n + 1) * L - 1:
+                    self._write_rev(n)
+                a = e + 1
+
+    def _finish_record(self):
+        for n in sorted(self._rev_parts):
+            self._write_rev(n)
+
+    def _write_rev(self, n: int):
+        parts = self._rev_parts.pop(n, None)
+        if not parts or self.job is None:
+            return
+        job = self.job
+        path = self.record_dir / "printed" / f"rev_{n:05d}.png"
+        maxlev = (1 << job.bits_per_pixel) - 1
+
+        def work():
+            from PIL import Image
+            img = np.full((job.nozzles, job.lines_per_rev), 255, np.uint8)
+            for k0, lv in parts:
+                grey = (255 - (lv.astype(np.uint16) * 255) // maxlev).astype(np.uint8)
+                img[:, k0:k0 + lv.shape[0]] = grey.T[::-1]
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp.png")
+            Image.fromarray(img, mode="L").save(tmp)
+            os.replace(tmp, path)
+            return str(path)
+
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:
+            self.pngs_written.append(work())
+            return
+        fut = asyncio.ensure_future(loop.run_in_executor(None, work))
+        self._png_tasks.add(fut)
+        fut.add_done_callback(lambda f: (self._png_tasks.discard(f),
+                                         self.pngs_written.append(f.result()) if not f.exception() else
+                                         log.error("cannot write %s: %s", path, f.exception())))
+
+    # ------------------------------------------------------------------ reports
+    def _status_msg(self) -> P.Status:
+        return P.Status(state=self.state, flags=P.Status.FLAG_NAK if self._nak else 0, faults=self.faults,
+                        job_id=self.job.job_id if self.job else 0, last_fired=self.last_fired,
+                        next_line=self.next_line, buffered_end=self.buffered_end, stop_line=self.stop_line,
+                        encoder_line=max(min(self.enc_line, 2 ** 31 - 1), -2 ** 31),
+                        free_lines=self.buffer_lines - self._buf_lines,
+                        free_bytes=self.buffer_bytes - self._buf_bytes, underruns=self.underruns & 0xFFFFFFFF,
+                        lines_fired=self.lines_fired & 0xFFFFFFFF, crc_errors=self._dec.errors & 0xFFFFFFFF,
+                        uptime_ms=int((time.monotonic() - self._t_boot) * 1000) & 0xFFFFFFFF)
+
+    def status(self) -> dict:
+        """JSON-able snapshot of the board."""
+        st = self._status_msg().as_dict()
+        st.update(job=self.job.job_id if self.job else None, buffered=self._buf_lines,
+                  bytes_rx=self.bytes_rx, bytes_tx=self.bytes_tx, frames_rx=self.frames_rx,
+                  decoder=dict(self._dec.stats), connected=self._conn is not None,
+                  connections=self.connections, errors=[list(e) for e in self.errors_sent[-10:]],
+                  expected_seq=self._expected, pngs_written=len(self.pngs_written))
+        return st
+
+    def fired_ranges(self) -> list[tuple[int, int]]:
+        """Fired absolute lines as merged [first, last] ranges, in firing order."""
+        return [tuple(r) for r in self._fired]
+
+    def fired_lines(self) -> np.ndarray:
+        """Every fired absolute line, in firing order (int64)."""
+        if not self._fired:
+            return np.zeros(0, np.int64)
+        return np.concatenate([np.arange(a, b + 1, dtype=np.int64) for a, b in self._fired])
+
+    def fired_levels(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lines int64 (K,), levels uint8 (K, N)) of every fired line (needs keep_levels=True)."""
+        if not self._fired_levels:
+            return np.zeros(0, np.int64), np.zeros((0, self.job.nozzles if self.job else 0), np.uint8)
+        lines = np.concatenate([np.arange(a, a + lv.shape[0]) for a, lv in self._fired_levels])
+        return lines, np.concatenate([lv for _, lv in self._fired_levels])
