@@ -102,6 +102,8 @@ class _Group:
 def _load_mesh(model, machine: Machine) -> trimesh.Trimesh:
     if isinstance(model, trimesh.Trimesh):
         return model
+    if isinstance(getattr(model, "mesh", None), trimesh.Trimesh):   # a helixhost.model.PreparedModel
+        return model.mesh
     try:
         from . import model as _model_mod          # written by another engineer; optional
     except ModuleNotFoundError as e:
@@ -142,8 +144,8 @@ class HelixSlicer:
     """Exact helical slicing of ``model`` for ``machine``.
 
     ``model``: a ``trimesh.Trimesh`` already in machine coordinates (mm; it is not moved or
-    changed), or a mesh/job path or a ``helixhost.model.Job`` (placed by
-    ``helixhost.model.prepare``).  ``machine``: a :class:`Machine` or a profile name/path.
+    changed), a ``helixhost.model.PreparedModel`` (its ``.mesh``), or a mesh/job path or a
+    ``helixhost.model.Job`` (placed by ``helixhost.model.prepare``).  ``machine``: a :class:`Machine` or a profile name/path.
 
     Public API: ``.revolutions`` (range), ``.coverage(n)`` -> bool (L, N), ``.runs(n)`` ->
     ``(offsets (L+1,), start (R,), stop (R,))`` int64 CSR runs, ``.points(n, lines, nozzles)``

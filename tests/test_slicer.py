@@ -380,3 +380,20 @@ def test_random_lattice_boxes_match_exact_inside_test(boxes):
             on |= (np.abs(x - x0) < 1e-9) | (np.abs(x - x1) < 1e-9) | (np.abs(y - y0) < 1e-9) | (np.abs(y - y1) < 1e-9)
         assert np.array_equal(cov[~on], ref[~on]), n
         check_runs_invariants(sl.runs(n), L, m.num_nozzles)
+
+
+def test_job_and_prepared_model_inputs(mini, tmp_path):
+    """A job (placed by helixhost.model.prepare) and a PreparedModel slice like the placed mesh."""
+    model = pytest.importorskip("helixhost.model")
+    box = trimesh.creation.box(extents=[10.0, 10.0, 2.0])
+    box.export(tmp_path / "box.stl")
+    job = model.Job.from_dict({"parts": [{"file": "box.stl", "translate_mm": [50.0, 0.0, 1.0]}]},
+                              base_dir=tmp_path)
+    pm = model.prepare(job, mini)
+    a = HelixSlicer(job, mini)
+    b = HelixSlicer(pm, mini)
+    c = HelixSlicer(pm.mesh, mini)
+    assert a.revolutions == b.revolutions == c.revolutions and len(a.revolutions) > 0
+    n = a.revolutions.start + 1
+    assert np.array_equal(a.coverage(n), c.coverage(n)) and np.array_equal(b.coverage(n), c.coverage(n))
+    assert c.coverage(n).any()
