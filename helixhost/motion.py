@@ -464,7 +464,10 @@ class DriveClient:
     ``timeout_s`` per request; the link counts as lost after ``max_failed_polls`` failed polls in a
     row or no good answer for ``link_timeout_s``; ``auto_reconnect`` re-opens a lost link every
     ``reconnect_interval_s`` and reports it; ``safety_stop`` quick-stops a moving, enabled drive when
-    the watchdog trips and the link (still, or again) works.
+    the watchdog trips and the link (still, or again) works; ``jump_tolerance_turns`` (None = off)
+    reports a ``position_jump`` when the position moves between two polls by more than the
+    velocity explains; ``time_scale`` is the drive's seconds per wall second (1 for a real drive,
+    ``--time-scale`` of helixhost-sim), used only by that check.
     """
 
     def __init__(self, url: str, drive_map: "str | os.PathLike | DriveMap" = "generic-cia402",
@@ -472,7 +475,7 @@ class DriveClient:
                  max_failed_polls: int = 3, link_timeout_s: float | None = None,
                  state_timeout_s: float = 2.0, auto_reconnect: bool = True,
                  reconnect_interval_s: float = 0.25, safety_stop: bool = True,
-                 jump_tolerance_turns: float | None = 0.05):
+                 jump_tolerance_turns: float | None = 0.05, time_scale: float = 1.0):
         self.url = url
         self.kind, self._opts = parse_url(url)
         self.map = DriveMap.load(drive_map)
@@ -491,6 +494,9 @@ class DriveClient:
         self.reconnect_interval_s = float(reconnect_interval_s)
         self.safety_stop = safety_stop
         self.jump_tolerance_turns = jump_tolerance_turns
+        if not time_scale > 0:
+            raise DriveError(f"time_scale must be > 0 (1 for a real drive), got {time_scale!r}")
+        self.time_scale = float(time_scale)
         self.state: DriveState | None = None
         self.connected = False
         self.polls = 0
@@ -719,7 +725,7 @@ class DriveClient:
             self._emit("fault_cleared", f"the drive left fault (now {st.state})", state=st.state)
         if (self.jump_tolerance_turns is not None and prev is not None and prev.connected
                 and not prev.fault and not st.fault):
-            dt = st.t_host - prev.t_host
+            dt = (st.t_host - prev.t_host) * self.time_scale        # in the drive's seconds
             expect = 0.5 * (prev.velocity_rps + st.velocity_rps) * dt
             dev = (st.turns - prev.turns) - expect
             # what ramps and answer-time jitter (10 ms at the higher of the two speeds) can explain
@@ -877,10 +883,16 @@ class DriveClient:
         sw, st = await self._state_now()
         if not sw & SW_FAULT:
             return
-        await self._write_raw("controlword", 0x00)
-        await self._write_raw("controlword", CW_FAULT_RESET)
         deadline = time.monotonic() + self.state_timeout_s
+        while st == FAULT_REACTION_ACTIVE and time.monotonic() < deadline:   # still braking: wait for it
+            await asyncio.sleep(0.01)
+            sw, st = await self._state_now()
+        next_edge = 0.0
         while True:
+            if time.monotonic() >= next_edge:      # a fresh 0 -> 1 edge (a drive may miss one mid-reaction)
+                await self._write_raw("controlword", 0x00)
+                await self._write_raw("controlword", CW_FAULT_RESET)
+                next_edge = time.monotonic() + 0.25
             sw, st = await self._state_now()
             if not sw & SW_FAULT:
                 await self._write_raw("controlword", 0x00)
