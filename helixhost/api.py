@@ -993,8 +993,11 @@ class Api:
         app.on_startup.append(self.on_startup)
         app.on_shutdown.append(self.on_shutdown)
         app.on_cleanup.append(self.on_cleanup)
-        app["api"] = self
+        app[API_KEY_APP] = self
         return app
+
+
+API_KEY_APP = web.AppKey("api", Api)
 
 
 def _dumps(obj) -> str:
@@ -1003,7 +1006,7 @@ def _dumps(obj) -> str:
 
 def make_app(settings, store: JobStore, api_key: str, machine=None, engine: Engine | None = None,
              ring=None, web_dir=None) -> web.Application:
-    """The aiohttp application; ``app["api"]`` is the :class:`Api` (``.engine``, ``.hub``)."""
+    """The aiohttp application; ``app[API_KEY_APP]`` is the :class:`Api` (``.engine``, ``.hub``)."""
     return Api(settings, store, api_key, machine=machine, engine=engine, ring=ring, web_dir=web_dir).build()
 
 

@@ -35,6 +35,7 @@ import sqlite3
 import threading
 import time
 import unicodedata
+import urllib.parse
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -138,6 +139,8 @@ def sanitize_filename(name: str, extensions: Iterable[str] | None = MODEL_EXTENS
     if not isinstance(name, str):
         raise InvalidName(f"file name must be text, got {type(name).__name__}")
     raw = name
+    for _ in range(3):                      # clients percent-encode names: '..%2F..%2Fetc%2Fpasswd'
+        name = urllib.parse.unquote(name)
     base = name.replace("\\", "/").split("/")[-1]
     base = unicodedata.normalize("NFKD", base).encode("ascii", "ignore").decode("ascii")
     base = re.sub(r"[^A-Za-z0-9._-]+", "_", base).strip("._ -")

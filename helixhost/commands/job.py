@@ -1,0 +1,272 @@
+"""``helixhost job ...``: control jobs on a running daemon over its HTTP API.
+
+    helixhost job submit FILE [--name N] [--units U] [--start [--wait]]
+    helixhost job start ID | pause [ID] | resume [ID] | abort [ID] | list [--state S] | status [--watch]
+
+Daemon URL: ``--url``, else ``$HELIXHOST_URL``, else from the settings (``--config``).  API key:
+``--api-key``, else ``$HELIXHOST_API_KEY``, else the settings' key / ``data_dir/api_key``.
+Errors from the API are printed as one line (``helixhost: error 409 conflict: ...``), exit code 1.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+import urllib.error
+import urllib.request
+import uuid
+from pathlib import Path
+
+
+class ApiFailure(Exception):
+    def __init__(self, status: int, code: str, message: str):
+        super().__init__(message)
+        self.status, self.code, self.message = status, code, message
+
+    def line(self) -> str:
+        return f"helixhost: error {self.status} {self.code}: {self.message}" if self.status else \
+            f"helixhost: error: {self.message}"
+
+
+class Client:
+    """Tiny synchronous client of the daemon's API (stdlib only)."""
+
+    def __init__(self, url: str, api_key: str | None, timeout: float = 60.0):
+        self.url = url.rstrip("/")
+        self.api_key = api_key
+        self.timeout = timeout
+
+    def request(self, method: str, path: str, body: bytes | None = None, content_type: str | None = None):
+        req = urllib.request.Request(self.url + path, data=body, method=method)
+        if self.api_key:
+            req.add_header("X-Api-Key", self.api_key)
+        if content_type:
+            req.add_header("Content-Type", content_type)
+        try:
+            with urllib.request.urlopen(req, timeout=self.timeout) as r:
+                data = r.read()
+                ctype = r.headers.get("Content-Type", "")
+        except urllib.error.HTTPError as e:
+            raw = e.read()
+            try:
+                err = json.loads(raw)["error"]
+                raise ApiFailure(e.code, err.get("code", "error"), err.get("message", "")) from None
+            except (ValueError, KeyError, TypeError):
+                raise ApiFailure(e.code, "http_error", raw[:300].decode("utf-8", "replace") or e.reason) from None
+        except urllib.error.URLError as e:
+            raise ApiFailure(0, "unreachable", f"cannot reach the daemon at {self.url}: {e.reason}; is "
+                                               f"'helixhost serve' running (or give --url)?") from None
+        except (TimeoutError, OSError) as e:
+            raise ApiFailure(0, "unreachable", f"no answer from the daemon at {self.url}: {e}") from None
+        if "json" in ctype:
+            return json.loads(data)
+        return data
+
+    def get(self, path):
+        return self.request("GET", path)
+
+    def post(self, path, obj=None):
+        return self.request("POST", path, json.dumps(obj or {}).encode(), "application/json")
+
+    def upload(self, path: Path, units: str | None = None) -> dict:
+        boundary = uuid.uuid4().hex
+        parts = []
+        if units:
+            parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="units"\r\n\r\n{units}\r\n'.encode())
+        fname = path.name.replace('"', "_")
+        parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="{fname}"\r\n'
+                     f'Content-Type: application/octet-stream\r\n\r\n'.encode())
+        parts.append(path.read_bytes())
+        parts.append(f"\r\n--{boundary}--\r\n".encode())
+        return self.request("POST", "/api/files", b"".join(parts), f"multipart/form-data; boundary={boundary}")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("job", help="submit and control print jobs on the running daemon",
+                       description="Submit and control print jobs on a running 'helixhost serve'.")
+    p.add_argument("--url", help="daemon URL (default: $HELIXHOST_URL or from the settings)")
+    p.add_argument("--api-key", help="API key (default: $HELIXHOST_API_KEY, the settings, or data_dir/api_key)")
+    p.add_argument("--config", metavar="FILE", help="settings file to find the URL and key (default: shipped)")
+    p.add_argument("--data-dir", metavar="DIR", help="daemon data folder (where api_key is)")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for each API answer")
+    js = p.add_subparsers(dest="job_command", metavar="ACTION")
+    s = js.add_parser("submit", help="upload a model or job file and queue it")
+    s.add_argument("file", help="mesh file (STL/OBJ/PLY/3MF) or job .yaml; or builtin:propeller")
+    s.add_argument("--name", help="job name (default: the file name)")
+    s.add_argument("--units", default=None, help="units of a bare mesh file: mm (default), cm, m, inch")
+    s.add_argument("--start", action="store_true", help="start printing it right away")
+    s.add_argument("--wait", action="store_true", help="with --start: show progress until the job ends")
+    st = js.add_parser("start", help="start a queued job")
+    st.add_argument("id", type=int)
+    for name, hlp in (("pause", "pause the printing job"), ("resume", "resume the paused job"),
+                      ("abort", "abort the printing job (or cancel a queued one)")):
+        a = js.add_parser(name, help=hlp)
+        a.add_argument("id", type=int, nargs="?", help="job id (default: the job printing or paused)")
+    ls = js.add_parser("list", help="list jobs")
+    ls.add_argument("--state", help="only these states (comma-separated)")
+    ls.add_argument("--json", action="store_true", help="print JSON")
+    stt = js.add_parser("status", help="machine and current job status")
+    stt.add_argument("--watch", action="store_true", help="live progress bar until the job ends (Ctrl-C stops watching)")
+    stt.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=run, job_parser=p)
+
+
+def _client(args) -> Client:
+    url = args.url or os.environ.get("HELIXHOST_URL")
+    key = args.api_key or os.environ.get("HELIXHOST_API_KEY")
+    if not url or not key:
+        from ..settings import Settings
+        settings = Settings.load(args.config, overrides={"data_dir": args.data_dir})
+        url = url or settings.server.url
+        if not key:
+            key = settings.read_api_key()
+            if key is None:
+                raise ApiFailure(0, "no_api_key", f"no API key: give --api-key or set HELIXHOST_API_KEY (the daemon "
+                                                  f"writes its key to {settings.data_dir / 'api_key'} on first start)")
+    return Client(url, key, timeout=args.timeout)
+
+
+def _active_id(c: Client, states=("printing", "paused")) -> int:
+    jobs = c.get("/api/jobs?state=" + ",".join(states))["jobs"]
+    if not jobs:
+        raise ApiFailure(0, "no_job", f"no job is {' or '.join(states)}; give the job id (helixhost job list)")
+    return int(jobs[0]["id"])
+
+
+def _fmt_job(j: dict) -> str:
+    prog = f"{100 * float(j.get('progress') or 0):5.1f}%"
+    msg = f"  {j['message']}" if j.get("message") else ""
+    return f"{j['id']:>5}  {j['state']:<11} {prog}  {j['name']} ({j['file']}){msg}"
+
+
+FINAL = ("completed", "aborted", "failed")
+
+
+def _watch(c: Client, job_id: int | None, out=sys.stdout) -> int:
+    """Progress bar until the job ends; returns 0 if it completed, 1 otherwise."""
+    from tqdm import tqdm
+    bar = None
+    last_state = None
+    try:
+        while True:
+            st = c.get("/api/printer")
+            jid = job_id or st.get("job_id")
+            job = c.get(f"/api/jobs/{jid}")["job"] if jid is not None else None
+            if job is None:
+                print("helixhost: no job is printing", file=out)
+                return 0
+            if bar is None:
+                total = st.get("revolutions_total") or job.get("revolutions") or 0
+                bar = tqdm(total=1000, desc=f"job {job['id']} {job['name']}", unit="‰", file=out,
+                           bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}", leave=True)
+            progress = float(st.get("progress") if st.get("job_id") == job["id"] and st.get("progress") is not None
+                             else job.get("progress") or 0.0)
+            bar.n = int(round(1000 * min(1.0, max(0.0, progress))))
+            post = [job["state"]]
+            if st.get("job_id") == job["id"]:
+                if st.get("revolution") is not None and st.get("revolutions_total"):
+                    post.append(f"rev {st['revolution']}/{st['revolutions_total']}")
+                if st.get("z_mm") is not None:
+                    post.append(f"z {float(st['z_mm']):.2f} mm")
+                if st.get("buffer_fill") is not None:
+                    post.append(f"buf {100 * float(st['buffer_fill']):.0f}%")
+                if st.get("time_left_s") is not None:
+                    post.append(f"left {float(st['time_left_s']):.0f} s")
+            bar.set_postfix_str(" ".join(post), refresh=False)
+            bar.refresh()
+            if job["state"] != last_state and last_state is not None and job.get("message"):
+                bar.write(f"job {job['id']}: {job['state']}: {job['message']}")
+            last_state = job["state"]
+            if job["state"] in FINAL or job["state"] == "interrupted":
+                bar.close()
+                print(f"job {job['id']} {job['state']}" + (f": {job['message']}" if job.get("message") else ""),
+                      file=out)
+                return 0 if job["state"] == "completed" else 1
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        print("stopped watching (the job goes on)", file=out)
+        return 0
+
+
+def run(args) -> int:
+    cmd = getattr(args, "job_command", None)
+    if not cmd:
+        args.job_parser.print_help()
+        return 2
+    try:
+        c = _client(args)
+        if cmd == "submit":
+            f = args.file
+            if f.startswith("builtin:"):
+                name = f
+            else:
+                p = Path(f)
+                if not p.is_file():
+                    raise ApiFailure(0, "no_file", f"{f}: no such file")
+                up = c.upload(p, args.units)
+                name = up["file"]["name"]
+                print(f"uploaded {p.name} as {name} ({up['file']['size']} bytes)")
+            body = {"file": name}
+            if args.name:
+                body["name"] = args.name
+            if args.units:
+                body["units"] = args.units
+            job = c.post("/api/jobs", body)["job"]
+            print(f"job {job['id']} queued: {job['name']}")
+            if args.start:
+                r = c.post(f"/api/jobs/{job['id']}/start")
+                print(r.get("message", f"job {job['id']} started"))
+                if args.wait:
+                    return _watch(c, job["id"])
+            return 0
+        if cmd == "start":
+            r = c.post(f"/api/jobs/{args.id}/start")
+            print(r.get("message", "started"))
+            return 0
+        if cmd in ("pause", "resume", "abort"):
+            jid = args.id
+            if jid is None:
+                jid = _active_id(c, ("printing", "paused", "interrupted") if cmd != "pause" else ("printing",))
+            r = c.post(f"/api/jobs/{jid}/{cmd}")
+            print(r.get("message", f"job {jid} {cmd}"))
+            return 0
+        if cmd == "list":
+            q = f"?state={args.state}" if args.state else ""
+            jobs = c.get("/api/jobs" + q)["jobs"]
+            if args.json:
+                print(json.dumps(jobs, indent=2))
+            elif not jobs:
+                print("no jobs")
+            else:
+                print(f"{'id':>5}  {'state':<11} {'done':>6}  name (file)")
+                for j in jobs:
+                    print(_fmt_job(j))
+            return 0
+        if cmd == "status":
+            if args.watch:
+                return _watch(c, None)
+            st = c.get("/api/printer")
+            if args.json:
+                print(json.dumps(st, indent=2))
+                return 0
+            eng = st.get("engine") or {}
+            print(f"machine {st.get('machine')}: {st.get('state')}" + (f" ({st['message']})" if st.get("message") else ""))
+            if not eng.get("available", True) or eng.get("error"):
+                print(f"print engine: {eng.get('state')}: {eng.get('error')}")
+            job = st.get("job")
+            if job:
+                print("job " + _fmt_job(job).strip())
+                for k in ("revolution", "revolutions_total", "z_mm", "angle_deg", "speed_rps", "buffer_fill",
+                          "time_left_s"):
+                    if st.get(k) is not None:
+                        print(f"  {k}: {st[k]}")
+            else:
+                print("no job printing")
+            return 0
+        raise ApiFailure(0, "usage", f"unknown job action {cmd!r}")
+    except ApiFailure as e:
+        print(e.line(), file=sys.stderr)
+        return 1
