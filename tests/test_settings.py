@@ -102,3 +102,24 @@ def test_settings_are_frozen():
     s = Settings.load()
     with pytest.raises(Exception):
         s.server.port = 1
+
+
+def test_systemd_unit():
+    import configparser
+    import shutil
+    import subprocess
+    from helixhost.config import config_dir
+    unit = config_dir() / "helixhost.service"
+    cp = configparser.ConfigParser(strict=False, interpolation=None)
+    cp.optionxform = str
+    cp.read_string(unit.read_text())
+    svc = cp["Service"]
+    assert svc["ExecStart"] == "/usr/bin/env helixhost serve --config /etc/helixhost/helixhost.yaml"
+    assert svc["Restart"] == "on-failure" and svc["Type"] in ("simple", "notify")
+    assert svc["User"] == "helixhost" and "dialout" in svc["SupplementaryGroups"]
+    assert svc["StateDirectory"] == "helixhost" and svc["NoNewPrivileges"] == "yes"
+    if shutil.which("systemd-analyze"):
+        r = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
+        bad = [l for l in (r.stdout + r.stderr).splitlines()
+               if "helixhost.service" in l and ("Unknown" in l or "Invalid" in l or "Failed to parse" in l)]
+        assert not bad, bad

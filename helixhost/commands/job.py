@@ -9,6 +9,7 @@ Errors from the API are printed as one line (``helixhost: error 409 conflict: ..
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -85,28 +86,36 @@ class Client:
 def register(sub) -> None:
     p = sub.add_parser("job", help="submit and control print jobs on the running daemon",
                        description="Submit and control print jobs on a running 'helixhost serve'.")
-    p.add_argument("--url", help="daemon URL (default: $HELIXHOST_URL or from the settings)")
-    p.add_argument("--api-key", help="API key (default: $HELIXHOST_API_KEY, the settings, or data_dir/api_key)")
-    p.add_argument("--config", metavar="FILE", help="settings file to find the URL and key (default: shipped)")
-    p.add_argument("--data-dir", metavar="DIR", help="daemon data folder (where api_key is)")
-    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for each API answer")
+    def common(parser, suppress: bool):
+        d = (lambda v: argparse.SUPPRESS) if suppress else (lambda v: v)
+        parser.add_argument("--url", default=d(None),
+                            help="daemon URL (default: $HELIXHOST_URL or from the settings)")
+        parser.add_argument("--api-key", default=d(None),
+                            help="API key (default: $HELIXHOST_API_KEY, the settings, or data_dir/api_key)")
+        parser.add_argument("--config", metavar="FILE", default=d(None),
+                            help="settings file to find the URL and key (default: shipped)")
+        parser.add_argument("--data-dir", metavar="DIR", default=d(None), help="daemon data folder (where api_key is)")
+        parser.add_argument("--timeout", type=float, default=d(60.0), help="seconds to wait for each API answer")
+    common(p, False)
+    shared = argparse.ArgumentParser(add_help=False)
+    common(shared, True)
     js = p.add_subparsers(dest="job_command", metavar="ACTION")
-    s = js.add_parser("submit", help="upload a model or job file and queue it")
+    s = js.add_parser("submit", parents=[shared], help="upload a model or job file and queue it")
     s.add_argument("file", help="mesh file (STL/OBJ/PLY/3MF) or job .yaml; or builtin:propeller")
     s.add_argument("--name", help="job name (default: the file name)")
     s.add_argument("--units", default=None, help="units of a bare mesh file: mm (default), cm, m, inch")
     s.add_argument("--start", action="store_true", help="start printing it right away")
     s.add_argument("--wait", action="store_true", help="with --start: show progress until the job ends")
-    st = js.add_parser("start", help="start a queued job")
+    st = js.add_parser("start", parents=[shared], help="start a queued job")
     st.add_argument("id", type=int)
     for name, hlp in (("pause", "pause the printing job"), ("resume", "resume the paused job"),
                       ("abort", "abort the printing job (or cancel a queued one)")):
-        a = js.add_parser(name, help=hlp)
+        a = js.add_parser(name, parents=[shared], help=hlp)
         a.add_argument("id", type=int, nargs="?", help="job id (default: the job printing or paused)")
-    ls = js.add_parser("list", help="list jobs")
+    ls = js.add_parser("list", parents=[shared], help="list jobs")
     ls.add_argument("--state", help="only these states (comma-separated)")
     ls.add_argument("--json", action="store_true", help="print JSON")
-    stt = js.add_parser("status", help="machine and current job status")
+    stt = js.add_parser("status", parents=[shared], help="machine and current job status")
     stt.add_argument("--watch", action="store_true", help="live progress bar until the job ends (Ctrl-C stops watching)")
     stt.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=run, job_parser=p)
