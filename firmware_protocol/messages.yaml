@@ -1,0 +1,309 @@
+# Machine-readable message table of firmware_protocol/PROTOCOL.md (tests check the codec against it).
+protocol: helix inkjet driver link
+version: '1.0'
+byte_order: little
+frame:
+  sync:
+  - '0xA5'
+  - '0x5A'
+  header:
+  - name: sync0
+    type: u8
+    offset: 0
+    value: '0xA5'
+  - name: sync1
+    type: u8
+    offset: 1
+    value: '0x5A'
+  - name: type
+    type: u8
+    offset: 2
+  - name: flags
+    type: u8
+    offset: 3
+    doc: bit0 SEQUENCED; others 0
+  - name: seq
+    type: u16
+    offset: 4
+  - name: ack
+    type: u16
+    offset: 6
+  - name: len
+    type: u16
+    offset: 8
+    max: 16384
+  - name: hcrc
+    type: u16
+    offset: 10
+    doc: crc32(frame[2:10]) & 0xFFFF
+  payload_offset: 12
+  trailer:
+    name: crc
+    type: u32
+    doc: crc32(frame[2:12+len]), zlib/IEEE 802.3
+constants:
+  MAX_PAYLOAD: 16384
+  NO_LINE: -2147483648
+  CODEC_DRLE: 1
+  BLOCK_HEADER_LEN: 12
+states:
+  IDLE: 0
+  ACTIVE: 1
+  STOPPED: 2
+  DONE: 3
+  UNDERRUN: 4
+  HOST_LOST: 5
+  ABORTED: 6
+faults:
+  UNDERRUN: '0x0001'
+  HOST_LOST: '0x0002'
+  OVERRUN: '0x0004'
+  BAD_DATA: '0x0008'
+  HEAD: '0x0010'
+errors:
+  BAD_MESSAGE: 1
+  BAD_CONFIG: 2
+  BAD_BLOCK: 3
+  OUT_OF_RANGE: 4
+  NO_JOB: 5
+  OVERRUN: 6
+  VERSION: 7
+status_flags:
+  NAK: '0x01'
+line_codes:
+  REPEAT: '0x00-0x3F: previous line again (H&0x3F)+1 times'
+  ZERO: '0x40-0x7F: (H&0x3F)+1 empty lines'
+  DELTA: '0x80: commands on a copy of the previous line, end 0x00'
+  LITERAL: '0x81: commands on an empty line, end 0x00'
+  reserved: 0x82-0xFF
+  command: C = skip<<4 | copy; 15 = escape, value = 15 + ext bytes (each 255 continues); skip ext first, then copy ext, then
+    copy literal bytes; C=0x00 ends the line
+messages:
+- id: '0x01'
+  name: Hello
+  direction: host->driver
+  sequenced: false
+  size: 8
+  fields:
+  - name: version_major
+    type: u8
+    offset: 0
+  - name: version_minor
+    type: u8
+    offset: 1
+  - name: max_payload
+    type: u16
+    offset: 2
+  - name: nonce
+    type: u32
+    offset: 4
+  doc: start/restart a session; driver answers HelloReply (never resets the sequence)
+- id: '0x02'
+  name: Configure
+  direction: host->driver
+  sequenced: true
+  size: 20
+  fields:
+  - name: job_id
+    type: u32
+    offset: 0
+  - name: first_line
+    type: i32
+    offset: 4
+  - name: last_line
+    type: i32
+    offset: 8
+  - name: lines_per_rev
+    type: u32
+    offset: 12
+  - name: nozzles
+    type: u16
+    offset: 16
+  - name: bits_per_pixel
+    type: u8
+    offset: 18
+  - name: reserved
+    type: u8
+    offset: 19
+  doc: 'set up a job: flush the buffer, clear faults, last_fired=first_line-1, stop_line=last_line, state ACTIVE'
+- id: '0x03'
+  name: LineBlock
+  direction: host->driver
+  sequenced: true
+  size: 12
+  fields:
+  - name: first_line
+    type: i32
+    offset: 0
+  - name: count
+    type: u16
+    offset: 4
+  - name: nozzles
+    type: u16
+    offset: 6
+  - name: bits_per_pixel
+    type: u8
+    offset: 8
+  - name: codec
+    type: u8
+    offset: 9
+  - name: reserved
+    type: u16
+    offset: 10
+  doc: count consecutive absolute lines from first_line, DRLE-coded, self-contained
+  tail:
+    name: data
+    type: bytes
+    offset: 12
+- id: '0x04'
+  name: StopAt
+  direction: host->driver
+  sequenced: true
+  size: 4
+  fields:
+  - name: line
+    type: i32
+    offset: 0
+  doc: fire up to and including line, then nothing (pause); state STOPPED once passed
+- id: '0x05'
+  name: Abort
+  direction: host->driver
+  sequenced: false
+  size: 8
+  fields:
+  - name: job_id
+    type: u32
+    offset: 0
+  - name: through_seq
+    type: u16
+    offset: 4
+  - name: reserved
+    type: u16
+    offset: 6
+  doc: 'act at once: stop firing, flush, state ABORTED; discard sequenced frames with seq before through_seq'
+- id: '0x06'
+  name: Heartbeat
+  direction: host->driver
+  sequenced: false
+  size: 4
+  fields:
+  - name: host_ms
+    type: u32
+    offset: 0
+  doc: host alive; sent every 100 ms when nothing else was sent
+- id: '0x81'
+  name: HelloReply
+  direction: driver->host
+  sequenced: false
+  size: 22
+  fields:
+  - name: version_major
+    type: u8
+    offset: 0
+  - name: version_minor
+    type: u8
+    offset: 1
+  - name: max_payload
+    type: u16
+    offset: 2
+  - name: buffer_lines
+    type: u32
+    offset: 4
+  - name: buffer_bytes
+    type: u32
+    offset: 8
+  - name: max_nozzles
+    type: u16
+    offset: 12
+  - name: bpp_mask
+    type: u8
+    offset: 14
+  - name: reserved
+    type: u8
+    offset: 15
+  - name: nonce
+    type: u32
+    offset: 16
+  - name: next_seq
+    type: u16
+    offset: 20
+  doc: driver identity, limits and the sequence number it expects next
+  tail:
+    name: firmware
+    type: utf8
+    offset: 22
+- id: '0x82'
+  name: Status
+  direction: driver->host
+  sequenced: false
+  size: 52
+  fields:
+  - name: state
+    type: u8
+    offset: 0
+  - name: flags
+    type: u8
+    offset: 1
+  - name: faults
+    type: u16
+    offset: 2
+  - name: job_id
+    type: u32
+    offset: 4
+  - name: last_fired
+    type: i32
+    offset: 8
+  - name: next_line
+    type: i32
+    offset: 12
+  - name: buffered_end
+    type: i32
+    offset: 16
+  - name: stop_line
+    type: i32
+    offset: 20
+  - name: encoder_line
+    type: i32
+    offset: 24
+  - name: free_lines
+    type: u32
+    offset: 28
+  - name: free_bytes
+    type: u32
+    offset: 32
+  - name: underruns
+    type: u32
+    offset: 36
+  - name: lines_fired
+    type: u32
+    offset: 40
+  - name: crc_errors
+    type: u32
+    offset: 44
+  - name: uptime_ms
+    type: u32
+    offset: 48
+  doc: every 50 ms and right after each batch of sequenced frames; header ack = next expected seq
+- id: '0x83'
+  name: Error
+  direction: driver->host
+  sequenced: false
+  size: 6
+  fields:
+  - name: code
+    type: u16
+    offset: 0
+  - name: ref_seq
+    type: u16
+    offset: 2
+  - name: ref_type
+    type: u8
+    offset: 4
+  - name: reserved
+    type: u8
+    offset: 5
+  doc: an intact frame was refused (the frame is still acked); ref_seq/ref_type name it
+  tail:
+    name: text
+    type: utf8
+    offset: 6
