@@ -75,3 +75,44 @@ def test_key_errors_and_unreachable(daemon):
     from conftest import free_port
     r = job(daemon, "list", url=f"http://127.0.0.1:{free_port()}")
     assert r.returncode == 1 and "cannot reach the daemon" in r.stderr
+
+
+async def test_watch_progress_bar_until_done(tmp_path):
+    """``status --watch`` follows a job to its end (stand-in engine that progresses and completes)."""
+    import asyncio
+    import io
+    from test_api import KEY, SlowStartController, _harness
+    from helixhost.commands.job import Client, _watch
+
+    class Progressing(SlowStartController):
+        async def start_job(self, job_id):
+            await super().start_job(job_id)
+
+            async def run():
+                for p in (0.25, 0.5, 0.75):
+                    await asyncio.sleep(0.4)
+                    self.store.update_job(job_id, progress=p)
+                await asyncio.sleep(0.4)
+                self.store.set_state(job_id, "completed", "all lines fired")
+                self.state = "idle"
+            self.task = asyncio.ensure_future(run())
+
+    h, ring = await _harness(tmp_path, factory=Progressing)
+    try:
+        async with h.session() as s:
+            async with s.post("/api/jobs", json={"file": "builtin:propeller", "name": "watched"}) as r:
+                jid = (await r.json())["job"]["id"]
+            async with s.post(f"/api/jobs/{jid}/start") as r:
+                assert r.status in (200, 202)
+        out = io.StringIO()
+        rc = await asyncio.to_thread(_watch, Client(h.url, KEY), None, out)
+        text = out.getvalue()
+        assert rc == 0, text
+        assert f"job {jid} completed: all lines fired" in text
+        assert "100%" in text and "watched" in text
+    finally:
+        await h.api.engine.close()
+        await h.server.close()
+        h.store.close()
+        import logging
+        logging.getLogger("helixhost").removeHandler(ring)

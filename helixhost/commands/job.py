@@ -169,8 +169,12 @@ def _watch(c: Client, job_id: int | None, out=sys.stdout) -> int:
                 total = st.get("revolutions_total") or job.get("revolutions") or 0
                 bar = tqdm(total=1000, desc=f"job {job['id']} {job['name']}", unit="‰", file=out,
                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}", leave=True)
-            progress = float(st.get("progress") if st.get("job_id") == job["id"] and st.get("progress") is not None
-                             else job.get("progress") or 0.0)
+            progress = float(job.get("progress") or 0.0)
+            if (job["state"] not in FINAL and st.get("job_id") == job["id"]
+                    and st.get("progress") is not None):
+                progress = float(st["progress"])           # the engine's live figure, finer than the store's
+            if job["state"] == "completed":
+                progress = 1.0
             bar.n = int(round(1000 * min(1.0, max(0.0, progress))))
             post = [job["state"]]
             if st.get("job_id") == job["id"]:
@@ -185,7 +189,7 @@ def _watch(c: Client, job_id: int | None, out=sys.stdout) -> int:
             bar.set_postfix_str(" ".join(post), refresh=False)
             bar.refresh()
             if job["state"] != last_state and last_state is not None and job.get("message"):
-                bar.write(f"job {job['id']}: {job['state']}: {job['message']}")
+                bar.write(f"job {job['id']}: {job['state']}: {job['message']}", file=out)
             last_state = job["state"]
             if job["state"] in FINAL or job["state"] == "interrupted":
                 bar.close()
