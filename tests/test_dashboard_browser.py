@@ -133,13 +133,13 @@ def _daemon_missing() -> str | None:
 
 
 API_KEY = "dashboard-test-key-0123"
-TIME_SCALE = 4.0
+TIME_SCALE = 1.0   # > 1 trips motion's position_jump check (it compares wall-clock polls with sim velocity)
 
 
 def _box_stl(path: Path, machine_name: str = "helix-mini") -> Path:
-    """A small box (8 x 8 x 6 mm) as STL; the daemon places it on +x in the middle of the annulus."""
+    """A small box (8 x 8 x 12 mm, 30 revolutions of helix-mini) as STL; the daemon places it on +x in the middle of the annulus."""
     import trimesh
-    trimesh.creation.box(extents=(8.0, 8.0, 6.0)).export(path)
+    trimesh.creation.box(extents=(8.0, 8.0, 12.0)).export(path)
     return path
 
 
@@ -171,7 +171,7 @@ class Stack:
             "machine:\n  profile: helix-mini\n"
             f"inkjet:\n  url: {inkjet_url}\n"
             f"drive:\n  url: tcp://127.0.0.1:{modbus}\n"
-            "print:\n  workers: 1\n  lookahead_revs: 2\n  accel_rps2: 20\n")
+            "print:\n  workers: 1\n  lookahead_revs: 2\n")
         self.daemon_log = open(self.tmp / "daemon.log", "w")
         self.daemon = self.procs.start([sys.executable, "-m", "helixhost.cli", "serve", "--config", str(cfg)],
                                        stdout=self.daemon_log, stderr=subprocess.STDOUT)
@@ -253,12 +253,33 @@ def test_wrong_key_is_refused(stack):
 def test_print_from_the_browser(stack, tmp_path):
     stl = _box_stl(tmp_path / "dash_box.stl")
     with chromium() as d:
+        try:
+            _print_from_the_browser(d, stack, stl, tmp_path)
+        except BaseException:
+            screenshot(d, "e2e_FAILED")
+            raise
+
+
+def _print_from_the_browser(d, stack, stl, tmp_path):
+    if True:
         _login(d, stack.url)
         wait_for(lambda: visible(d, "app"), what="dashboard after login")
         wait_for(lambda: d.execute_script("return window.helixDashboard.wsOpen"), timeout=15, what="WebSocket open")
         wait_for(lambda: _status(d).get("state"), what="first status")
-        assert "max 2" in text(d, "upload-limit"), text(d, "upload-limit")
         screenshot(d, "e2e_logged_in")
+
+        # a file over the daemon's 2 MiB limit: refused, and the operator reads why next to the upload form
+        big = tmp_path / "too_big.stl"
+        big.write_bytes(b"solid x\n" + os.urandom(3 * 1024 * 1024))
+        d.find_element("id", "file-input").send_keys(str(big))
+        d.find_element("id", "btn-upload").click()
+        msg = wait_for(lambda: d.execute_script(
+            "const u = document.getElementById('upload-status');"
+            "return u.classList.contains('bad') && !u.hidden ? u.textContent : null"), timeout=30, what="413 shown")
+        assert "limit" in msg and "2" in msg and "upload_limit_mb" in msg, msg
+        assert visible(d, "error-banner")
+        screenshot(d, "e2e_upload_too_big")
+        d.find_element("id", "error-close").click()
 
         # upload and queue
         d.find_element("id", "file-input").send_keys(str(stl))

@@ -19,10 +19,11 @@
   const WS_BACKOFF_MIN_MS = 500;
   const WS_BACKOFF_MAX_MS = 10000;
   const KEY_STORE = 'helixhost.api_key';
+  const DISK_SPAN = 1.02;              // disk.png covers radius DISK_SPAN * r_max
   const TERMINAL = new Set(['completed', 'aborted', 'failed', 'cancelled']);
-  const IDLE_STATES = new Set(['idle', 'ready', 'disconnected', 'offline', 'completed', 'aborted', 'failed',
+  const IDLE_STATES = new Set(['idle', 'ready', 'disconnected', 'offline', 'completed', 'aborted', 'failed', 'unavailable',
     'estop', 'emergency_stop', 'error', 'fault', 'stopped', 'unknown', '']);
-  const BAD_STATES = new Set(['error', 'fault', 'failed', 'estop', 'emergency_stop']);
+  const BAD_STATES = new Set(['error', 'fault', 'failed', 'estop', 'emergency_stop', 'unavailable']);
 
   const $ = (id) => document.getElementById(id);
   const S = {
@@ -64,9 +65,9 @@
   function fmtBytes(b) {
     b = num(b);
     if (b === null) return '—';
-    const u = ['B', 'kB', 'MB', 'GB', 'TB'];
+    const u = ['B', 'KiB', 'MiB', 'GiB', 'TiB'];
     let i = 0;
-    while (b >= 1000 && i < u.length - 1) { b /= 1000; i++; }
+    while (b >= 1024 && i < u.length - 1) { b /= 1024; i++; }
     return (i ? b.toFixed(1) : String(b)) + ' ' + u[i];
   }
 
@@ -340,9 +341,12 @@
     setText('z', fmt(st.z_mm, 3, ' mm'));
     setText('angle', fmt(st.angle_deg, 1, '°'));
     setText('speed', num(st.speed_rps) === null ? '—' : `${st.speed_rps.toFixed(3)} rev/s`);
-    setText('lag', fmt(st.loop_lag_ms, 1, ' ms'));
+    const lag = st.loop_lag_ms;
+    if (lag && typeof lag === 'object') setText('lag', num(lag.p99) === null ? '—' : `${lag.p99.toFixed(1)} ms p99`);
+    else setText('lag', fmt(lag, 1, ' ms'));
     setText('time-left', isActive(st) || num(st.time_left_s) ? fmtDuration(st.time_left_s) : '—');
-    setText('cur-job', st.job_id === null || st.job_id === undefined ? '—' : (st.job_name ? `${st.job_name} (#${st.job_id})` : `#${st.job_id}`));
+    const jn = st.job_name || (st.job && st.job.name) || '';
+    setText('cur-job', st.job_id === null || st.job_id === undefined ? '—' : (jn ? `#${st.job_id} ${jn}` : `#${st.job_id}`));
 
     const p = num(st.progress);
     const pct = p === null ? 0 : Math.max(0, Math.min(1, p)) * 100;
@@ -376,7 +380,7 @@
     const drive = st.drive || {};
     let dtext = drive.state ? String(drive.state) : '—';
     if (drive.connected === false) dtext = 'DISCONNECTED';
-    if (drive.fault) dtext += ' · fault ' + drive.fault;
+    if (drive.fault) dtext += drive.fault === true ? ' · FAULT' : ' · fault ' + drive.fault;
     setText('drive', dtext);
 
     const msg = st.message ? String(st.message) : '';
@@ -385,8 +389,13 @@
 
     // errors go to the banner, in the daemon's words (which say what to do)
     let problem = '';
-    if (BAD_STATES.has(sl)) problem = msg || `The printer is in state "${state}". Check the log below, fix the cause, then start the job again.`;
-    else if (drive.fault) problem = `The drive reports a fault: ${drive.fault}. ${msg || 'Clear the fault on the drive, then resume or restart the job.'}`;
+    const engine = st.engine || {};
+    if (engine.available === false || sl === 'unavailable') {
+      problem = 'The print engine is not available' + (engine.error ? `: ${engine.error}` : '.') +
+        ' Check that the inkjet driver and the servo drive are powered and connected, and the inkjet/drive urls in the settings; then restart the daemon.';
+    } else if (BAD_STATES.has(sl)) problem = msg || `The printer is in state "${state}". Check the log below, fix the cause, then start the job again.`;
+    else if (drive.fault) problem = `The drive reports a fault${drive.fault === true ? '' : ': ' + drive.fault}. ` +
+      (msg || 'Check the drive\'s display and the log; clear the fault on the drive, then resume or restart the job.');
     else if (isActive(st) && link.connected === false) problem = 'The inkjet driver link is down: check the cable to the driver board. ' + msg;
     if (problem && problem !== S.bannerDismissed) showError(problem);
     else if (!problem && S.bannerMsg && S.bannerMsg.startsWith('The drive reports')) clearError();
@@ -453,35 +462,61 @@
   function onEvent(msg) {
     if (!msg || typeof msg !== 'object') return;
     const type = String(msg.type || msg.event || '');
+    if (type === 'hello') { absorbInfo(msg); return; }
     if (type === 'status') {
       const st = msg.status || msg.data || msg;
       onStatus(st);
       return;
     }
     if (type === 'log' || type === 'logs') {
-      const lines = msg.lines || [msg.line !== undefined ? msg.line : (msg.message !== undefined ? msg.message : msg.text)];
-      lines.forEach((l) => appendLog(l, msg.level));
+      if (Array.isArray(msg.lines)) msg.lines.forEach((l) => appendLog(l));
+      else appendLog({ time: msg.time, level: msg.level, logger: msg.logger, line: msg.line !== undefined ? msg.line : (msg.message || msg.text || '') });
       return;
     }
-    if (type === 'error' || type === 'fault' || type === 'alarm') {
-      showError(msg.message || (msg.error && msg.error.message) || 'The daemon reported an error: see the log.');
+    if (type === 'progress') {
+      // between status messages: merge the moving fields into the last status
+      if (S.status) {
+        const st = Object.assign({}, S.status);
+        for (const k of ['progress', 'line', 'revolution', 'speed_rps', 'buffer_fill']) if (msg[k] !== undefined) st[k] = msg[k];
+        onStatus(st);
+      }
+      return;
     }
-    if (type.startsWith('job') || msg.job_id !== undefined || msg.job !== undefined) {
+    if (type === 'state') {
+      if (S.status) onStatus(Object.assign({}, S.status, { state: msg.state, message: msg.message || '' }));
+      scheduleJobsRefresh();
+      return;
+    }
+    if (type === 'fault' || type === 'error' || type === 'alarm') {
+      const src = msg.source ? `${msg.source}: ` : '';
+      showError(`Fault (${src}${msg.message || (msg.error && msg.error.message) || 'see the log'}). ` +
+        'The print stops; fix the cause shown here and in the log, then start the job again.');
+      return;
+    }
+    if (type === 'job' || type === 'report' || type.startsWith('job_')) {
       const state = String(msg.state || (msg.job && msg.job.state) || '').toLowerCase();
       if (state === 'failed' || state === 'interrupted') {
-        showError(msg.message || (msg.job && msg.job.message) || `Job ${msg.job_id || ''} ${state}: see the log for the reason.`);
+        showError(`Job #${msg.job_id !== undefined && msg.job_id !== null ? msg.job_id : '?'} ${state}: ` +
+          (msg.message || (msg.job && msg.job.message) || 'see the log for the reason.'));
       }
       scheduleJobsRefresh();
     }
+    // link / drive / speed events arrive as log lines too; nothing else to do here
   }
 
   // ------------------------------------------------------------------ log
   function appendLog(line, level) {
     if (line === undefined || line === null) return;
     if (typeof line === 'object') {
-      level = level || line.level || line.levelname;
-      const ts = line.time || line.ts || line.asctime || '';
-      line = [ts, line.level || '', line.name || '', line.message || line.msg || JSON.stringify(line)].filter(Boolean).join(' ');
+      const o = line;
+      level = level || o.level || o.levelname;
+      const body = o.line !== undefined ? String(o.line) : (o.message || o.msg || JSON.stringify(o));
+      if (/\b(DEBUG|INFO|WARNING|ERROR|CRITICAL)\b/.test(body)) line = body;   // already a formatted log line
+      else {
+        let ts = '';
+        if (num(o.time) !== null) ts = new Date(o.time * 1000).toLocaleTimeString();
+        line = [ts, o.level || '', o.logger ? o.logger + ':' : '', body].filter(Boolean).join(' ');
+      }
     }
     const text = String(line);
     const log = $('log');
@@ -655,7 +690,11 @@
   // -------------------------------------------------------------- history
   async function refreshHistory() {
     let rows;
-    try { rows = listOf(await api('GET', '/api/history'), 'history'); } catch (e) { return; }
+    try {
+      const r = await api('GET', '/api/history');
+      rows = listOf(r, 'history');
+      if (!rows.length) rows = listOf(r, 'jobs');
+    } catch (e) { return; }
     const sig = JSON.stringify(rows.slice(0, 50));
     if (sig === S.historySig) return;
     S.historySig = sig;
@@ -686,7 +725,7 @@
     u.classList.toggle('bad', !!bad);
   }
 
-  function uploadFile(file, onProgress) {
+  function uploadFile(file, units, onProgress) {
     // XMLHttpRequest rather than fetch: it reports upload progress for big meshes.
     return new Promise((resolve, reject) => {
       const xhr = new XMLHttpRequest();
@@ -706,6 +745,7 @@
       };
       const fd = new FormData();
       fd.append('file', file, file.name);
+      if (units) fd.append('units', units);
       xhr.send(fd);
     });
   }
@@ -723,13 +763,13 @@
     btn.disabled = true;
     try {
       setUploadStatus(`Uploading “${file.name}” (${fmtBytes(file.size)})…`);
-      const up = await uploadFile(file, (f) => setUploadStatus(`Uploading “${file.name}”: ${Math.round(f * 100)} %`));
+      const units = /\.ya?ml$/i.test(file.name) ? '' : $('units').value;
+      const up = await uploadFile(file, units, (f) => setUploadStatus(`Uploading “${file.name}”: ${Math.round(f * 100)} %`));
       absorbInfo(up);
       const stored = (up && (up.name || (up.file && (up.file.name || up.file)) || up.filename)) || file.name;
       setUploadStatus(`Uploaded; placing and checking “${stored}”…`);
       const body = { file: typeof stored === 'string' ? stored : file.name, name: file.name.replace(/\.[^.]+$/, '') };
-      const units = $('units').value;
-      if (units && !/\.ya?ml$/i.test(file.name)) body.units = units;
+      if (units) body.units = units;
       const r = await api('POST', '/api/jobs', { json: body });
       const job = (r && r.job) ? r.job : r;
       setUploadStatus(`Queued job #${job && job.id !== undefined ? job.id : '?'} “${body.name}”.`);
@@ -808,19 +848,21 @@
     ctx.fillStyle = '#0b0d10'; ctx.fillRect(0, 0, W, H);
     if (S.disk) ctx.drawImage(S.disk, cx - R, cy - R, 2 * R, 2 * R);
     ctx.restore();
+    // the daemon's disk picture spans +-1.02 r_max (helixhost.printer._render_disk)
     const rmax = num(S.machine.r_max_mm), rmin = num(S.machine.r_min_mm);
-    const inner = rmax && rmin !== null ? Math.max(0.02, rmin / rmax) * R : 0.25 * R;
-    ctx.strokeStyle = 'rgba(141,150,163,0.5)'; ctx.lineWidth = 1;
-    ctx.beginPath(); ctx.arc(cx, cy, R, 0, 2 * Math.PI); ctx.stroke();
+    const outer = R / DISK_SPAN;
+    const inner = rmax && rmin !== null ? Math.max(0.02, rmin / rmax) * outer : 0.25 * outer;
+    ctx.strokeStyle = 'rgba(141,150,163,0.6)'; ctx.lineWidth = 1;
+    ctx.beginPath(); ctx.arc(cx, cy, outer, 0, 2 * Math.PI); ctx.stroke();
     ctx.beginPath(); ctx.arc(cx, cy, inner, 0, 2 * Math.PI); ctx.stroke();
     if (deg === null) return;
     // the arm: machine angle counter-clockwise from +x, y up (canvas y points down)
     const a = deg * Math.PI / 180, ca = Math.cos(a), sa = -Math.sin(a);
     ctx.strokeStyle = '#f59e0b'; ctx.lineCap = 'round';
     ctx.lineWidth = 3;
-    ctx.beginPath(); ctx.moveTo(cx, cy); ctx.lineTo(cx + R * ca, cy + R * sa); ctx.stroke();
+    ctx.beginPath(); ctx.moveTo(cx, cy); ctx.lineTo(cx + outer * ca, cy + outer * sa); ctx.stroke();
     ctx.lineWidth = 9;   // the print heads, from the innermost to the outermost nozzle
-    ctx.beginPath(); ctx.moveTo(cx + inner * ca, cy + inner * sa); ctx.lineTo(cx + (R - 3) * ca, cy + (R - 3) * sa); ctx.stroke();
+    ctx.beginPath(); ctx.moveTo(cx + inner * ca, cy + inner * sa); ctx.lineTo(cx + outer * ca, cy + outer * sa); ctx.stroke();
     ctx.fillStyle = '#f59e0b';
     ctx.beginPath(); ctx.arc(cx, cy, 6, 0, 2 * Math.PI); ctx.fill();
   }
@@ -861,7 +903,7 @@
       frac = (st.line % L) / L;
     }
     drawStrip(frac);
-    const line = st && num(st.line) !== null ? (L ? `${st.line % L} / ${L}` : String(st.line)) : '—';
+    const line = st && num(st.line) !== null ? (L ? `${st.line % L} of ${L}` : String(st.line)) : '—';
     setText('strip-line', line);
     setText('live-rev', st && num(st.revolution) !== null ? `revolution ${st.revolution}` : '');
     $('strip-canvas').dataset.frac = frac === null ? '' : frac.toFixed(4);
