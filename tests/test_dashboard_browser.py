@@ -172,15 +172,23 @@ class Stack:
             f"inkjet:\n  url: {inkjet_url}\n"
             f"drive:\n  url: tcp://127.0.0.1:{modbus}\n"
             "print:\n  workers: 1\n  lookahead_revs: 2\n")
-        self.daemon_log = open(self.tmp / "daemon.log", "w")
-        self.daemon = self.procs.start([sys.executable, "-m", "helixhost.cli", "serve", "--config", str(cfg)],
-                                       stdout=self.daemon_log, stderr=subprocess.STDOUT)
-        try:
-            wait_port(http, timeout=30, proc=self.daemon)
-        except Exception:
-            raise AssertionError("daemon did not start:\n" + (self.tmp / "daemon.log").read_text()[-3000:])
+        self.cfg, self.http = cfg, http
+        self.daemon_log = open(self.tmp / "daemon.log", "a")
+        self.start_daemon()
         self.url = f"http://127.0.0.1:{http}/"
         return self
+
+    def start_daemon(self):
+        self.daemon = self.procs.start([sys.executable, "-m", "helixhost.cli", "serve", "--config", str(self.cfg)],
+                                       stdout=self.daemon_log, stderr=subprocess.STDOUT)
+        try:
+            wait_port(self.http, timeout=30, proc=self.daemon)
+        except Exception:
+            raise AssertionError("daemon did not start:\n" + (self.tmp / "daemon.log").read_text()[-3000:])
+
+    def stop_daemon(self):
+        self.procs.stop(self.daemon)
+        self.procs.procs.remove(self.daemon)
 
     def _read_ready(self, sim) -> str:
         result = {}
@@ -310,6 +318,16 @@ def _print_from_the_browser(d, stack, stl, tmp_path):
         assert float(d.find_element("id", "buffer-gauge").get_attribute("data-fill") or -1) >= 0
         screenshot(d, "e2e_printing")
 
+        # light: the live pictures are polled at about 1 Hz (never faster than ~2 Hz) while printing
+        d.execute_script("performance.setResourceTimingBufferSize(100000); performance.clearResourceTimings();")
+        window_s = 4.0
+        time.sleep(window_s)
+        n_disk, n_all = d.execute_script(
+            "const e = performance.getEntriesByType('resource');"
+            "return [e.filter(x => x.name.includes('/api/printer/live/disk.png')).length, e.length];")
+        print(f"\ndashboard while printing: {n_disk / window_s:.2f} disk.png/s, {n_all / window_s:.2f} requests/s")
+        assert 1 <= n_disk <= 2 * window_s + 1, n_disk
+
         # pause, resume
         wait_for(lambda: d.find_element("id", "btn-pause").is_enabled(), what="pause enabled")
         d.find_element("id", "btn-pause").click()
@@ -354,3 +372,20 @@ def _print_from_the_browser(d, stack, stl, tmp_path):
         d.find_element("id", "btn-logout").click()
         wait_for(lambda: visible(d, "login"), what="login after logout")
         assert d.execute_script("return sessionStorage.getItem('helixhost.api_key')") is None
+
+
+def test_reconnects_after_the_daemon_restarts(stack):
+    """The daemon goes away: a visible 'disconnected' banner; it comes back: live again, without a reload."""
+    with chromium() as d:
+        _login(d, stack.url)
+        wait_for(lambda: d.execute_script("return window.helixDashboard.wsOpen"), timeout=15, what="WebSocket open")
+        stack.stop_daemon()
+        banner = wait_for(lambda: visible(d, "ws-banner") and text(d, "ws-banner"), timeout=15, what="disconnected banner")
+        assert "Disconnected" in banner and "Reconnecting" in banner, banner
+        assert text(d, "conn") == "disconnected"
+        screenshot(d, "e2e_disconnected")
+        stack.start_daemon()
+        wait_for(lambda: d.execute_script("return window.helixDashboard.wsOpen"), timeout=30, what="reconnected")
+        wait_for(lambda: not visible(d, "ws-banner"), what="banner gone")
+        assert text(d, "conn") == "live"
+        assert visible(d, "app"), "still logged in after the reconnect"

@@ -30,12 +30,12 @@
     key: null,
     status: null,             // latest status dict
     statusAt: 0,              // performance.now() of it
-    prevPos: null,            // {pos, t} continuous arm position (turns) of the previous status
-    rate: 0,                  // turns per wall second, measured from status samples
+    prevAng: null,            // {a, t}: arm angle (deg) of the previous full status and when it came
+    rate: 0,                  // arm turns per wall second used to turn the arm between status samples
     machine: {},              // lines_per_rev, r_min_mm, r_max_mm, phi0_deg, name (where the daemon says)
     uploadLimitBytes: null,
     ws: null, wsAttempt: 0, wsTimer: null, wsWanted: false, wsOpen: false,
-    liveTimer: null, liveBusy: false, disk: null, strip: null, liveRev: null,
+    liveTimer: null, liveBusy: false, liveFast: false, disk: null, strip: null, liveRev: null,
     jobsSig: '', jobsTimer: null, jobsRefreshTimer: null, previews: new Map(),
     historySig: '',
     bannerMsg: '', bannerDismissed: '',
@@ -94,6 +94,7 @@
   }
 
   function setText(id, text) { const e = $(id); if (e && e.textContent !== text) e.textContent = text; }
+  function text(id) { const e = $(id); return e ? e.textContent : ''; }
 
   function refusalMessage(status) {
     return `The daemon refused this API key (${status}). Find the key in <data_dir>/api_key or the server.api_key setting.`;
@@ -302,28 +303,25 @@
     return !!st && !IDLE_STATES.has(String(st.state || '').toLowerCase());
   }
 
-  function armPosition(st) {
-    // Continuous arm position in turns from the revolution count and the angle within it.
-    const rev = num(st.revolution), ang = num(st.angle_deg);
-    if (ang === null) return null;
-    const phi0 = num(S.machine.phi0_deg) || 0;
-    const frac = ((((ang - phi0) / 360) % 1) + 1) % 1;
-    return (rev === null ? 0 : rev) + frac;
-  }
-
-  function onStatus(st) {
+  function onStatus(st, partial) {
+    // partial: a merged progress/state event; it carries no fresh arm angle, so the timing is left alone.
     const now = performance.now();
     absorbInfo(st);
-    const pos = armPosition(st);
-    if (pos !== null && S.prevPos && now > S.prevPos.t) {
-      const dt = (now - S.prevPos.t) / 1000;
-      let r = (pos - S.prevPos.pos) / dt;
-      // A jump in the revolution count (new job, re-sync) is not motion: fall back to the reported speed.
-      if (!(r >= 0 && r < 200) || dt > 3) r = Math.max(0, num(st.speed_rps) || 0);
-      S.rate = dt < 0.05 ? S.rate : r;
+    if (!partial) {
+      const ang = num(st.angle_deg);
+      if (ang !== null && S.prevAng && now - S.prevAng.t > 50) {
+        const dt = (now - S.prevAng.t) / 1000;
+        const dturn = ((((ang - S.prevAng.a) / 360) % 1) + 1) % 1;    // forward motion since the last sample
+        const measured = dt < 2 ? dturn / dt : 0;
+        const v = Math.abs(num(st.speed_rps) || 0);
+        // The drive's speed is the truth at time scale 1; a simulator running faster than real time shows
+        // up as samples moving faster than the reported speed, and then the samples win.
+        S.rate = v > 0 ? (measured > 1.5 * v ? measured : v) : 0;
+      }
+      if (ang !== null) S.prevAng = { a: ang, t: now };
+      S.statusAt = now;
     }
-    if (pos !== null) S.prevPos = { pos, t: now };
-    S.status = st; S.statusAt = now;
+    S.status = st;
     renderStatus(st);
   }
 
@@ -337,7 +335,9 @@
     document.body.dataset.state = sl;
 
     const rev = num(st.revolution), tot = num(st.revolutions_total);
-    setText('revolution', rev === null ? '—' : (tot === null ? String(rev) : `${rev} / ${tot}`));
+    // the daemon counts revolutions of the job from 0; operators count layers from 1 (as OctoPrint does)
+    const shownRev = rev === null ? null : (st.job_id !== null && st.job_id !== undefined && tot ? Math.min(tot, rev + 1) : rev);
+    setText('revolution', rev === null ? '—' : (tot ? `${shownRev} / ${tot}` : String(shownRev)));
     setText('z', fmt(st.z_mm, 3, ' mm'));
     setText('angle', fmt(st.angle_deg, 1, '°'));
     setText('speed', num(st.speed_rps) === null ? '—' : `${st.speed_rps.toFixed(3)} rev/s`);
@@ -399,6 +399,11 @@
     else if (isActive(st) && link.connected === false) problem = 'The inkjet driver link is down: check the cable to the driver board. ' + msg;
     if (problem && problem !== S.bannerDismissed) showError(problem);
     else if (!problem && S.bannerMsg && S.bannerMsg.startsWith('The drive reports')) clearError();
+
+    // live pictures: switch to the fast refresh as soon as a print becomes active
+    const act = isActive(st);
+    if (act && !S.liveFast && S.key && !S.liveBusy) scheduleLive(0);
+    S.liveFast = act;
 
     // controls
     const hasJob = st.job_id !== null && st.job_id !== undefined;
@@ -477,13 +482,13 @@
       // between status messages: merge the moving fields into the last status
       if (S.status) {
         const st = Object.assign({}, S.status);
-        for (const k of ['progress', 'line', 'revolution', 'speed_rps', 'buffer_fill']) if (msg[k] !== undefined) st[k] = msg[k];
-        onStatus(st);
+        for (const k of ['progress', 'buffer_fill']) if (msg[k] !== undefined) st[k] = msg[k];
+        onStatus(st, true);
       }
       return;
     }
     if (type === 'state') {
-      if (S.status) onStatus(Object.assign({}, S.status, { state: msg.state, message: msg.message || '' }));
+      if (S.status) onStatus(Object.assign({}, S.status, { state: msg.state, message: msg.message || '' }), true);
       scheduleJobsRefresh();
       return;
     }
@@ -582,7 +587,8 @@
     const busy = isActive(S.status);
     const items = jobs.map((j) => {
       const state = String(j.state || '');
-      const img = el('img', { alt: 'preview of ' + jobName(j), class: 'preview', 'data-job': j.id });
+      const img = el('img', { alt: 'preview of ' + jobName(j), class: 'preview', 'data-job': j.id,
+        title: 'preview: click to enlarge', onclick: (ev) => ev.currentTarget.classList.toggle('big') });
       loadPreview(j.id, img);
       const actions = el('div', { class: 'jactions' });
       if (state === 'queued' || state === 'interrupted' || state === 'failed') {
@@ -613,7 +619,7 @@
         el('div', { class: 'info' },
           el('div', { class: 'jname', text: `#${j.id} ${jobName(j)}` }),
           el('div', { class: 'jmeta', text: meta.join(' · ') }),
-          j.message ? el('div', { class: 'jmeta', text: String(j.message) }) : null),
+          j.message ? el('div', { class: 'jmeta jmsg', title: String(j.message), text: String(j.message) }) : null),
         actions);
     });
     list.replaceChildren(...items);
@@ -831,8 +837,8 @@
     if (!st || num(st.angle_deg) === null) return null;
     let deg = st.angle_deg;
     if (String(st.state).toLowerCase() === 'printing' && S.rate > 0) {
-      // between status samples, turn the arm at the measured rate (at most 1 s past the last sample)
-      const dt = Math.min(1.0, (performance.now() - S.statusAt) / 1000);
+      // between status samples, turn the arm at the measured rate (at most 0.75 s past the last sample)
+      const dt = Math.min(0.75, (performance.now() - S.statusAt) / 1000);
       deg += S.rate * 360 * dt;
     }
     return ((deg % 360) + 360) % 360;
@@ -905,7 +911,8 @@
     drawStrip(frac);
     const line = st && num(st.line) !== null ? (L ? `${st.line % L} of ${L}` : String(st.line)) : '—';
     setText('strip-line', line);
-    setText('live-rev', st && num(st.revolution) !== null ? `revolution ${st.revolution}` : '');
+    setText('live-rev', st && num(st.revolution) !== null && st.job_id !== null && st.job_id !== undefined
+      ? `revolution ${text('revolution')}` : '');
     $('strip-canvas').dataset.frac = frac === null ? '' : frac.toFixed(4);
   }
 
