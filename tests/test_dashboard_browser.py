@@ -374,6 +374,35 @@ def _print_from_the_browser(d, stack, stl, tmp_path):
         assert d.execute_script("return sessionStorage.getItem('helixhost.api_key')") is None
 
 
+def test_emergency_stop_and_reset(stack):
+    """E-STOP asks first, stops the print, says so in the banner; Reset makes the printer ready again."""
+    job = stack.api("POST", "/api/jobs", {"file": "builtin:propeller", "name": "estop-propeller"})["job"]
+    with chromium() as d:
+        _login(d, stack.url)
+        wait_for(lambda: d.execute_script("return window.helixDashboard.wsOpen"), timeout=15, what="WebSocket open")
+        btn = wait_for(lambda: d.find_elements("css selector", f'#job-list li[data-job-id="{job["id"]}"] [data-action=start]'),
+                       timeout=15, what="propeller job listed")[0]
+        wait_for(lambda: btn.is_enabled(), timeout=15, what="start enabled (printer idle)")
+        btn.click()
+        wait_for(lambda: _status(d).get("state") == "printing", timeout=90, what="printing the propeller")
+        d.find_element("id", "btn-estop").click()
+        wait_for(lambda: d.execute_script("return document.getElementById('confirm-dialog').open"), what="confirm")
+        assert "EMERGENCY" in text(d, "confirm-title")
+        screenshot(d, "e2e_estop_confirm")
+        d.find_element("id", "confirm-ok").click()
+        wait_for(lambda: _status(d).get("state") == "estop", timeout=30, what="estop state")
+        assert visible(d, "error-banner")
+        wait_for(lambda: visible(d, "btn-reset"), what="reset button")
+        assert d.find_element("id", "btn-abort").get_attribute("disabled") is not None
+        screenshot(d, "e2e_estop")
+        d.find_element("id", "btn-reset").click()
+        _confirm(d)
+        wait_for(lambda: _status(d).get("state") == "idle", timeout=30, what="idle after reset")
+        wait_for(lambda: not visible(d, "btn-reset"), what="reset button hidden")
+        job_after = stack.api("GET", f"/api/jobs/{job['id']}")["job"]
+        assert job_after["state"] in ("aborted", "failed", "interrupted"), job_after
+
+
 def test_reconnects_after_the_daemon_restarts(stack):
     """The daemon goes away: a visible 'disconnected' banner; it comes back: live again, without a reload."""
     with chromium() as d:

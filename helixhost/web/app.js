@@ -23,6 +23,7 @@
   const TERMINAL = new Set(['completed', 'aborted', 'failed', 'cancelled']);
   const IDLE_STATES = new Set(['idle', 'ready', 'disconnected', 'offline', 'completed', 'aborted', 'failed', 'unavailable',
     'estop', 'emergency_stop', 'error', 'fault', 'stopped', 'unknown', '']);
+  const RESETTABLE = new Set(['estop', 'error', 'fault', 'emergency_stop']);
   const BAD_STATES = new Set(['error', 'fault', 'failed', 'estop', 'emergency_stop', 'unavailable']);
 
   const $ = (id) => document.getElementById(id);
@@ -410,6 +411,7 @@
     $('btn-pause').disabled = !(hasJob && sl === 'printing');
     $('btn-resume').disabled = !(hasJob && sl === 'paused');
     $('btn-abort').disabled = !(hasJob && isActive(st));
+    $('btn-reset').hidden = !RESETTABLE.has(sl);
     highlightCurrentJob();
   }
 
@@ -690,6 +692,23 @@
       showError('Emergency stop sent. Check the machine, clear the cause, then start a new job.');
     } catch (e) {
       showError('The emergency stop request failed: ' + e.message + ' Use the machine\'s hardware stop button NOW.');
+    }
+  });
+
+  $('btn-reset').addEventListener('click', async () => {
+    const ok = await confirmAction('Reset the printer?',
+      'This clears a drive fault and makes the printer ready again. Check the machine first: the arm must be free ' +
+      'to turn and the cause of the stop fixed.', 'Reset');
+    if (!ok) return;
+    $('btn-reset').disabled = true;
+    try {
+      const r = await api('POST', '/api/printer/reset');
+      clearError();
+      if (r && r.status) onStatus(r.status);
+    } catch (e) {
+      showError('The reset failed: ' + e.message);
+    } finally {
+      $('btn-reset').disabled = false;
     }
   });
 
