@@ -1,0 +1,395 @@
+"""Revolutions made ready ahead of the arm, in worker processes.
+
+The streaming event loop of :mod:`helixhost.printer` must never block, so everything
+CPU-heavy for a revolution runs here, in worker processes started once per job:
+
+    slicer.runs(n) -> FiringPlanner drop levels (chunks of lines) -> encode_line_blocks
+
+Each worker is initialised once with the model (a path the job store holds, or a
+``trimesh.Trimesh`` in machine coordinates) and the machine profile; then
+``produce(n, from_line)`` returns a :class:`RevolutionData`: the encoded, ready-to-send
+LineBlocks of revolution ``n`` from absolute line ``from_line`` on (the whole revolution
+by default; resume uses a later line), plus small extras: a downscaled preview of the
+drop levels for the live picture and counts.  With a record dir the worker also writes
+``sliced/rev_NNNNN.png`` (the drop levels the host sends, the format the simulated
+driver writes to ``printed/``).
+
+:class:`RevolutionPipeline` keeps at most ``lookahead_revs`` revolutions in flight or
+waiting, hands them over strictly in order and reports how many lines are encoded and
+waiting (the printer's lookahead).
+
+Test-only: ``worker_delay_s`` (or the environment variable
+``HELIXHOST_TEST_WORKER_DELAY_S``, read in the worker) sleeps that many wall seconds per
+revolution, to starve the printer of data on purpose.
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import concurrent.futures
+import math
+import multiprocessing
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .machine import Machine
+
+#: preview size (nozzle rows, line columns) of the live picture; max-pooled levels
+PREVIEW_ROWS = 128
+PREVIEW_COLS = 720
+
+
+class PipelineError(RuntimeError):
+    """A worker failed to prepare a revolution; the message says which and why."""
+
+
+@dataclass
+class JobInfo:
+    """What the host needs to know about a job before streaming it."""
+    revolutions: range
+    lines_per_rev: int
+    num_nozzles: int
+    bits_per_pixel: int
+    bounds_mm: list            # [[xmin, ymin, zmin], [xmax, ymax, zmax]] of the sliced mesh
+
+    @property
+    def first_line(self) -> int:
+        """First absolute line of the job."""
+        return self.revolutions.start * self.lines_per_rev
+
+    @property
+    def last_line(self) -> int:
+        """Last absolute line of the job (inclusive)."""
+        return self.revolutions.stop * self.lines_per_rev - 1
+
+    @property
+    def total_lines(self) -> int:
+        return len(self.revolutions) * self.lines_per_rev
+
+
+@dataclass
+class RevolutionData:
+    """One revolution, ready to send.
+
+    ``blocks``: encoded LineBlocks covering absolute lines ``first_line`` .. ``end_line - 1``
+    in order; ``preview``: uint8 (PREVIEW_ROWS', PREVIEW_COLS') max-pooled drop levels of the
+    whole revolution, row 0 = outermost nozzle, column = line group; ``drops``: drops fired in
+    the sent lines; ``lines_with_drops``; ``encoded_bytes`` (sum of the blocks' payload sizes
+    where known); ``cpu_s``: worker CPU seconds spent on it.
+    """
+    n: int
+    first_line: int
+    end_line: int
+    blocks: list
+    preview: np.ndarray
+    drops: int = 0
+    lines_with_drops: int = 0
+    encoded_bytes: int = 0
+    cpu_s: float = 0.0
+    wall_s: float = 0.0
+
+    @property
+    def lines(self) -> int:
+        return self.end_line - self.first_line
+
+
+# ---------------------------------------------------------------------------- worker side
+_W: dict = {}
+
+
+def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_s: float,
+                 units: str | None = None) -> None:
+    """Runs once in each worker process: build the slicer and the firing planner for the job."""
+    from .slicer import HelixSlicer
+    machine = Machine.from_dict(machine_dict, source=machine_dict.get("name", "<machine>"))
+    _W.clear()
+    _W["machine"] = machine
+    _W["model"] = model
+    _W["chunk_lines"] = int(chunk_lines)
+    _W["record_dir"] = Path(record_dir) if record_dir else None
+    env = os.environ.get("HELIXHOST_TEST_WORKER_DELAY_S")
+    _W["delay_s"] = float(env) if env else float(delay_s)
+    try:
+        if isinstance(model, str):
+            from .model import prepare
+            model = prepare(model, machine, **({"units": units} if units else {})).mesh
+        _W["mesh"] = model
+        _W["slicer"] = HelixSlicer(model, machine)
+        rd = _W["record_dir"]
+        if rd is not None and not (rd / "model.stl").exists():
+            tmp = rd / f"model.{os.getpid()}.stl"
+            model.export(tmp)
+            os.replace(tmp, rd / "model.stl")
+    except Exception as e:      # reported by the first call instead of a broken pool
+        _W["error"] = f"{type(e).__name__}: {e}"
+
+
+def _slicer():
+    if "error" in _W:
+        raise PipelineError(f"the model cannot be sliced: {_W['error']}")
+    return _W["slicer"]
+
+
+def _worker_info() -> JobInfo:
+    s = _slicer()
+    m = _W["machine"]
+    b = np.asarray(_W["mesh"].bounds, dtype=float)
+    return JobInfo(revolutions=s.revolutions, lines_per_rev=m.lines_per_rev, num_nozzles=m.num_nozzles,
+                   bits_per_pixel=m.bits_per_pixel, bounds_mm=b.tolist())
+
+
+def _pool_edges(total: int, parts: int) -> np.ndarray:
+    """Start indices of ``min(parts, total)`` nearly equal groups of ``range(total)``."""
+    parts = max(1, min(parts, total))
+    return (np.arange(parts) * total) // parts
+
+
+def levels_to_image(levels: np.ndarray, bits_per_pixel: int) -> np.ndarray:
+    """Drop levels uint8 (L, N) -> greyscale image uint8 (N, L): x = line k, y = 0 at the outermost
+    nozzle (row N-1-j), level 0 white, the highest level black, linear in between."""
+    top = (1 << bits_per_pixel) - 1
+    img = 255 - (levels.astype(np.uint16) * 255 // top).astype(np.uint8)
+    return np.ascontiguousarray(img.T[::-1])
+
+
+def image_to_levels(img: np.ndarray, bits_per_pixel: int) -> np.ndarray:
+    """Inverse of :func:`levels_to_image`: image uint8 (N, L) -> levels uint8 (L, N)."""
+    top = (1 << bits_per_pixel) - 1
+    lv = np.rint((255 - img.astype(np.float32)) * top / 255.0).astype(np.uint8)
+    return np.ascontiguousarray(lv[::-1].T)
+
+
+def _block_size(b) -> int:
+    nb = getattr(b, "nbytes", None)
+    if isinstance(nb, int):
+        return nb
+    for name in ("data",):
+        v = getattr(b, name, None)
+        if isinstance(v, (bytes, bytearray, memoryview)):
+            return len(v)
+    return 0
+
+
+def _worker_produce(n: int, from_line: int | None) -> RevolutionData:
+    """Revolution ``n`` from absolute line ``from_line`` (None = its first line)."""
+    from .datapath import FiringPlanner
+    from .protocol import encode_line_blocks
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    s = _slicer()
+    m: Machine = _W["machine"]
+    L, N, bpp = m.lines_per_rev, m.num_nozzles, m.bits_per_pixel
+    base = n * L
+    k_from = 0 if from_line is None else int(from_line) - base
+    if not 0 <= k_from < L:
+        raise PipelineError(f"line {from_line} is not in revolution {n} (lines {base}..{base + L - 1})")
+    planner = _W.get("planner")
+    if planner is None:
+        planner = _W["planner"] = FiringPlanner(m)
+    rows = _pool_edges(N, PREVIEW_ROWS)
+    cols_n = min(PREVIEW_COLS, L)
+    preview = np.zeros((len(rows), cols_n), dtype=np.uint8)
+    record = _W["record_dir"]
+    full = np.zeros((L, N), dtype=np.uint8) if record is not None else None
+    blocks: list = []
+    drops = 0
+    lines_with = 0
+    for k0, lv in planner.revolution(s, n, chunk_lines=_W["chunk_lines"]):
+        lv = np.asarray(lv, dtype=np.uint8)
+        cnt = lv.shape[0]
+        if full is not None:
+            full[k0:k0 + cnt] = lv
+        # preview: max over nozzle groups, then over line groups (columns = k * cols_n // L)
+        if lv.any():
+            g = np.maximum.reduceat(lv, rows, axis=1)                    # (cnt, rows)
+            col = (np.arange(k0, k0 + cnt) * cols_n) // L
+            starts = np.flatnonzero(np.r_[True, col[1:] != col[:-1]])
+            pooled = np.maximum.reduceat(g, starts, axis=0)              # (ncols, rows)
+            np.maximum.at(preview.T, col[starts], pooled)
+        # encode only the lines to send
+        if k0 + cnt <= k_from:
+            continue
+        cut = max(0, k_from - k0)
+        part = lv[cut:]
+        nz = np.count_nonzero(part, axis=1)
+        drops += int(nz.sum())
+        lines_with += int(np.count_nonzero(nz))
+        blocks.extend(encode_line_blocks(base + k0 + cut, part, bpp))
+    # the preview is flipped so row 0 is the outermost nozzle group, as the flattened images
+    preview = np.ascontiguousarray(preview[::-1])
+    if record is not None:
+        path = record / "sliced" / f"rev_{n:05d}.png"
+        if not path.exists():
+            from PIL import Image
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp.png")
+            Image.fromarray(levels_to_image(full, bpp), mode="L").save(tmp)
+            os.replace(tmp, path)
+    delay = _W["delay_s"]
+    if delay > 0:
+        time.sleep(delay)
+    return RevolutionData(n=n, first_line=base + k_from, end_line=base + L, blocks=blocks, preview=preview,
+                          drops=drops, lines_with_drops=lines_with,
+                          encoded_bytes=sum(_block_size(b) for b in blocks),
+                          cpu_s=time.process_time() - t_cpu, wall_s=time.perf_counter() - t_wall)
+
+
+def _worker_cpu() -> float:
+    """CPU seconds this worker process has used (user + system)."""
+    t = os.times()
+    return t.user + t.system
+
+
+# ---------------------------------------------------------------------------- host side
+class RevolutionPipeline:
+    """Worker processes that slice, fire and encode revolutions ahead of the arm.
+
+    ``model``: a mesh/job path or a ``trimesh.Trimesh`` in machine coordinates; ``machine``: a
+    :class:`Machine`; ``workers``: processes; ``lookahead_revs``: revolutions in flight or waiting
+    (bounded: memory and wasted work on abort); ``record_dir``: write ``sliced/rev_NNNNN.png``.
+
+    Use from one asyncio task::
+
+        pipe = RevolutionPipeline(path, machine, workers=2, lookahead_revs=4)
+        info = await pipe.start()                 # JobInfo (revolutions, first/last line)
+        pipe.seek(info.first_line)                # where to stream from
+        while (rev := await pipe.next()) is not None:
+            for block in rev.blocks: ...
+        pipe.close()
+    """
+
+    def __init__(self, model, machine: Machine, *, workers: int = 2, lookahead_revs: int = 4,
+                 record_dir: str | os.PathLike | None = None, chunk_lines: int = 2048,
+                 worker_delay_s: float = 0.0, mp_context: str = "spawn", units: str | None = None):
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        if lookahead_revs < 1:
+            raise ValueError(f"lookahead_revs must be >= 1, got {lookahead_revs}")
+        self.model = os.fspath(model) if isinstance(model, (str, os.PathLike)) else model
+        self.machine = machine
+        self.workers = int(workers)
+        self.lookahead_revs = int(lookahead_revs)
+        self.record_dir = os.fspath(record_dir) if record_dir else None
+        self.chunk_lines = int(chunk_lines)
+        self.worker_delay_s = float(worker_delay_s)
+        self.units = units
+        self._ctx = multiprocessing.get_context(mp_context)
+        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self.info: JobInfo | None = None
+        self._queue: collections.deque = collections.deque()   # (n, from_line, future)
+        self._next_rev = 0
+        self._from_line: int | None = None
+        self.revs_done = 0
+        self.worker_cpu_s = 0.0
+        self.worker_wall_s = 0.0
+
+    async def start(self) -> JobInfo:
+        """Start the workers (once per job) and learn the job's revolutions."""
+        if self.record_dir:
+            Path(self.record_dir, "sliced").mkdir(parents=True, exist_ok=True)
+        self._pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=self._ctx, initializer=_worker_init,
+            initargs=(self.model, self.machine.to_dict(), self.record_dir, self.chunk_lines,
+                      self.worker_delay_s, self.units))
+        loop = asyncio.get_running_loop()
+        try:
+            self.info = await loop.run_in_executor(self._pool, _worker_info)
+        except concurrent.futures.process.BrokenProcessPool as e:
+            raise PipelineError(f"the slicing workers died while starting: {e}") from None
+        # warm the other workers (imports, slicer set-up) before the clock starts
+        await asyncio.gather(*(loop.run_in_executor(self._pool, _worker_cpu) for _ in range(self.workers)))
+        return self.info
+
+    def seek(self, abs_line: int) -> None:
+        """Stream from absolute line ``abs_line`` on: drops everything queued, refills from there."""
+        info = self._require_info()
+        if not info.first_line <= abs_line <= info.last_line + 1:
+            raise PipelineError(f"line {abs_line} is outside the job (lines {info.first_line}..{info.last_line})")
+        for _, _, fut in self._queue:
+            fut.cancel()
+        self._queue.clear()
+        L = info.lines_per_rev
+        self._next_rev = abs_line // L
+        self._from_line = abs_line if abs_line % L else None
+        self._fill()
+
+    def _require_info(self) -> JobInfo:
+        if self.info is None or self._pool is None:
+            raise PipelineError("pipeline not started: await start() first")
+        return self.info
+
+    def _fill(self) -> None:
+        info = self._require_info()
+        while len(self._queue) < self.lookahead_revs and self._next_rev < info.revolutions.stop:
+            n, fl = self._next_rev, self._from_line
+            self._queue.append((n, fl, self._pool.submit(_worker_produce, n, fl)))
+            self._next_rev += 1
+            self._from_line = None
+
+    @property
+    def exhausted(self) -> bool:
+        """True when every revolution up to the end of the job has been handed out."""
+        return not self._queue and self.info is not None and self._next_rev >= self.info.revolutions.stop
+
+    def ready_lines(self) -> int:
+        """Lines encoded and waiting (finished, not yet handed out), counted in order from the head
+        of the queue: a finished revolution behind an unfinished one cannot be sent yet."""
+        L = self.info.lines_per_rev if self.info else 0
+        total = 0
+        for n, fl, fut in self._queue:
+            if not fut.done():
+                break
+            total += (n + 1) * L - (fl if fl is not None else n * L)
+        return total
+
+    def queued_lines(self) -> int:
+        """Lines in flight or waiting in the pipeline."""
+        L = self.info.lines_per_rev if self.info else 0
+        return sum((n + 1) * L - (fl if fl is not None else n * L) for n, fl, _ in self._queue)
+
+    def head_ready(self) -> bool:
+        return bool(self._queue) and self._queue[0][2].done()
+
+    async def next(self) -> RevolutionData | None:
+        """The next revolution in order (waits for its worker), or None at the end of the job."""
+        self._fill()
+        if not self._queue:
+            return None
+        n, fl, fut = self._queue[0]
+        try:
+            rev = await asyncio.wrap_future(fut)
+        except concurrent.futures.process.BrokenProcessPool as e:
+            raise PipelineError(f"a slicing worker died preparing revolution {n}: {e}") from None
+        except PipelineError:
+            raise
+        except Exception as e:
+            raise PipelineError(f"preparing revolution {n} failed: {type(e).__name__}: {e}") from e
+        self._queue.popleft()
+        self.revs_done += 1
+        self.worker_cpu_s += rev.cpu_s
+        self.worker_wall_s += rev.wall_s
+        self._fill()
+        return rev
+
+    def worker_pids(self) -> list[int]:
+        procs = getattr(self._pool, "_processes", None) or {}
+        return list(procs)
+
+    def close(self) -> None:
+        """Stop the workers; pending revolutions are dropped."""
+        for _, _, fut in self._queue:
+            fut.cancel()
+        self._queue.clear()
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+    async def aclose(self) -> None:
+        """Stop the workers and wait for them to exit (off the event loop)."""
+        pool = self._pool
+        self.close()
+        if pool is not None:
+            await asyncio.get_running_loop().run_in_executor(None, pool.shutdown, True)
