@@ -248,6 +248,7 @@
     connectWs();
     scheduleLive(0);
     S.jobsTimer = setInterval(() => { if (!document.hidden) { refreshJobs(); } }, JOBS_POLL_MS);
+    S.staleTimer = setInterval(checkStale, 1000);
     if (!S.rafId) S.rafId = requestAnimationFrame(frame);
   }
 
@@ -255,6 +256,7 @@
     S.wsWanted = false;
     if (S.ws) { try { S.ws.close(1000, 'logout'); } catch (_) { /* already closed */ } S.ws = null; }
     clearTimeout(S.wsTimer); clearTimeout(S.liveTimer); clearInterval(S.jobsTimer); clearTimeout(S.jobsRefreshTimer);
+    clearInterval(S.staleTimer);
     setWsBanner('');
     setConn(false, 'offline');
     for (const u of S.previews.values()) if (u) URL.revokeObjectURL(u);
@@ -413,6 +415,20 @@
     $('btn-abort').disabled = !(hasJob && isActive(st));
     $('btn-reset').hidden = !RESETTABLE.has(sl);
     highlightCurrentJob();
+  }
+
+  function checkStale() {
+    // An open socket that stopped carrying status means a stuck or overloaded daemon: say so.
+    if (!S.wsOpen || !S.statusAt) return;
+    const age = performance.now() - S.statusAt;
+    if (age > STATUS_STALE_MS) {
+      setWsBanner(`No status from the daemon for ${Math.round(age / 1000)} s: the values shown are not live. ` +
+        'The controller PC may be overloaded; check its log (below) and its CPU load.');
+      S.staleShown = true;
+    } else if (S.staleShown) {
+      setWsBanner('');
+      S.staleShown = false;
+    }
   }
 
   // ------------------------------------------------------------ websocket
