@@ -171,6 +171,11 @@ class InkjetLink:
         if P.OVERHEAD + block.nbytes > self.max_payload + P.OVERHEAD:
             raise LinkError(f"line block at line {block.first_line} is {block.nbytes} bytes, more than the driver's "
                             f"frame limit {self.max_payload}; encode with max_payload <= {self.max_payload}")
+        if self.info and (block.count > self.info["buffer_lines"] or block.nbytes > self.info["buffer_bytes"]):
+            raise LinkError(f"line block at line {block.first_line} holds {block.count} lines / {block.nbytes} bytes, "
+                            f"more than the driver's whole buffer ({self.info['buffer_lines']} lines / "
+                            f"{self.info['buffer_bytes']} bytes): encode with max_lines <= "
+                            f"{self.info['buffer_lines'] // 4}")
         await self._reliable(block, wait_ack=False)
 
     async def stop_at(self, abs_line: int) -> None:

@@ -423,7 +423,7 @@ class FrameDecoder:
             self._feed(data, out)
         except Exception:     # defensive: a decoder bug must never kill a link; drop the buffer
             self.stats["skipped"] += len(self._buf)
-            self._buf.clear()
+            self._buf = bytearray()
         return out
 
     def _feed(self, data, out: list) -> None:
@@ -446,7 +446,7 @@ class FrameDecoder:
             if n - i < HEADER_LEN:
                 break
             typ, flags, seq, ack, ln, hcrc = struct.unpack_from("<BBHHHH", buf, i + 2)
-            if zlib.crc32(memoryview(buf)[i + 2:i + 10]) & 0xFFFF != hcrc:
+            if zlib.crc32(buf[i + 2:i + 10]) & 0xFFFF != hcrc:
                 st["header_errors"] += 1
                 st["skipped"] += 1
                 pos = i + 1
@@ -459,15 +459,15 @@ class FrameDecoder:
             end = i + HEADER_LEN + ln + TRAILER_LEN
             if n < end:
                 break
-            mv = memoryview(buf)
             (crc,) = _CRC.unpack_from(buf, end - 4)
-            if zlib.crc32(mv[i + 2:end - 4]) != crc:
+            with memoryview(buf) as mv:
+                good = zlib.crc32(mv[i + 2:end - 4]) == crc
+                payload = bytes(mv[i + HEADER_LEN:end - 4]) if good else b""
+            if not good:
                 st["crc_errors"] += 1
                 st["skipped"] += 1
                 pos = i + 1
                 continue
-            payload = bytes(mv[i + HEADER_LEN:end - 4])
-            mv.release()
             pos = end
             st["frames"] += 1
             out.append(self._message(typ, flags, seq, ack, payload))

@@ -177,6 +177,7 @@ class InkjetSim:
         self._segs: deque = deque()        # [first_line, levels (count, N), nbytes]
         self._buf_lines = 0
         self._buf_bytes = 0
+        self._rep_lines = self._rep_bytes = 0
         # counters
         self.underruns = 0
         self.lines_fired = 0
@@ -515,6 +516,10 @@ class InkjetSim:
         upto = min(limit, self.buffered_end - 1)
         if upto >= nl:
             self._emit(nl, upto)
+            # credits grew a lot since the last report: tell the host now (fewer credit stalls)
+            if self._buf_lines <= self._rep_lines - self.buffer_lines // 8 or \
+                    self._buf_bytes <= self._rep_bytes - self.buffer_bytes // 8:
+                self._tx_pending_status = True
         if self.next_line > job.last_line:
             self.state = P.State.DONE
             self._finish_record()
@@ -603,6 +608,7 @@ class InkjetSim:
 
     # ------------------------------------------------------------------ reports
     def _status_msg(self) -> P.Status:
+        self._rep_lines, self._rep_bytes = self._buf_lines, self._buf_bytes
         return P.Status(state=self.state, flags=P.Status.FLAG_NAK if self._nak else 0, faults=self.faults,
                         job_id=self.job.job_id if self.job else 0, last_fired=self.last_fired,
                         next_line=self.next_line, buffered_end=self.buffered_end, stop_line=self.stop_line,
@@ -615,7 +621,7 @@ class InkjetSim:
     def status(self) -> dict:
         """JSON-able snapshot of the board."""
         st = self._status_msg().as_dict()
-        st.update(job=self.job.job_id if self.job else None, buffered=self._buf_lines,
+        st.update(ack=self._expected, job=self.job.job_id if self.job else None, buffered=self._buf_lines,
                   bytes_rx=self.bytes_rx, bytes_tx=self.bytes_tx, frames_rx=self.frames_rx,
                   decoder=dict(self._dec.stats), connected=self._conn is not None,
                   connections=self.connections, errors=[list(e) for e in self.errors_sent[-10:]],
