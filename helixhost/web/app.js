@@ -705,7 +705,7 @@
     if (!ok) return;
     try {
       await api('POST', '/api/printer/emergency_stop');
-      showError('Emergency stop sent. Check the machine, clear the cause, then start a new job.');
+      showError('Emergency stop sent. Check the machine and clear the cause, then press Reset printer (Machine card) before starting a job.');
     } catch (e) {
       showError('The emergency stop request failed: ' + e.message + ' Use the machine\'s hardware stop button NOW.');
     }
