@@ -1,0 +1,140 @@
+"""The simulated driver on its own: firing rules, record PNGs, pty transport, faults, byte-rate model."""
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from helixhost import protocol as P
+from helixhost.link import InkjetLink
+from helixsim.clock import SimClock, ConstantVelocityEncoder
+from helixsim.inkjet import InkjetSim
+
+pytestmark = pytest.mark.timeout(60)
+
+
+class Enc:
+    def __init__(self, clock, turns=-1.0, rps=0.0):
+        self.clock = clock
+        self.set(turns, rps)
+
+    def set(self, turns, rps):
+        self.t0, self.p0, self.v = self.clock.now(), turns, rps
+
+    def turns_at(self, t):
+        return self.p0 + self.v * (t - self.t0)
+
+
+async def test_record_png_per_revolution_and_backwards_fires_nothing(tmp_path):
+    clock = SimClock(1.0)
+    enc = Enc(clock)
+    L, N = 500, 40
+    sim = InkjetSim(clock, enc, record_dir=tmp_path, keep_levels=True)
+    port = await sim.serve_tcp("127.0.0.1", 0)
+    link = InkjetLink(f"socket://127.0.0.1:{port}")
+    try:
+        await link.open()
+        rng = np.random.default_rng(2)
+        lv = rng.integers(0, 4, (750, N)).astype(np.uint8)
+        await link.configure(1, N, 2, L, 0, 749)
+        for b in P.encode_line_blocks(0, lv[:300], 2):
+            await link.send_block(b)
+        await link.drain()
+        enc.set(-0.01, 2.0)                       # 1000 lines/s
+        await asyncio.sleep(0.2)
+        enc.set(enc.turns_at(clock.now()), -2.0)  # backwards: nothing may fire
+        await asyncio.sleep(0.02)                 # lines crossed before the reversal may still fire
+        before = sim.lines_fired
+        await asyncio.sleep(0.1)
+        assert sim.lines_fired == before and sim.state == P.State.ACTIVE
+        enc.set(enc.turns_at(clock.now()), 2.0)   # forward again: resumes at the head line only
+        for b in P.encode_line_blocks(300, lv[300:], 2):
+            await link.send_block(b)
+        await link.wait_status(lambda s: s.state == P.State.DONE, 10)
+        lines, fired = sim.fired_levels()
+        assert np.array_equal(lines, np.arange(750)) and np.array_equal(fired, lv)
+    finally:
+        await link.close()
+        await sim.close()
+    full = np.asarray(Image.open(tmp_path / "printed" / "rev_00000.png"))
+    part = np.asarray(Image.open(tmp_path / "printed" / "rev_00001.png"))
+    assert Image.open(tmp_path / "printed" / "rev_00000.png").mode == "L"
+    assert full.shape == (N, L)
+    exp = (255 - lv[:500].astype(int) * 255 // 3).T[::-1]
+    assert np.array_equal(full, exp)
+    assert np.array_equal(part[:, :250], (255 - lv[500:].astype(int) * 255 // 3).T[::-1])
+    assert (part[:, 250:] == 255).all()
+
+
+async def test_pty_transport_and_status_is_json():
+    clock = SimClock(1.0)
+    sim = InkjetSim(clock, ConstantVelocityEncoder(0.0))
+    path = sim.open_pty()
+    link = InkjetLink(path)
+    try:
+        info = await link.open()
+        assert info["firmware"].startswith("helixsim")
+        await link.configure(3, 16, 2, 100, 0, 9)
+        st = sim.status()
+        json.dumps(st)
+        assert st["job"] == 3 and st["state"] == "ACTIVE" and st["bytes_rx"] > 0
+    finally:
+        await link.close()
+        await sim.close()
+
+
+async def test_byte_rate_is_modelled_in_simulated_seconds():
+    """At 115200 baud (11.5 kB/s) 40 kB of line data cannot arrive in less than ~3.5 simulated seconds."""
+    clock = SimClock(1.0)
+    sim = InkjetSim(clock, ConstantVelocityEncoder(0.0, start_turns=-10), baudrate=115200)
+    port = await sim.serve_tcp("127.0.0.1", 0)
+    link = InkjetLink(f"socket://127.0.0.1:{port}", driver_timeout_s=5.0, rto_initial_s=3.0, rto_max_s=8.0)
+    try:
+        await link.open()
+        rng = np.random.default_rng(0)
+        lv = rng.integers(0, 4, (200, 800)).astype(np.uint8)        # ~40 kB, incompressible
+        await link.configure(1, 800, 2, 1000, 0, 199)
+        t0 = clock.now()
+        for b in P.encode_line_blocks(0, lv, 2):
+            await link.send_block(b)
+        await link.drain(30)
+        dt = clock.now() - t0
+        nbytes = sim.bytes_rx
+        assert dt >= 0.9 * 40_000 / 11_520 and nbytes > 40_000
+    finally:
+        await link.close()
+        await sim.close()
+
+
+async def test_mute_makes_the_host_see_the_driver_lost_and_drop_link_reconnects():
+    clock = SimClock(1.0)
+    sim = InkjetSim(clock, ConstantVelocityEncoder(0.0))
+    port = await sim.serve_tcp("127.0.0.1", 0)
+    link = InkjetLink(f"socket://127.0.0.1:{port}", driver_timeout_s=0.3)
+    events = []
+    link.add_listener(events.append)
+    try:
+        await link.open()
+        sim.inject("mute", duration_s=0.6)
+        await asyncio.sleep(0.5)
+        assert not link.connected and any(e["type"] == "driver_lost" for e in events)
+        await asyncio.sleep(0.4)
+        assert link.connected and any(e["type"] == "driver_back" for e in events)
+        sim.inject("drop_link")
+        t_end = time.monotonic() + 5
+        while sim.connections < 2 and time.monotonic() < t_end:
+            await asyncio.sleep(0.05)
+        assert sim.connections == 2
+        await link.wait_status(lambda s: True, 3)             # the driver answers on the new connection
+        await asyncio.sleep(0.05)
+        await link.configure(4, 16, 2, 100, 0, 9)             # works over the new connection
+        assert sim.job.job_id == 4
+        with pytest.raises(ValueError, match="unknown inkjet fault"):
+            sim.inject("explode")
+    finally:
+        await link.close()
+        await sim.close()
