@@ -728,9 +728,11 @@ class DriveClient:
             dt = (st.t_host - prev.t_host) * self.time_scale        # in the drive's seconds
             expect = 0.5 * (prev.velocity_rps + st.velocity_rps) * dt
             dev = (st.turns - prev.turns) - expect
-            # what ramps and answer-time jitter (10 ms at the higher of the two speeds) can explain
+            # what ramps and answer-time jitter can explain: the host stamps a sample when its last
+            # register arrives, so a busy host or link shifts it by tens of ms (50 ms allowed at the
+            # higher of the two speeds)
             allowed = (self.jump_tolerance_turns + self.map.max_accel_rps2 * dt * dt
-                       + 0.01 * max(abs(prev.velocity_rps), abs(st.velocity_rps)))
+                       + 0.05 * self.time_scale * max(abs(prev.velocity_rps), abs(st.velocity_rps)))
             if abs(dev) > allowed and self._expect_jump_until < time.monotonic():
                 self._emit("position_jump", f"the drive's position jumped by {dev:+.4f} turns between two polls "
                            f"({dt * 1e3:.1f} ms apart) beyond what its velocity explains; encoder glitch?",
