@@ -383,7 +383,8 @@ class Api:
     # -- server ----------------------------------------------------------------------------------
     async def version(self, request):
         return web.json_response({"server": "helixhost", "api": API_VERSION, "version": __version__,
-                                  "text": f"helixhost {__version__}"})
+                                  "text": f"helixhost {__version__}",
+                                  "upload_limit_mb": self.settings.server.upload_limit_mb})
 
     async def openapi(self, request):
         return web.json_response(openapi_spec())
@@ -865,7 +866,8 @@ class Api:
         sender = None
         try:
             await ws.send_json({"type": "hello", "server": "helixhost", "version": __version__,
-                                "api": API_VERSION, "status_hz": self.settings.server.status_hz})
+                                "api": API_VERSION, "status_hz": self.settings.server.status_hz,
+                                "upload_limit_mb": self.settings.server.upload_limit_mb})
             await ws.send_json({"type": "status", **self.printer_status()})
 
             async def pump():
