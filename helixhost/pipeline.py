@@ -119,6 +119,8 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
             model = prepare(model, machine, **({"units": units} if units else {})).mesh
         _W["mesh"] = model
         _W["slicer"] = HelixSlicer(model, machine)
+        from .datapath import FiringPlanner
+        _W["planner"] = FiringPlanner(machine)          # warm before the clock starts
         rd = _W["record_dir"]
         if rd is not None and not (rd / "model.stl").exists():
             tmp = rd / f"model.{os.getpid()}.stl"
@@ -349,6 +351,11 @@ class RevolutionPipeline:
         """Lines in flight or waiting in the pipeline."""
         L = self.info.lines_per_rev if self.info else 0
         return sum((n + 1) * L - (fl if fl is not None else n * L) for n, fl, _ in self._queue)
+
+    def full_and_ready(self) -> bool:
+        """Every revolution the lookahead allows (up to the end of the job) is encoded and waiting."""
+        self._fill()
+        return all(f.done() for _, _, f in self._queue)
 
     def head_ready(self) -> bool:
         return bool(self._queue) and self._queue[0][2].done()

@@ -1,0 +1,1161 @@
+"""One print, start to finish: synchronised streaming, pause/resume/abort, journal, recovery.
+
+:class:`PrintController` ties the inkjet driver link (:mod:`helixhost.link`), the lead-screw
+drive (:mod:`helixhost.motion`), the revolution pipeline (:mod:`helixhost.pipeline`, worker
+processes that slice, fire and encode revolutions ahead) and the job store together.
+
+A segment of printing (a new job, or a resume from the line after the last one fired):
+
+1. the drive is fault-reset and enabled; the arm is put a ramp distance before the first line
+   (backing up over lines already fired never fires them again: the driver fires a buffered
+   line only when the encoder crosses it moving forward, and only lines >= the configured start);
+2. the driver is configured for ``start_line .. last_line`` (this flushes its buffer) and its
+   buffer pre-filled with ``prefill_lines``;
+3. the arm ramps to print speed ``line_rate / L`` turns/s times a speed factor <= 1;
+4. a sender task streams encoded blocks (``send_block`` waits for credit, so the driver is never
+   overrun) while a monitor task, ten times a second: checks sync (the driver's last fired line
+   against ``floor(turns * L)`` of the drive, corrected for the age of both readings; beyond
+   ``sync_tolerance_lines`` the print stops and says so), adapts the speed factor from the
+   lookahead (buffered + encoded-and-waiting lines, in seconds of printing at the current speed:
+   below the low mark the arm slows BEFORE the buffer runs dry, above the high mark it speeds up
+   again), writes the journal (the driver's confirmed last fired line) and publishes progress;
+5. at the last line the arm stops and the job completes with a report.
+
+Pause: ``stop_at`` a line far enough ahead for the deceleration, decelerate, stand still, record
+the last fired line.  Resume: a new segment from ``last_fired + 1``.  Abort: driver abort + quick
+stop.  Emergency stop: both at once; the controller then refuses to print until :meth:`reset`.
+
+Recovery (:meth:`start`): a job left ``printing``/``paused`` in the store (the daemon died) is
+checked against the driver (job id, last fired line) and the drive (position, fault) and resumed
+from the driver's last fired line + 1, or stopped with the reason in the job's state
+(``interrupted``) where resuming would not be safe.
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import io
+import logging
+import math
+import os
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .machine import Machine
+from .pipeline import PipelineError, RevolutionData, RevolutionPipeline
+
+log = logging.getLogger("helixhost.printer")
+
+#: job states that mean "the machine was printing this job" (recovery looks for them)
+ACTIVE_JOB_STATES = ("printing", "paused")
+
+
+class PrintError(RuntimeError):
+    """A print command cannot be done now, or a print stopped; the message says why and what to do."""
+
+
+@dataclass
+class PrintConfig:
+    """Everything the controller reads from the daemon settings (one place: :func:`read_settings`)."""
+    inkjet_url: str
+    baudrate: int
+    drive_url: str
+    drive_map: str
+    device_id: int
+    poll_hz: float
+    lookahead_revs: int = 3
+    workers: int = 2
+    sync_tolerance_lines: int = 8
+    prefill_lines: int = 2000
+    accel_rps2: float = 0.5
+    speed_margin: float = 0.8
+    record_dir: str | None = None
+    auto_resume: bool = True
+
+
+def read_settings(settings) -> PrintConfig:
+    """The controller's view of the daemon settings (``helixhost.settings.Settings`` or any object
+    with ``.inkjet``, ``.drive`` and ``.print`` sections as attributes)."""
+    ink, drv, pr = settings.inkjet, settings.drive, settings.print
+    g = lambda o, k, d=None: getattr(o, k, d)   # noqa: E731
+    rd = g(pr, "record_dir")
+    return PrintConfig(inkjet_url=ink.url, baudrate=int(g(ink, "baudrate", 3_000_000)),
+                       drive_url=drv.url, drive_map=str(g(drv, "map", "generic-cia402")),
+                       device_id=int(g(drv, "device_id", 1)), poll_hz=float(g(drv, "poll_hz", 50.0)),
+                       lookahead_revs=int(g(pr, "lookahead_revs", 3)), workers=int(g(pr, "workers", 2)),
+                       sync_tolerance_lines=int(g(pr, "sync_tolerance_lines", 8)),
+                       prefill_lines=int(g(pr, "prefill_lines", 2000)),
+                       accel_rps2=float(g(pr, "accel_rps2", 0.5)),
+                       speed_margin=float(g(pr, "speed_margin", 0.8)),
+                       record_dir=os.fspath(rd) if rd else None,
+                       auto_resume=bool(g(pr, "auto_resume", True)))
+
+
+# ------------------------------------------------------------------------------------------ helpers
+def wire_job_id(job_id) -> int:
+    """The job id as the driver stores it (32-bit): integers as they are, other ids by CRC32."""
+    try:
+        v = int(job_id)
+        if 0 <= v < 2 ** 32:
+            return v
+    except (TypeError, ValueError):
+        pass
+    return zlib.crc32(str(job_id).encode()) & 0xFFFFFFFF
+
+
+def block_range(block) -> tuple[int, int]:
+    """(first absolute line, line count) of an encoded LineBlock."""
+    first = None
+    for name in ("first_line", "first_abs_line", "start_line", "line", "first"):
+        v = getattr(block, name, None)
+        if isinstance(v, (int, np.integer)):
+            first = int(v)
+            break
+    count = None
+    for name in ("count", "line_count", "lines", "n_lines", "nlines"):
+        v = getattr(block, name, None)
+        if isinstance(v, (int, np.integer)):
+            count = int(v)
+            break
+    if first is None or count is None:
+        raise PrintError(f"cannot tell which lines a {type(block).__name__} carries (no first_line/count)")
+    return first, count
+
+
+class LoopLag:
+    """The event loop's own lag: a task that sleeps ``period_s`` and records how much it overslept.
+
+    ``snapshot()`` -> {p50, p99, max, samples} in milliseconds over the last ``window`` samples;
+    ``job_snapshot()`` over everything since ``reset_job()``."""
+
+    def __init__(self, period_s: float = 0.005, window: int = 4000):
+        self.period_s = period_s
+        self.recent: collections.deque = collections.deque(maxlen=window)
+        self.job: list[float] = []
+        self._task: asyncio.Task | None = None
+
+    def start(self) -> None:
+        if self._task is None or self._task.done():
+            self._task = asyncio.get_running_loop().create_task(self._run(), name="loop-lag")
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            t0 = loop.time()
+            await asyncio.sleep(self.period_s)
+            lag = max(0.0, loop.time() - t0 - self.period_s) * 1000.0
+            self.recent.append(lag)
+            if len(self.job) < 2_000_000:
+                self.job.append(lag)
+
+    @staticmethod
+    def _stats(vals) -> dict:
+        if not len(vals):
+            return {"p50": 0.0, "p99": 0.0, "max": 0.0, "samples": 0}
+        a = np.fromiter(vals, dtype=float)
+        return {"p50": round(float(np.percentile(a, 50)), 3), "p99": round(float(np.percentile(a, 99)), 3),
+                "max": round(float(a.max()), 3), "samples": int(a.size)}
+
+    def snapshot(self) -> dict:
+        return self._stats(self.recent)
+
+    def job_snapshot(self) -> dict:
+        return self._stats(self.job)
+
+    def reset_job(self) -> None:
+        self.job = []
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except (asyncio.CancelledError, Exception):
+                pass
+            self._task = None
+
+
+class _Stop(Exception):
+    """Internal: the current segment must stop (reason in args[0], job state in .state)."""
+
+    def __init__(self, reason: str, state: str = "failed"):
+        super().__init__(reason)
+        self.state = state
+
+
+# ------------------------------------------------------------------------------------------ controller
+class PrintController:
+    """The print engine of the daemon.  See the module docstring; API per docs/CONTRACTS.md.
+
+    ``settings``: daemon settings (read once by :func:`read_settings`); ``store``: a
+    :class:`helixhost.store.JobStore`; ``machine``: a :class:`Machine` or profile name.
+    Keyword-only extras (tests, benchmarks, the demo): ``record_dir`` (overrides
+    ``print.record_dir``), ``worker_delay_s`` (test-only: slow the workers), ``mp_context``.
+    """
+
+    #: lookahead marks in wall seconds of printing at the current speed (see _adapt_speed)
+    LOW_WATER_S = 0.6
+    HIGH_WATER_S = 1.5
+    MONITOR_PERIOD_S = 0.05
+    JOURNAL_PERIOD_S = 0.1
+
+    def __init__(self, settings, store, machine, *, record_dir=None, worker_delay_s: float = 0.0,
+                 mp_context: str = "spawn"):
+        self.cfg = read_settings(settings)
+        if record_dir is not None:
+            self.cfg.record_dir = os.fspath(record_dir)
+        self.store = store
+        self.machine: Machine = machine if isinstance(machine, Machine) else Machine.load(machine)
+        self.worker_delay_s = float(worker_delay_s)
+        self.mp_context = mp_context
+        self.link = None
+        self.drive = None
+        self.state = "disconnected"      # disconnected idle starting printing pausing paused aborting estop error
+        self.job_id = None
+        self.message = ""
+        self.info = None                 # pipeline.JobInfo of the job in hand
+        self._pipe: RevolutionPipeline | None = None
+        self._task: asyncio.Task | None = None
+        self._subs: list[asyncio.Queue] = []
+        self._lag = LoopLag()
+        self._lock = asyncio.Lock()
+        self._seg = None                 # the running segment's counters (dict)
+        self._preview: dict[int, np.ndarray] = {}
+        self._png_cache: dict[str, tuple[float, bytes]] = {}
+        self._disk_map = None
+        self._pause_req: asyncio.Future | None = None
+        self._resume_fut: asyncio.Future | None = None
+        self._stop_reason: _Stop | None = None
+        self._wake: asyncio.Event | None = None
+        self.speed_factor = 1.0
+        self.last_report: dict | None = None
+        self._totals = self._new_totals()
+        self._wall_rate = 0.0            # observed lines per wall second (EMA)
+        self._last_journal = None
+
+    # ------------------------------------------------------------------ events
+    def subscribe(self) -> asyncio.Queue:
+        q: asyncio.Queue = asyncio.Queue(maxsize=1000)
+        self._subs.append(q)
+        return q
+
+    def unsubscribe(self, q: asyncio.Queue) -> None:
+        if q in self._subs:
+            self._subs.remove(q)
+
+    def _publish(self, type_: str, **kw) -> None:
+        ev = {"type": type_, "time": time.time(), "job_id": self.job_id, **kw}
+        for q in list(self._subs):
+            try:
+                q.put_nowait(ev)
+            except asyncio.QueueFull:       # a slow subscriber loses its oldest events, never blocks us
+                try:
+                    q.get_nowait()
+                    q.put_nowait(ev)
+                except (asyncio.QueueEmpty, asyncio.QueueFull):
+                    pass
+
+    def _set_state(self, state: str, message: str = "") -> None:
+        self.state = state
+        self.message = message
+        (log.warning if state in ("error", "estop") else log.info)("printer %s%s", state,
+                                                                   f": {message}" if message else "")
+        self._publish("state", state=state, message=message)
+
+    def _job_state(self, state: str, message: str | None = None, report: dict | None = None, **fields) -> None:
+        """Move the job to ``state`` in the store (fields: progress, last_line, ... see store.JOB_FIELDS);
+        a report is kept as a ``report`` event (JSON)."""
+        if self.job_id is None:
+            return
+        try:
+            cur = self.store.get_job(self.job_id).get("state")
+            if cur != state:
+                self.store.set_state(self.job_id, state, message, **fields)
+            elif fields or message:
+                self.store.update_job(self.job_id, message=message, **fields)
+        except Exception as e:
+            log.error("job %s: cannot record state %s: %s", self.job_id, state, e)
+        if report is not None:
+            try:
+                import json
+                self.store.add_event(self.job_id, "report", json.dumps(report, sort_keys=True))
+            except Exception:
+                log.exception("store.add_event failed")
+        self._publish("job", state=state, message=message or "", **({"report": report} if report else {}))
+
+    def _fault(self, source: str, message: str) -> None:
+        log.warning("fault (%s): %s", source, message)
+        self._publish("fault", source=source, message=message)
+        if self.job_id is not None:
+            try:
+                self.store.add_event(self.job_id, "fault", f"{source}: {message}")
+            except Exception:
+                pass
+
+    # ------------------------------------------------------------------ connection
+    async def start(self) -> None:
+        """Connect to the driver and the drive; recover a print the daemon left behind."""
+        self._lag.start()
+        self._wake = asyncio.Event()
+        try:
+            await self._connect()
+        except Exception as e:
+            self._set_state("error", f"cannot connect to the machine: {e}")
+            raise PrintError(self.message) from e
+        self._set_state("idle")
+        active = self.store.list_jobs(states=list(ACTIVE_JOB_STATES))
+        if active:
+            job = active[0]
+            for other in active[1:]:
+                self.store.set_state(other["id"], "interrupted",
+                                     "another print was active at the same time; restart it by hand")
+            await self._recover(job)
+
+    async def _connect(self) -> None:
+        from .link import InkjetLink
+        from .motion import DriveClient
+        if self.link is None:
+            self.link = InkjetLink(self.cfg.inkjet_url, baudrate=self.cfg.baudrate)
+            self.info_driver = await self.link.open()
+            self.link.add_listener(self._on_link_event)
+        if self.drive is None:
+            self.drive = DriveClient(self.cfg.drive_url, drive_map=self.cfg.drive_map,
+                                     device_id=self.cfg.device_id, poll_hz=self.cfg.poll_hz)
+            await self.drive.connect()
+            self.drive.add_listener(self._on_drive_event)
+
+    async def close(self) -> None:
+        """Stop what runs (a print in progress is paused where possible) and disconnect."""
+        if self._task is not None and not self._task.done():
+            self._task.cancel()
+            try:
+                await self._task
+            except (asyncio.CancelledError, Exception):
+                pass
+        await self._close_pipe()
+        for dev in (self.link, self.drive):
+            if dev is not None:
+                try:
+                    await dev.close()
+                except Exception:
+                    log.exception("closing %s", dev)
+        self.link = self.drive = None
+        await self._lag.stop()
+        self.state = "disconnected"
+
+    async def _close_pipe(self) -> None:
+        if self._pipe is not None:
+            p, self._pipe = self._pipe, None
+            try:
+                await asyncio.wait_for(p.aclose(), 10)
+            except Exception:
+                p.close()
+
+    #: inkjet link events that interrupt a print recoverably (the job pauses; resume() continues it)
+    LINK_PAUSE_EVENTS = ("underrun", "host_lost", "driver_lost", "desync")
+    #: inkjet link events that end a print
+    LINK_FAIL_EVENTS = ("fault", "driver_error")
+
+    def _on_link_event(self, ev) -> None:
+        ev = ev if isinstance(ev, dict) else {"type": str(getattr(ev, "type", ev)), "message": str(ev)}
+        kind = str(ev.get("type", ""))
+        msg = str(ev.get("message", kind))
+        self._publish("link", event=kind, message=msg)
+        if self.state not in ("printing", "pausing", "starting"):
+            return
+        if kind in self.LINK_PAUSE_EVENTS:
+            self._fault("inkjet", msg)
+            self._request_stop(_Stop(f"inkjet driver: {msg}", state="paused"))
+        elif kind in self.LINK_FAIL_EVENTS:
+            self._fault("inkjet", msg)
+            self._request_stop(_Stop(f"inkjet driver: {msg}"))
+
+    def _on_drive_event(self, ev: dict) -> None:
+        kind = ev.get("type", "")
+        msg = ev.get("message", kind)
+        self._publish("drive", event=kind, message=msg)
+        if kind == "position_jump":
+            # a warning only: the sync check (driver's fired line vs drive position) decides
+            self._publish("warning", source="drive", message=msg)
+            return
+        if kind in ("link_lost", "drive_fault", "quick_stop") and \
+                self.state in ("printing", "pausing", "starting"):
+            self._fault("drive", msg)
+            self._request_stop(_Stop(f"drive: {msg}"))
+
+    def _request_stop(self, stop: _Stop) -> None:
+        if self._stop_reason is None:
+            self._stop_reason = stop
+        if self._wake is not None:
+            self._wake.set()
+
+    # ------------------------------------------------------------------ commands
+    async def start_job(self, job_id) -> None:
+        """Start printing a queued job (returns once it is streaming, or raises PrintError)."""
+        async with self._lock:
+            if self.state == "estop":
+                raise PrintError("emergency stop is active: check the machine, then reset() it before printing")
+            if self.link is None or self.drive is None:
+                raise PrintError("not connected to the machine: the daemon could not reach the driver or the "
+                                 "drive; check the inkjet/drive settings and restart")
+            if self._task is not None and not self._task.done():
+                raise PrintError(f"job {self.job_id} is {self.state}: pause or abort it first")
+            job = self.store.get_job(job_id)
+            if job is None:
+                raise PrintError(f"no job {job_id!r}")
+            if job.get("state") not in ("queued", "interrupted"):
+                raise PrintError(f"job {job_id} is {job.get('state')}; only a queued or interrupted job can be "
+                                 f"started (queue it again to reprint it)")
+            await self._begin(job, resume_from=None)
+
+    async def _begin(self, job: dict, resume_from: int | None, started: asyncio.Future | None = None) -> None:
+        self.job_id = job["id"]
+        self._stop_reason = None
+        self._pause_req = None
+        self._set_state("starting", f"preparing job {self.job_id}")
+        ready = asyncio.get_running_loop().create_future() if started is None else started
+        self._task = asyncio.get_running_loop().create_task(self._run_job(job, resume_from, ready),
+                                                            name=f"print-{self.job_id}")
+        await ready                      # raises what preparing raised
+
+    async def pause(self) -> int:
+        """Decelerate and stop at a recorded line; returns the last fired line."""
+        if self.state != "printing" or self._task is None:
+            raise PrintError(f"nothing to pause: the printer is {self.state}")
+        fut = asyncio.get_running_loop().create_future()
+        self._pause_req = fut
+        self._wake.set()
+        return await fut
+
+    async def resume(self) -> None:
+        """Resume a paused job from the line after the last one fired (returns once streaming)."""
+        async with self._lock:
+            if self.state != "paused" or self._resume_fut is None or self._resume_fut.done():
+                raise PrintError(f"nothing to resume: the printer is {self.state}")
+            started = asyncio.get_running_loop().create_future()
+            self._resume_fut.set_result(started)
+            await started
+
+    async def abort(self) -> None:
+        """Stop now: driver abort + drive quick stop; the job is aborted."""
+        if self.job_id is None or self._task is None or self._task.done():
+            if self.state == "paused" and self.job_id is not None:
+                pass
+            else:
+                raise PrintError(f"nothing to abort: the printer is {self.state}")
+        self._request_stop(_Stop("aborted by the operator", state="aborted"))
+        await self._hard_stop()
+        if self._task is not None:
+            try:
+                await asyncio.wait_for(asyncio.shield(self._task), 15)
+            except Exception:
+                pass
+
+    async def emergency_stop(self) -> None:
+        """Quick stop and driver abort at once; printing is refused until :meth:`reset`."""
+        self._request_stop(_Stop("emergency stop", state="aborted"))
+        await self._hard_stop()
+        if self._task is not None:
+            try:
+                await asyncio.wait_for(asyncio.shield(self._task), 15)
+            except Exception:
+                pass
+        self._set_state("estop", "emergency stop: check the machine, then reset")
+
+    async def reset(self) -> None:
+        """Leave emergency stop / error: reset a drive fault; the printer becomes idle."""
+        if self._task is not None and not self._task.done():
+            raise PrintError(f"job {self.job_id} is still {self.state}")
+        if self.link is None or self.drive is None:
+            await self._connect()
+        try:
+            await self.drive.fault_reset()
+        except Exception as e:
+            raise PrintError(f"the drive does not leave its fault: {e}") from e
+        self._set_state("idle")
+
+    async def _hard_stop(self) -> None:
+        async def one(coro, what):
+            try:
+                await asyncio.wait_for(coro, 3)
+            except Exception as e:
+                log.warning("%s failed: %s", what, e)
+        tasks = []
+        if self.link is not None:
+            tasks.append(one(self.link.abort(), "driver abort"))
+        if self.drive is not None:
+            tasks.append(one(self.drive.quick_stop(), "drive quick stop"))
+        await asyncio.gather(*tasks)
+
+    # ------------------------------------------------------------------ the job task
+    def _model_of(self, job: dict):
+        """The model of a job: a stored file's path, or a built-in model (``builtin:propeller``)."""
+        f = job.get("file") or ""
+        if f.startswith("builtin:"):
+            from . import builtin
+            fn = getattr(builtin, f.split(":", 1)[1], None)
+            if fn is None or not callable(fn):
+                raise PrintError(f"job {job.get('id')}: no built-in model {f!r} (there is builtin:propeller)")
+            return fn(self.machine)
+        try:
+            return os.fspath(self.store.file_path(f))
+        except Exception as e:
+            raise PrintError(f"job {job.get('id')}: {e}") from e
+
+    def _progress_of(self, last: int | None) -> float:
+        info = self.info
+        if info is None or last is None:
+            return 0.0
+        return min(1.0, max(0.0, (last + 1 - info.first_line) / max(1, info.total_lines)))
+
+    def _job_options(self, job: dict) -> dict:
+        return dict(job.get("options") or {})
+
+    async def _run_job(self, job: dict, resume_from: int | None, ready: asyncio.Future | None) -> None:
+        loop = asyncio.get_running_loop()
+        self._totals = self._new_totals()
+        self._lag.reset_job()
+        self._preview.clear()
+        t_job = time.monotonic()
+        try:
+            try:
+                model = self._model_of(job)
+                units = self._job_options(job).get("units")
+                self._pipe = RevolutionPipeline(model, self.machine, workers=self.cfg.workers, units=units,
+                                                lookahead_revs=self.cfg.lookahead_revs,
+                                                record_dir=self.cfg.record_dir,
+                                                worker_delay_s=self.worker_delay_s, mp_context=self.mp_context)
+                self.info = await self._pipe.start()
+                if len(self.info.revolutions) == 0:
+                    raise PrintError(f"job {self.job_id}: the model holds no material inside the printable "
+                                     f"annulus ({self.machine.r_min_mm:.1f}..{self.machine.r_max_mm:.1f} mm)")
+            except (PipelineError, PrintError) as e:
+                raise _Stop(str(e)) from e
+            start_line = self.info.first_line if resume_from is None else int(resume_from)
+            new_job = resume_from is None
+            while True:
+                result, value = await self._segment(start_line, new_job, ready)
+                ready, new_job = None, False
+                if result == "done":
+                    break
+                # paused: wait for resume() or a stop request
+                self._resume_fut = loop.create_future()
+                self._wake.clear()
+                waiter = loop.create_task(self._wake.wait())
+                await asyncio.wait({self._resume_fut, waiter}, return_when=asyncio.FIRST_COMPLETED)
+                waiter.cancel()
+                if self._stop_reason is not None:
+                    if self._resume_fut.done():
+                        self._resume_fut.result().set_exception(PrintError(str(self._stop_reason)))
+                    raise self._stop_reason
+                ready = self._resume_fut.result()
+                self._resume_fut = None
+                # the driver's word on what it fired (it may have gone on while we could not hear it)
+                ls = self._link_status()
+                fresh = self._read_last_fired()
+                if fresh is not None and ls.get("job_id") == wire_job_id(self.job_id) and fresh > value:
+                    value = fresh
+                start_line = value + 1
+                if start_line > self.info.last_line:
+                    break
+            self._totals["duration_s"] = time.monotonic() - t_job
+            report = self._report()
+            self.last_report = report
+            self._job_state("completed", f"completed: {report['lines_fired']} lines fired, "
+                                         f"{report['underruns']} underruns", report=report,
+                            last_line=report["last_fired"], progress=1.0)
+            self._publish("report", report=report)
+            self._set_state("idle", f"job {self.job_id} completed")
+        except _Stop as s:
+            self._totals["duration_s"] = time.monotonic() - t_job
+            await self._stop_machine(s)
+            if ready is not None and not ready.done():
+                ready.set_exception(PrintError(str(s)))
+        except asyncio.CancelledError:
+            # the daemon is shutting down: leave the job printing/paused in the store so start()
+            # recovers it; stop the arm where the link still works
+            await self._hard_stop()
+            if ready is not None and not ready.done():
+                ready.set_exception(PrintError("the daemon is shutting down"))
+            raise
+        except Exception as e:
+            log.exception("print of job %s failed", self.job_id)
+            s = _Stop(f"internal error: {type(e).__name__}: {e}")
+            await self._stop_machine(s)
+            if ready is not None and not ready.done():
+                ready.set_exception(PrintError(str(s)))
+        finally:
+            self._seg = None
+            await self._close_pipe()
+
+    async def _stop_machine(self, s: _Stop) -> None:
+        await self._hard_stop()
+        last = self._read_last_fired()
+        if last is not None and self.job_id is not None:
+            self._journal(last, force=True)
+        report = self._report()
+        self.last_report = report
+        state = s.state
+        self._job_state(state, str(s), report=report, last_line=last, progress=self._progress_of(last))
+        self._publish("report", report=report)
+        if state == "aborted" and str(s) != "emergency stop":
+            self._set_state("idle", f"job {self.job_id} aborted")
+        elif state == "aborted":
+            self._set_state("estop", "emergency stop: check the machine, then reset")
+        else:
+            self._set_state("error", f"job {self.job_id} stopped: {s}")
+
+    def _read_last_fired(self) -> int | None:
+        st = self._link_status()
+        v = st.get("last_fired")
+        return int(v) if isinstance(v, (int, np.integer)) and v >= 0 else None
+
+    def _link_status(self) -> dict:
+        if self.link is None:
+            return {}
+        st = self.link.status
+        if st is None:
+            return {}
+        if isinstance(st, dict):
+            return st
+        if hasattr(st, "as_dict"):
+            return st.as_dict()
+        if hasattr(st, "__dataclass_fields__"):
+            import dataclasses
+            return dataclasses.asdict(st)
+        return dict(vars(st))
+
+    def _link_stats(self) -> dict:
+        st = getattr(self.link, "stats", None) if self.link is not None else None
+        if st is None:
+            return {}
+        if isinstance(st, dict):
+            return st
+        if hasattr(st, "as_dict"):
+            return st.as_dict()
+        if hasattr(st, "__dataclass_fields__"):
+            import dataclasses
+            return dataclasses.asdict(st)
+        return dict(vars(st))
+
+    def _journal(self, line: int, force: bool = False) -> None:
+        now = time.monotonic()
+        if self._last_journal is not None and not force:
+            t, l0 = self._last_journal
+            if l0 == line or now - t < self.JOURNAL_PERIOD_S:
+                return
+        self.store.journal_write(self.job_id, int(line))
+        self._last_journal = (now, int(line))
+
+    @staticmethod
+    def _new_totals() -> dict:
+        return {"lines_sent": 0, "blocks_sent": 0, "bytes_sent": 0, "segments": 0, "speed_changes": 0,
+                "min_speed_factor": 1.0, "duration_s": 0.0, "underruns_at_start": None,
+                "retransmits_at_start": None, "first_fired": None}
+
+    # ------------------------------------------------------------------ one segment of printing
+    def _print_rps(self) -> float:
+        return self.machine.line_rate_hz / self.machine.lines_per_rev
+
+    def _ramp_turns(self, rps: float) -> float:
+        a = self.cfg.accel_rps2
+        return 1.25 * rps * rps / (2 * a) + 0.01
+
+    async def _segment(self, start_line: int, new_job: bool, ready: asyncio.Future | None):
+        """Print from ``start_line`` until the job's end ("done", report) or a pause ("paused", last fired)."""
+        info, L, drive, link = self.info, self.machine.lines_per_rev, self.drive, self.link
+        self._totals["segments"] += 1
+        rps = self._print_rps()
+        self.speed_factor = 1.0
+        # 1. drive up
+        try:
+            st = drive.state
+            if st is None or st.fault:
+                await drive.fault_reset()
+            await drive.enable()
+            if new_job:
+                await drive.zero(0.0)
+            # 2. arm a ramp distance before the first line
+            target = start_line / L - self._ramp_turns(rps)
+            await self._move_before(target)
+            # 3. configure the driver (flushes it) and pre-fill
+            await link.configure(wire_job_id(self.job_id), self.machine.num_nozzles, self.machine.bits_per_pixel,
+                                 L, start_line, info.last_line)
+        except _Stop:
+            raise
+        except Exception as e:
+            raise _Stop(f"cannot start printing at line {start_line}: {type(e).__name__}: {e}") from e
+        self._pipe.seek(start_line)
+        ls = self._link_status()
+        if self._totals["underruns_at_start"] is None:
+            self._totals["underruns_at_start"] = int(ls.get("underruns", 0) or 0)
+            self._totals["retransmits_at_start"] = int(self._link_stats().get("retransmits", 0) or 0)
+        seg = self._seg = {"start_line": start_line, "sent_to": start_line, "stop_line": None,
+                           "rev": None, "t0": time.monotonic(), "sender_blocked_since": None,
+                           "ramped": False, "rev_n": start_line // L}
+        self._stop_reason = None
+        sender = asyncio.get_running_loop().create_task(self._sender(seg), name="print-sender")
+        try:
+            # pre-fill: until prefill_lines are sent (or the driver refuses more, or everything is
+            # sent) and the pipeline's lookahead is full, so the arm starts with the most cushion
+            prefill = min(self.cfg.prefill_lines, info.last_line + 1 - start_line)
+            t_end = time.monotonic() + 60
+            while seg["sent_to"] - start_line < prefill or not self._pipe.full_and_ready():
+                if sender.done():
+                    sender.result()
+                    break
+                if seg["sender_blocked_since"] and time.monotonic() - seg["sender_blocked_since"] > 0.2 \
+                        and self._pipe.full_and_ready():
+                    break     # the driver's buffer is full
+                if time.monotonic() > t_end:
+                    raise _Stop(f"the host could not pre-fill {prefill} lines in 60 s")
+                if self._stop_reason:
+                    raise self._stop_reason
+                await asyncio.sleep(0.005)
+            # 4. ramp to print speed
+            self._job_state("printing", f"printing from line {start_line}",
+                            revolutions=len(info.revolutions))
+            self._set_state("printing", f"printing job {self.job_id} from line {start_line}")
+            await drive.set_velocity(rps * self.speed_factor, self.cfg.accel_rps2)
+            seg["ramped"] = True
+            if ready is not None and not ready.done():
+                ready.set_result(None)
+            return await self._monitor(seg, sender)
+        except _Stop as stop:
+            if stop.state != "paused":
+                raise
+            return await self._interrupted(seg, stop)
+        except Exception as e:
+            raise _Stop(f"printing stopped at line {self._read_last_fired()}: {type(e).__name__}: {e}") from e
+        finally:
+            if not sender.done():
+                sender.cancel()
+                try:
+                    await sender
+                except (asyncio.CancelledError, Exception):
+                    pass
+
+    async def _move_before(self, target_turns: float) -> None:
+        """Put the arm at or before ``target_turns`` (never firing: the driver is not configured for
+        these lines), then stand still."""
+        drive = self.drive
+        st = drive.state or await drive.next_sample()
+        if st.turns <= target_turns:
+            return
+        speed = max(0.05, min(self._print_rps(), drive.map.max_speed_rps * 0.5))
+        await drive.set_velocity(-speed, self.cfg.accel_rps2)
+        t_end = time.monotonic() + 120
+        while True:
+            st = await drive.next_sample()
+            if st.fault:
+                raise _Stop("drive fault while positioning the arm")
+            # stop early enough that the deceleration ends before the target
+            brake = speed * speed / (2 * self.cfg.accel_rps2)
+            if st.turns - brake <= target_turns - 0.002:
+                break
+            if time.monotonic() > t_end:
+                raise _Stop(f"the arm did not reach turn {target_turns:.4f} in 120 s (at {st.turns:.4f})")
+        st = await drive.stop(self.cfg.accel_rps2)
+
+    async def _sender(self, seg: dict) -> None:
+        """Stream the pipeline's blocks to the driver, in order, as credit allows."""
+        pipe, link = self._pipe, self.link
+        while True:
+            rev = await pipe.next()
+            if rev is None:
+                return
+            self._preview[rev.n] = rev.preview
+            for n in [k for k in self._preview if k < rev.n - 2]:
+                del self._preview[n]
+            seg["rev"] = rev
+            for block in rev.blocks:
+                first, count = block_range(block)
+                seg["sender_blocked_since"] = time.monotonic()
+                await link.send_block(block)
+                seg["sender_blocked_since"] = None
+                seg["sent_to"] = first + count
+                self._totals["lines_sent"] += count
+                self._totals["blocks_sent"] += 1
+            seg["sent_to"] = max(seg["sent_to"], rev.end_line)
+            self._totals["bytes_sent"] += rev.encoded_bytes
+            stop = seg.get("stop_line")
+            if stop is not None and seg["sent_to"] > stop:
+                return
+
+    def _lookahead(self, seg: dict, last_fired: int) -> int:
+        """Lines ready to send ahead of the arm: buffered in the driver + encoded and waiting."""
+        buffered = max(0, seg["sent_to"] - max(last_fired + 1, seg["start_line"]))
+        return buffered + (self._pipe.ready_lines() if self._pipe else 0)
+
+    async def _monitor(self, seg: dict, sender: asyncio.Task):
+        info, L, drive = self.info, self.machine.lines_per_rev, self.drive
+        tol = self.cfg.sync_tolerance_lines
+        strikes = 0
+        prev = None          # (t, turns) for the observed wall rate
+        t_speed = 0.0
+        while True:
+            self._wake.clear()
+            try:
+                await asyncio.wait_for(self._wake.wait(), self.MONITOR_PERIOD_S)
+            except asyncio.TimeoutError:
+                pass
+            if self._stop_reason is not None:
+                raise self._stop_reason
+            if sender.done() and not sender.cancelled() and sender.exception() is not None:
+                e = sender.exception()
+                raise _Stop(f"streaming failed: {type(e).__name__}: {e}")
+            now = time.monotonic()
+            st = drive.state
+            ls = self._link_status()
+            last = ls.get("last_fired")
+            last = int(last) if isinstance(last, (int, np.integer)) and last >= seg["start_line"] - 1 else \
+                seg["start_line"] - 1
+            if self._totals["first_fired"] is None and last >= seg["start_line"]:
+                self._totals["first_fired"] = seg["start_line"]
+            # observed wall line rate (time scale independent)
+            if st is not None:
+                if prev is not None and st.t_host > prev[0] + 0.05:
+                    r = (st.turns - prev[1]) * L / (st.t_host - prev[0])
+                    self._wall_rate = r if self._wall_rate == 0 else 0.7 * self._wall_rate + 0.3 * r
+                    prev = (st.t_host, st.turns)
+                elif prev is None:
+                    prev = (st.t_host, st.turns)
+            # journal: the driver's confirmed line
+            if last >= seg["start_line"]:
+                self._journal(last)
+            # finished?
+            if last >= info.last_line:
+                await drive.stop(self.cfg.accel_rps2)
+                self._journal(last, force=True)
+                return "done", last
+            # sync check: the driver's line against the drive's position (extrapolated to now)
+            if st is not None and seg["ramped"]:
+                # the drive read at st.t_host, the driver's report up to one status period (50 ms) old:
+                # the fired line must lie in [drive line - slack, drive line + travel since + slack]
+                rate = max(self._wall_rate, 0.0)
+                drive_line = math.floor(st.turns * L)
+                since = max(0.0, now - st.t_host)
+                slack = tol + rate * (0.06 + 1.0 / max(self.cfg.poll_hz, 1.0)) + 2
+                lo, hi = drive_line - slack, drive_line + rate * since + slack
+                in_job = seg["start_line"] + tol < drive_line < min(info.last_line, seg["stop_line"] or
+                                                                    info.last_line)
+                if in_job and not lo <= last <= hi:
+                    strikes += 1
+                    if strikes >= 3:
+                        raise _Stop(f"out of sync: the driver's last fired line {last} and the drive's position "
+                                    f"(line {drive_line}, turn {st.turns:.5f}) differ by {drive_line - last} "
+                                    f"lines, beyond the tolerance of {tol} lines (+{slack - tol:.0f} for the "
+                                    f"age of the readings); check the encoder wiring and the driver's line "
+                                    f"trigger")
+                else:
+                    strikes = 0
+            # pause request
+            if self._pause_req is not None and seg["stop_line"] is None:
+                await self._begin_pause(seg, st, last)
+            if seg["stop_line"] is not None:
+                if st is not None and abs(st.velocity_rps) <= drive.map.standstill_rps and \
+                        seg.get("stopping_done"):
+                    return await self._finish_pause(seg)
+                continue
+            # speed: slow BEFORE the lookahead runs out, raise again when recovered
+            if now - t_speed >= 0.1 and seg["ramped"]:
+                t_speed = now
+                await self._adapt_speed(seg, last)
+            self._progress(seg, last, st)
+
+    async def _adapt_speed(self, seg: dict, last: int) -> None:
+        info = self.info
+        rate = self._wall_rate
+        if rate <= 1:
+            return
+        remaining = info.last_line - last
+        ahead = self._lookahead(seg, last)
+        if ahead >= remaining:                       # everything to the end is ready
+            target = 1.0 if self.speed_factor < 1.0 and ahead >= remaining else self.speed_factor
+        else:
+            secs = ahead / rate
+            full_rate = rate / max(self.speed_factor, 1e-3)      # wall lines/s at factor 1
+            cap_s = (self.cfg.lookahead_revs * self.machine.lines_per_rev) / full_rate
+            low = min(self.LOW_WATER_S, 0.4 * cap_s)
+            high = min(self.HIGH_WATER_S, 0.75 * cap_s)
+            target = self.speed_factor
+            if secs < low:
+                # production rate estimate: lines made ready per wall second by the workers
+                prod = self._production_rate()
+                want = self.cfg.speed_margin * prod / full_rate if prod > 0 else self.speed_factor * 0.7
+                target = max(0.05, min(self.speed_factor * 0.8, want))
+            elif secs > high and self.speed_factor < 1.0:
+                target = min(1.0, self.speed_factor * 1.15)
+        if abs(target - self.speed_factor) > 1e-3:
+            old = self.speed_factor
+            self.speed_factor = target
+            self._totals["speed_changes"] += 1
+            self._totals["min_speed_factor"] = min(self._totals["min_speed_factor"], target)
+            await self.drive.set_velocity(self._print_rps() * target, self.cfg.accel_rps2)
+            self._publish("speed", factor=round(target, 3), previous=round(old, 3),
+                          lookahead_lines=self._lookahead(seg, last))
+            log.info("speed factor %.3f -> %.3f (lookahead %d lines)", old, target, self._lookahead(seg, last))
+
+    def _production_rate(self) -> float:
+        """Lines per wall second the workers produce (from their wall time per revolution)."""
+        p = self._pipe
+        if p is None or p.revs_done == 0 or p.worker_wall_s <= 0:
+            return 0.0
+        per_rev = p.worker_wall_s / p.revs_done
+        return self.cfg.workers * self.machine.lines_per_rev / per_rev
+
+    async def _begin_pause(self, seg: dict, st, last: int) -> None:
+        L = self.machine.lines_per_rev
+        v = abs(st.velocity_rps) if st is not None else self._print_rps()
+        decel_lines = v * v / (2 * self.cfg.accel_rps2) * L
+        react = self._wall_rate * 0.25                     # lines during a quarter second of reaction
+        here = max(last, math.floor(st.turns * L) if st is not None else last)
+        stop = int(min(self.info.last_line, here + decel_lines * 1.05 + react + 16))
+        seg["stop_line"] = stop
+        self._set_state("pausing", f"pausing at line {stop}")
+        await self.link.stop_at(stop)
+        await self.drive.stop(self.cfg.accel_rps2)
+        seg["stopping_done"] = True
+
+    async def _interrupted(self, seg: dict, stop: _Stop):
+        """A recoverable interruption (underrun, the driver quiet or lost): stop the arm at once and
+        pause the job at the driver's last fired line; resume() continues from the line after it."""
+        self._stop_reason = None
+        try:
+            await asyncio.wait_for(self.drive.quick_stop(), 5)
+        except Exception as e:
+            raise _Stop(f"{stop}; and the drive did not quick-stop: {e}") from e
+        try:
+            await asyncio.wait_for(self.link.abort(), 3)
+        except Exception as e:
+            log.warning("driver abort after %s failed: %s", stop, e)
+        self._pause_req = self._pause_req or asyncio.get_running_loop().create_future()
+        seg["pause_reason"] = str(stop)
+        return await self._finish_pause(seg)
+
+    async def _finish_pause(self, seg: dict):
+        # the driver's final word on what it fired: wait for two equal reports
+        prev = None
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:
+            v = self._read_last_fired()
+            if v is not None and v == prev:
+                break
+            prev = v
+            await asyncio.sleep(0.1)
+        last = self._read_last_fired()
+        if last is None or last < seg["start_line"] - 1:
+            last = seg["start_line"] - 1
+        self._journal(last, force=True)
+        why = seg.get("pause_reason")
+        msg = f"paused after line {last}" + (f": {why}; resume when the cause is fixed" if why else "")
+        self._job_state("paused", msg, last_line=last, progress=self._progress_of(last))
+        fut, self._pause_req = self._pause_req, None
+        self._set_state("paused", msg)
+        if fut is not None and not fut.done():
+            fut.set_result(last)
+        return "paused", last
+
+    def _progress(self, seg: dict, last: int, st) -> None:
+        now = time.monotonic()
+        if now - seg.get("t_progress", 0) < 0.25:
+            return
+        seg["t_progress"] = now
+        s = self.status()
+        self._publish("progress", progress=s["progress"], line=s["line"], revolution=s["revolution"],
+                      speed_rps=s["speed_rps"], buffer_fill=s["buffer_fill"])
+
+    # ------------------------------------------------------------------ recovery
+    async def _recover(self, job: dict) -> None:
+        """A job was printing/paused when the daemon died: resume it if that is safe, else say why."""
+        self.job_id = job["id"]
+        L = self.machine.lines_per_rev
+        tol = self.cfg.sync_tolerance_lines
+        journal = self.store.journal_read(self.job_id)
+        # what the driver says
+        await asyncio.sleep(0.2)                     # a fresh status report after the handshake
+        ls = self._link_status()
+        drv_job = ls.get("job_id")
+        drv_last = ls.get("last_fired")
+        st = self.drive.state or await self.drive.next_sample()
+
+        def refuse(why: str) -> None:
+            self._publish("recovery", resumed=False, message=why)
+            self._job_state("interrupted", f"not resumed after the restart: {why}")
+            self._set_state("idle", f"job {self.job_id} interrupted: {why}")
+            self.job_id = None
+
+        # stop the machine first, whatever happens next
+        await self._hard_stop()
+        if not self.cfg.auto_resume:
+            return refuse("auto_resume is off in the settings; start the job again by hand")
+        if drv_job is not None and int(drv_job) != wire_job_id(self.job_id):
+            return refuse(f"the inkjet driver holds job {drv_job}, not this job ({wire_job_id(self.job_id)}): "
+                          f"it was reconfigured or restarted, so what was fired is unknown")
+        if drv_last is None or int(drv_last) < 0:
+            if journal is None:
+                drv_last = None
+            else:
+                return refuse(f"the inkjet driver reports no fired line, but the journal says line {journal} "
+                              f"fired: the driver lost its state (power cycle?)")
+        else:
+            drv_last = int(drv_last)
+            if journal is not None and drv_last < journal:
+                return refuse(f"the driver's last fired line {drv_last} is before the journal's {journal}: "
+                              f"the driver lost lines it had fired (restarted?)")
+            if journal is not None and drv_last - journal > max(tol, 4 * L):
+                return refuse(f"the driver's last fired line {drv_last} is {drv_last - journal} lines past the "
+                              f"journal's {journal} (tolerance {max(tol, 4 * L)}): the driver went on firing "
+                              f"unobserved")
+        try:
+            pipe_job = dict(job)
+            last = drv_last if drv_last is not None else None
+            arm_line = math.floor(st.turns * L)
+            if last is not None and arm_line < last - tol:
+                return refuse(f"the arm is at line {arm_line} (turn {st.turns:.4f}), behind the last fired line "
+                              f"{last}: the drive lost its position (re-zeroed or power cycled); home the "
+                              f"machine and start the job again")
+            msg = (f"recovering job {self.job_id} after a restart: driver job {drv_job}, last fired {last}, "
+                   f"journal {journal}, arm at turn {st.turns:.4f}{' (drive in fault)' if st.fault else ''}")
+            log.warning(msg)
+            self._publish("recovery", resumed=True, message=msg, last_fired=last, journal=journal)
+            self.store.add_event(self.job_id, "recovery", msg)
+            if last is not None:
+                self._journal(last, force=True)
+            await self._begin(pipe_job, resume_from=None if last is None else last + 1)
+        except PrintError as e:
+            self.job_id = job["id"]
+            self._job_state("interrupted", f"not resumed after the restart: {e}")
+            self._set_state("idle", str(e))
+            self.job_id = None
+
+    # ------------------------------------------------------------------ status & report
+    def status(self) -> dict:
+        m, L = self.machine, self.machine.lines_per_rev
+        st = self.drive.state if self.drive is not None else None
+        ls = self._link_status()
+        stats = self._link_stats()
+        turns = st.turns if st is not None else 0.0
+        n, k, ang, z = m.turns_to_position(turns)
+        seg, info = self._seg, self.info
+        last = ls.get("last_fired")
+        last = int(last) if isinstance(last, (int, np.integer)) else None
+        progress = 0.0
+        time_left = None
+        rev_total = len(info.revolutions) if info is not None else 0
+        if info is not None and last is not None and self.job_id is not None:
+            progress = min(1.0, max(0.0, (last + 1 - info.first_line) / info.total_lines))
+            rate = self._wall_rate if self.state == "printing" and self._wall_rate > 1 else \
+                m.line_rate_hz * self.speed_factor
+            time_left = round((info.last_line - last) / rate, 2)
+        buffered = int(ls.get("buffered", 0) or 0)
+        free = ls.get("free")
+        cap = buffered + int(free) if isinstance(free, (int, np.integer)) else None
+        return {
+            "state": self.state, "job_id": self.job_id,
+            "revolution": n - (info.revolutions.start if info is not None else 0), "revolution_abs": n,
+            "revolutions_total": rev_total, "line": k, "abs_line": math.floor(turns * L),
+            "last_fired": last, "z_mm": round(z, 4), "angle_deg": round(math.degrees(ang), 3),
+            "speed_rps": round(st.velocity_rps, 5) if st is not None else 0.0,
+            "speed_factor": round(self.speed_factor, 3),
+            "buffer_fill": round(buffered / cap, 4) if cap else 0.0, "buffer_lines": buffered,
+            "lookahead_lines": self._lookahead(seg, last if last is not None else -1) if seg else 0,
+            "link": {"retransmits": int(stats.get("retransmits", 0) or 0),
+                     "crc_errors": int(stats.get("crc_errors", 0) or 0),
+                     "bytes_tx": int(stats.get("bytes_tx", 0) or 0), "bytes_rx": int(stats.get("bytes_rx", 0) or 0),
+                     "connected": bool(self.link is not None and getattr(self.link, "connected", True)),
+                     "underruns": int(ls.get("underruns", 0) or 0), "driver_state": ls.get("state")},
+            "drive": {"state": st.state if st is not None else None, "fault": bool(st.fault) if st else False,
+                      "connected": bool(self.drive is not None and self.drive.connected),
+                      "turns": round(turns, 6)},
+            "progress": round(progress, 5), "time_left_s": time_left,
+            "loop_lag_ms": self._lag.snapshot(), "message": self.message,
+        }
+
+    def _report(self) -> dict:
+        info, t = self.info, self._totals
+        ls, stats = self._link_status(), self._link_stats()
+        last = self._read_last_fired()
+        first = info.first_line if info is not None else 0
+        fired = 0 if last is None or info is None else max(0, min(last, info.last_line) + 1 - first)
+        under = int(ls.get("underruns", 0) or 0) - int(t["underruns_at_start"] or 0)
+        retx = int(stats.get("retransmits", 0) or 0) - int(t["retransmits_at_start"] or 0)
+        pipe = self._pipe
+        return {"job_id": self.job_id, "revolutions": len(info.revolutions) if info else 0,
+                "first_line": first, "last_line": info.last_line if info else None,
+                "lines_total": info.total_lines if info else 0, "lines_sent": t["lines_sent"],
+                "lines_fired": fired, "last_fired": last, "underruns": max(0, under),
+                "retransmits": max(0, retx), "crc_errors": int(stats.get("crc_errors", 0) or 0),
+                "blocks_sent": t["blocks_sent"], "bytes_sent": t["bytes_sent"], "segments": t["segments"],
+                "speed_changes": t["speed_changes"], "min_speed_factor": round(t["min_speed_factor"], 3),
+                "duration_s": round(t["duration_s"], 3), "loop_lag_ms": self._lag.job_snapshot(),
+                "worker_cpu_s": round(pipe.worker_cpu_s, 3) if pipe else None}
+
+    # ------------------------------------------------------------------ live pictures
+    LIVE_MIN_PERIOD_S = 0.3
+
+    def live_png(self, kind: str) -> bytes:
+        """PNG of the revolution being printed: ``"disk"`` (projection disk with the arm at its angle)
+        or ``"strip"`` (flattened, current line marked). Downscaled, cached, at most ~3 renders/s."""
+        if kind not in ("disk", "strip"):
+            raise ValueError(f"live picture kind must be 'disk' or 'strip', got {kind!r}")
+        now = time.monotonic()
+        hit = self._png_cache.get(kind)
+        if hit is not None and now - hit[0] < self.LIVE_MIN_PERIOD_S:
+            return hit[1]
+        from PIL import Image
+        L = self.machine.lines_per_rev
+        st = self.drive.state if self.drive is not None else None
+        turns = st.turns if st is not None else 0.0
+        n = math.floor(turns)
+        pv = self._preview.get(n)
+        if pv is None:
+            pv = np.zeros((min(128, self.machine.num_nozzles), min(720, L)), dtype=np.uint8)
+        top = max(1, self.machine.levels - 1)
+        grey = 255 - (pv.astype(np.uint16) * 255 // top).astype(np.uint8)       # (rows, cols)
+        frac = turns - n
+        if kind == "strip":
+            rgb = np.repeat(grey[:, :, None], 3, axis=2)
+            col = min(rgb.shape[1] - 1, int(frac * rgb.shape[1]))
+            rgb[:, max(0, col - 1):col + 1] = (220, 30, 30)
+            img = Image.fromarray(rgb, "RGB")
+        else:
+            img = Image.fromarray(self._render_disk(grey, frac), "RGB")
+        buf = io.BytesIO()
+        img.save(buf, format="PNG")
+        data = buf.getvalue()
+        self._png_cache[kind] = (now, data)
+        return data
+
+    def _render_disk(self, grey: np.ndarray, frac: float, size: int = 256) -> np.ndarray:
+        """Projection disk uint8 (size, size, 3) from a preview (rows: outermost first, cols: lines)."""
+        m = self.machine
+        rows, cols = grey.shape
+        key = (rows, cols, size)
+        if self._disk_map is None or self._disk_map[0] != key:
+            R = m.r_max_mm * 1.02
+            c = (np.arange(size) + 0.5) / size * 2 * R - R
+            x, y = np.meshgrid(c, -c)
+            r = np.hypot(x, y)
+            th = (np.arctan2(y, x) - m.phi0_rad) % (2 * np.pi)
+            col = np.minimum((th / (2 * np.pi) * cols).astype(np.int64), cols - 1)
+            edges = np.sort(m.nozzle_radius_mm)
+            j = np.clip(np.searchsorted(edges, r) - 1, 0, m.num_nozzles - 1)
+            row = rows - 1 - np.minimum(j * rows // m.num_nozzles, rows - 1)
+            inside = (r >= m.r_min_mm) & (r <= m.r_max_mm)
+            self._disk_map = (key, row, col, inside, R)
+        _, row, col, inside, R = self._disk_map
+        g = np.where(inside, grey[row, col], 235).astype(np.uint8)
+        rgb = np.repeat(g[:, :, None], 3, axis=2)
+        a = m.phi0_rad + 2 * np.pi * frac
+        t = np.linspace(m.r_min_mm, m.r_max_mm, size)
+        px = ((t * np.cos(a) + R) / (2 * R) * size).astype(int)
+        py = ((R - t * np.sin(a)) / (2 * R) * size).astype(int)
+        ok = (px >= 0) & (px < size) & (py >= 0) & (py < size)
+        rgb[py[ok], px[ok]] = (220, 30, 30)
+        return rgb
