@@ -796,8 +796,10 @@
     const file = $('file-input').files[0];
     if (!file) { setUploadStatus('Choose a model (STL, OBJ, PLY, 3MF) or a job .yaml file first.', true); return; }
     if (S.uploadLimitBytes && file.size > S.uploadLimitBytes) {
-      setUploadStatus(`“${file.name}” is ${fmtBytes(file.size)}, larger than the daemon's upload limit of ` +
-        `${fmtBytes(S.uploadLimitBytes)}. Use a smaller file or raise server.upload_limit_mb.`, true);
+      const tooBig = `“${file.name}” is ${fmtBytes(file.size)}, larger than the daemon's upload limit of ` +
+        `${fmtBytes(S.uploadLimitBytes)}. Use a smaller file or raise server.upload_limit_mb.`;
+      setUploadStatus(tooBig, true);
+      showError(tooBig);
       return;
     }
     const btn = $('btn-upload');
