@@ -203,6 +203,7 @@ class PrintController:
     HIGH_WATER_S = 1.5
     MONITOR_PERIOD_S = 0.05
     JOURNAL_PERIOD_S = 0.1
+    DRIVER_QUIET_S = 0.5
 
     def __init__(self, settings, store, machine, *, record_dir=None, worker_delay_s: float = 0.0,
                  mp_context: str = "spawn"):
@@ -383,6 +384,8 @@ class PrintController:
             # a warning only: the sync check (driver's fired line vs drive position) decides
             self._publish("warning", source="drive", message=msg)
             return
+        if kind == "quick_stop" and "commanded by the host" in str(msg):
+            return                       # our own quick stop
         if kind in ("link_lost", "drive_fault", "quick_stop") and \
                 self.state in ("printing", "pausing", "starting"):
             self._fault("drive", msg)
@@ -733,6 +736,8 @@ class PrintController:
         except Exception as e:
             raise _Stop(f"printing stopped at line {self._read_last_fired()}: {type(e).__name__}: {e}") from e
         finally:
+            if sender.done() and not sender.cancelled():
+                sender.exception()           # retrieved: reported through the monitor or not needed
             if not sender.done():
                 sender.cancel()
                 try:
@@ -812,6 +817,14 @@ class PrintController:
             now = time.monotonic()
             st = drive.state
             ls = self._link_status()
+            # freshness of the driver's report (it counts uptime_ms in every report)
+            up = ls.get("uptime_ms")
+            if up != seg.get("uptime"):
+                seg["uptime"], seg["t_status"] = up, now
+            status_age = now - seg.get("t_status", now)
+            if status_age > self.DRIVER_QUIET_S and seg["stop_line"] is None:
+                raise _Stop(f"the inkjet driver has sent no report for {status_age:.2f} s (link down?)",
+                            state="paused")
             last = ls.get("last_fired")
             last = int(last) if isinstance(last, (int, np.integer)) and last >= seg["start_line"] - 1 else \
                 seg["start_line"] - 1
@@ -834,7 +847,7 @@ class PrintController:
                 self._journal(last, force=True)
                 return "done", last
             # sync check: the driver's line against the drive's position (extrapolated to now)
-            if st is not None and seg["ramped"]:
+            if st is not None and seg["ramped"] and status_age < 0.15:
                 # the drive read at st.t_host, the driver's report up to one status period (50 ms) old:
                 # the fired line must lie in [drive line - slack, drive line + travel since + slack]
                 rate = max(self._wall_rate, 0.0)
@@ -880,17 +893,24 @@ class PrintController:
         else:
             secs = ahead / rate
             full_rate = rate / max(self.speed_factor, 1e-3)      # wall lines/s at factor 1
-            cap_s = (self.cfg.lookahead_revs * self.machine.lines_per_rev) / full_rate
+            ls = self._link_status()
+            buf_cap = int(ls.get("buffered", 0) or 0) + int(ls.get("free", 0) or 0)
+            cap_s = (buf_cap + self.cfg.lookahead_revs * self.machine.lines_per_rev) / full_rate
             low = min(self.LOW_WATER_S, 0.4 * cap_s)
             high = min(self.HIGH_WATER_S, 0.75 * cap_s)
+            prod = self._production_rate()
+            sustain = self.cfg.speed_margin * prod / full_rate if prod > 0 else None
             target = self.speed_factor
             if secs < low:
-                # production rate estimate: lines made ready per wall second by the workers
-                prod = self._production_rate()
-                want = self.cfg.speed_margin * prod / full_rate if prod > 0 else self.speed_factor * 0.7
+                want = sustain if sustain is not None else self.speed_factor * 0.7
                 target = max(0.05, min(self.speed_factor * 0.8, want))
-            elif secs > high and self.speed_factor < 1.0:
-                target = min(1.0, self.speed_factor * 1.15)
+            elif self.speed_factor < 1.0:
+                up = min(1.0, self.speed_factor * 1.15)
+                if sustain is not None:
+                    up = min(up, max(self.speed_factor, sustain))
+                # raise only if the lookahead lasts at the raised speed too
+                if ahead / (full_rate * up) > high:
+                    target = up
         if abs(target - self.speed_factor) > 1e-3:
             old = self.speed_factor
             self.speed_factor = target

@@ -68,11 +68,60 @@ class Sim:
         return Settings.from_dict(self.settings_dict(data_dir, **print_kw), source="<test>", base_dir=data_dir)
 
 
-def compare_records(record: Path, revs) -> dict:
+class RecordWatcher:
+    """Merges every version of ``printed/rev_NNNNN.png`` the simulator writes.
+
+    The simulated driver writes a partial revolution when a job is re-configured (pause/resume,
+    recovery) and then writes the rest of that revolution as a new file over it; the union of the
+    versions is what it fired.  Polled every 5 ms by a thread (the files are replaced atomically)."""
+
+    def __init__(self, record: Path):
+        import threading
+        self.dir = Path(record) / "printed"
+        self.merged: dict[int, np.ndarray] = {}
+        self._seen: dict[str, tuple] = {}
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _scan(self) -> None:
+        if not self.dir.is_dir():
+            return
+        for p in self.dir.glob("rev_*.png"):
+            if p.name.endswith(".tmp.png"):
+                continue
+            try:
+                st = p.stat()
+                key = (st.st_mtime_ns, st.st_size, st.st_ino)
+                if self._seen.get(p.name) == key:
+                    continue
+                img = np.asarray(Image.open(p))
+            except (OSError, ValueError):
+                continue
+            self._seen[p.name] = key
+            n = int(p.stem.split("_")[1])
+            self.merged[n] = img if n not in self.merged else np.minimum(self.merged[n], img)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._scan()
+            self._stop.wait(0.005)
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self._t.join(5)
+        self._scan()
+        return self.merged
+
+
+def compare_records(record: Path, revs, printed: dict | None = None) -> dict:
     """Every printed revolution vs the sliced one, pixel for pixel: {n: equal}."""
     out = {}
     for n in revs:
         s, p = record / "sliced" / f"rev_{n:05d}.png", record / "printed" / f"rev_{n:05d}.png"
+        if printed is not None:
+            out[n] = s.exists() and n in printed and np.array_equal(np.asarray(Image.open(s)), printed[n])
+            continue
         if not p.exists() or not s.exists():
             out[n] = False
             continue
@@ -136,3 +185,146 @@ async def test_whole_print_bit_identical(procs, tmp_path, mini):
     finally:
         await pc.close()
         store.close()
+
+
+class Rig:
+    """sim + store + controller for one test."""
+
+    def __init__(self, procs, tmp_path, mini, time_scale=5.0, sim_extra=(), worker_delay_s=0.0, **print_kw):
+        self.tmp = tmp_path
+        self.sim = Sim(procs, tmp_path / "rec", time_scale=time_scale, extra=sim_extra)
+        self.store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
+        self.pc = PrintController(self.sim.settings(tmp_path, **print_kw), self.store, mini,
+                                  record_dir=tmp_path / "rec", worker_delay_s=worker_delay_s)
+        self.mini = mini
+        self.watcher = RecordWatcher(tmp_path / "rec")
+
+    async def __aenter__(self):
+        await self.pc.start()
+        return self
+
+    async def __aexit__(self, *exc):
+        self.watcher.stop()
+        await self.pc.close()
+        self.store.close()
+
+    def identical(self) -> dict:
+        info = self.pc.info
+        return compare_records(self.tmp / "rec", range(info.revolutions.start, info.revolutions.stop),
+                               self.watcher.stop())
+
+
+async def wait_line(pc: PrintController, line: int, timeout: float = 30.0) -> None:
+    t_end = time.monotonic() + timeout
+    while (pc.status()["last_fired"] or -1) < line:
+        assert pc.state in ("printing", "starting"), (pc.state, pc.message)
+        assert time.monotonic() < t_end, f"line {line} not fired after {timeout} s"
+        await asyncio.sleep(0.01)
+
+
+async def test_pause_resume_nothing_twice_nothing_skipped(procs, tmp_path, mini):
+    async with Rig(procs, tmp_path, mini, time_scale=5.0) as r:
+        job = small_job(r.store, tmp_path, mini, height_mm=3.0)
+        await r.pc.start_job(job["id"])
+        L = mini.lines_per_rev
+        await wait_line(r.pc, r.pc.info.first_line + L + L // 3)
+        last = await r.pc.pause()
+        assert r.pc.state == "paused" and r.store.get_job(job["id"])["state"] == "paused"
+        assert r.store.journal_read(job["id"]) == last
+        # standing still: nothing more fires while paused
+        await asyncio.sleep(0.3)
+        assert r.pc.status()["last_fired"] == last
+        assert last < r.pc.info.last_line
+        with pytest.raises(PrintError, match="nothing to pause"):
+            await r.pc.pause()
+        await r.pc.resume()
+        await wait_state(r.pc, ("idle", "error"), 60)
+        assert r.pc.state == "idle", r.pc.message
+        rep = r.pc.last_report
+        assert rep["segments"] == 2 and rep["underruns"] == 0
+        assert rep["lines_fired"] == rep["lines_total"]
+        eq = r.identical()
+        assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
+
+
+async def test_abort_stops_at_once(procs, tmp_path, mini):
+    async with Rig(procs, tmp_path, mini, time_scale=5.0) as r:
+        job = small_job(r.store, tmp_path, mini, height_mm=3.0)
+        await r.pc.start_job(job["id"])
+        await wait_line(r.pc, r.pc.info.first_line + mini.lines_per_rev)
+        await r.pc.abort()
+        assert r.store.get_job(job["id"])["state"] == "aborted"
+        assert r.pc.state == "idle"
+        fired = r.pc.status()["last_fired"]
+        await asyncio.sleep(0.3)
+        s = r.pc.status()
+        assert abs(s["speed_rps"]) < 1e-3 and s["last_fired"] == fired < r.pc.info.last_line
+        # the printer takes the next job after an abort
+        job2 = small_job(r.store, tmp_path, mini, height_mm=1.0)
+        await r.pc.start_job(job2["id"])
+        await wait_state(r.pc, ("idle", "error"), 60)
+        assert r.store.get_job(job2["id"])["state"] == "completed", r.pc.message
+
+
+async def test_emergency_stop_needs_reset(procs, tmp_path, mini):
+    async with Rig(procs, tmp_path, mini, time_scale=5.0) as r:
+        job = small_job(r.store, tmp_path, mini, height_mm=3.0)
+        await r.pc.start_job(job["id"])
+        await wait_line(r.pc, r.pc.info.first_line + 1000)
+        await r.pc.emergency_stop()
+        assert r.pc.state == "estop"
+        job2 = small_job(r.store, tmp_path, mini, height_mm=1.0)
+        with pytest.raises(PrintError, match="reset"):
+            await r.pc.start_job(job2["id"])
+        await r.pc.reset()
+        assert r.pc.state == "idle"
+
+
+async def test_drive_fault_stops_the_print_and_says_so(procs, tmp_path, mini):
+    async with Rig(procs, tmp_path, mini, time_scale=5.0) as r:
+        job = small_job(r.store, tmp_path, mini, height_mm=3.0)
+        await r.pc.start_job(job["id"])
+        await wait_line(r.pc, r.pc.info.first_line + 2000)
+        r.sim.control(op="inject", target="drive", fault="drive_fault")
+        await wait_state(r.pc, ("error",), 20)
+        j = r.store.get_job(job["id"])
+        assert j["state"] == "failed" and "drive" in j["message"].lower() and "fault" in j["message"].lower()
+        assert "drive" in r.pc.message
+
+
+async def test_link_dropped_and_back_resumes_without_loss(procs, tmp_path, mini):
+    async with Rig(procs, tmp_path, mini, time_scale=5.0) as r:
+        job = small_job(r.store, tmp_path, mini, height_mm=3.0)
+        await r.pc.start_job(job["id"])
+        await wait_line(r.pc, r.pc.info.first_line + mini.lines_per_rev)
+        r.sim.control(op="inject", target="inkjet", fault="drop_link", duration_s=2.0)
+        # the driver's buffer runs dry / the host is lost: the print pauses, says why, and resumes
+        await wait_state(r.pc, ("paused", "error", "idle"), 20)
+        assert r.pc.state in ("paused", "idle"), r.pc.message
+        if r.pc.state == "paused":
+            t_end = time.monotonic() + 15
+            while not r.pc.link.connected or r.pc.status()["link"]["driver_state"] is None:
+                assert time.monotonic() < t_end, "link did not come back"
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(0.3)
+            await r.pc.resume()
+            await wait_state(r.pc, ("idle", "error"), 60)
+        assert r.pc.state == "idle", r.pc.message
+        eq = r.identical()
+        assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
+
+
+@pytest.mark.slow
+async def test_starved_host_slows_the_arm_instead_of_underrunning(procs, tmp_path, mini):
+    # each worker sleeps 0.5 s per revolution: 2 workers make 4 revolutions/s, while the arm at full
+    # speed and time scale 5 wants 7 revolutions/s: the controller must slow the arm in time
+    async with Rig(procs, tmp_path, mini, time_scale=5.0, worker_delay_s=0.5, lookahead_revs=3) as r:
+        job = small_job(r.store, tmp_path, mini, height_mm=4.0)
+        await r.pc.start_job(job["id"])
+        await wait_state(r.pc, ("idle", "error", "paused"), 90)
+        assert r.pc.state == "idle", r.pc.message
+        rep = r.pc.last_report
+        assert rep["underruns"] == 0 and rep["segments"] == 1
+        assert rep["speed_changes"] >= 1 and rep["min_speed_factor"] < 0.9
+        eq = r.identical()
+        assert all(eq.values())
