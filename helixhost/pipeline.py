@@ -105,6 +105,7 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
                  units: str | None = None) -> None:
     """Runs once in each worker process: build the slicer and the firing planner for the job."""
     from .slicer import HelixSlicer
+    _watch_parent()
     machine = Machine.from_dict(machine_dict, source=machine_dict.get("name", "<machine>"))
     _W.clear()
     _W["machine"] = machine
@@ -128,6 +129,19 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
             os.replace(tmp, rd / "model.stl")
     except Exception as e:      # reported by the first call instead of a broken pool
         _W["error"] = f"{type(e).__name__}: {e}"
+
+
+def _watch_parent() -> None:
+    """Exit when the host process dies (kill -9 leaves no orphaned workers behind)."""
+    import threading
+    parent = os.getppid()
+
+    def run():
+        while True:
+            time.sleep(0.5)
+            if os.getppid() != parent:
+                os._exit(0)
+    threading.Thread(target=run, name="parent-watch", daemon=True).start()
 
 
 def _slicer():

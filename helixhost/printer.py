@@ -414,7 +414,12 @@ class PrintController:
             if job.get("state") not in ("queued", "interrupted"):
                 raise PrintError(f"job {job_id} is {job.get('state')}; only a queued or interrupted job can be "
                                  f"started (queue it again to reprint it)")
-            await self._begin(job, resume_from=None)
+            resume_from = None
+            if job.get("state") == "interrupted":
+                # an interrupted print continues from its journal (the operator decided it is safe)
+                j = self.store.journal_read(job["id"])
+                resume_from = None if j is None else j + 1
+            await self._begin(job, resume_from=resume_from)
 
     async def _begin(self, job: dict, resume_from: int | None, started: asyncio.Future | None = None) -> None:
         self.job_id = job["id"]
@@ -1028,10 +1033,11 @@ class PrintController:
             if journal is not None and drv_last < journal:
                 return refuse(f"the driver's last fired line {drv_last} is before the journal's {journal}: "
                               f"the driver lost lines it had fired (restarted?)")
-            if journal is not None and drv_last - journal > max(tol, 4 * L):
-                return refuse(f"the driver's last fired line {drv_last} is {drv_last - journal} lines past the "
-                              f"journal's {journal} (tolerance {max(tol, 4 * L)}): the driver went on firing "
-                              f"unobserved")
+            arm = math.floor(st.turns * L)
+            if drv_last > arm + tol:
+                return refuse(f"the driver's last fired line {drv_last} is ahead of the arm (line {arm}, turn "
+                              f"{st.turns:.4f}) by {drv_last - arm} lines (tolerance {tol}): driver and drive "
+                              f"disagree on where the print is (encoder or zero lost)")
         try:
             pipe_job = dict(job)
             last = drv_last if drv_last is not None else None

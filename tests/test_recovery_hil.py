@@ -1,0 +1,144 @@
+"""Nothing is lost: kill -9 of the daemon mid-print and a restart resume with nothing printed twice and
+nothing skipped; where resuming is not safe the machine stops and the job says exactly why."""
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+import yaml
+
+from conftest import PYTHON, free_port, wait_port
+from test_printer_hil import RecordWatcher, Sim, compare_records, small_job, wait_state
+from helixhost.machine import Machine
+from helixhost.printer import PrintController
+from helixhost.store import JobStore
+
+pytestmark = pytest.mark.timeout(240)
+KEY = "test-key-0123456789"
+
+
+class Api:
+    def __init__(self, port: int):
+        self.base = f"http://127.0.0.1:{port}"
+
+    def call(self, method: str, path: str, body=None, timeout=30):
+        data = None if body is None else json.dumps(body).encode()
+        req = urllib.request.Request(self.base + path, data=data, method=method,
+                                     headers={"X-Api-Key": KEY, "Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(req, timeout=timeout) as r:
+                return json.loads(r.read() or b"{}")
+        except urllib.error.HTTPError as e:
+            raise AssertionError(f"{method} {path}: HTTP {e.code}: {e.read().decode(errors='replace')}") from None
+
+    def upload(self, name: str, data: bytes) -> str:
+        boundary = "helixhosttestboundary"
+        body = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"{name}\"\r\n"
+                f"Content-Type: application/octet-stream\r\n\r\n").encode() + data + f"\r\n--{boundary}--\r\n".encode()
+        req = urllib.request.Request(self.base + "/api/files", data=body, method="POST",
+                                     headers={"X-Api-Key": KEY,
+                                              "Content-Type": f"multipart/form-data; boundary={boundary}"})
+        with urllib.request.urlopen(req, timeout=30) as r:
+            out = json.loads(r.read())
+        return out.get("file", {}).get("name") or out.get("name")
+
+
+def start_daemon(procs, cfg: Path, port: int, log: Path):
+    p = procs.start([PYTHON, "-m", "helixhost.cli", "serve", "--config", str(cfg)],
+                    stdout=open(log, "ab"), stderr=open(log.with_suffix(".err"), "ab"))
+    wait_port(port, 30, p)
+    return p
+
+
+def wait_job(api: Api, jid, states, timeout=60.0, proc=None) -> dict:
+    t_end = time.monotonic() + timeout
+    while True:
+        job = api.call("GET", f"/api/jobs/{jid}")["job"]
+        if job["state"] in states:
+            return job
+        assert time.monotonic() < t_end, f"job {jid} still {job['state']} ({job.get('message')})"
+        if proc is not None:
+            assert proc.poll() is None, "the daemon died"
+        time.sleep(0.05)
+
+
+@pytest.mark.slow
+def test_kill9_mid_print_and_restart_resumes_exactly(procs, tmp_path):
+    mini = Machine.load("helix-mini")
+    rec = tmp_path / "rec"
+    sim = Sim(procs, rec, time_scale=4.0)
+    watcher = RecordWatcher(rec)
+    port = free_port()
+    d = sim.settings_dict(tmp_path / "data", record_dir=str(rec))
+    d["server"].update(port=port, api_key=KEY)
+    cfg = tmp_path / "helixhost.yaml"
+    cfg.write_text(yaml.safe_dump(d))
+    daemon = start_daemon(procs, cfg, port, tmp_path / "daemon1.log")
+    api = Api(port)
+    # a few seconds of printing
+    tmpstore = JobStore(tmp_path / "scratch.db", files_dir=tmp_path / "scratch")
+    small = small_job(tmpstore, tmp_path, mini, height_mm=4.0)
+    tmpstore.close()
+    name = api.upload("small.stl", (tmp_path / "small.stl").read_bytes())
+    jid = api.call("POST", "/api/jobs", {"file": name})["job"]["id"]
+    api.call("POST", f"/api/jobs/{jid}/start")
+    L = mini.lines_per_rev
+    t_end = time.monotonic() + 60
+    while True:
+        st = api.call("GET", "/api/printer")
+        pr = st.get("printer") or st.get("status") or st
+        if (pr.get("last_fired") or -1) > 2 * L:
+            break
+        assert time.monotonic() < t_end, f"printing did not get going: {st}"
+        time.sleep(0.02)
+    os.kill(daemon.pid, signal.SIGKILL)
+    daemon.wait(10)
+    time.sleep(2.0)             # the driver notices the host is gone, the drive's watchdog quick-stops
+    s = sim.control(op="status")
+    daemon2 = start_daemon(procs, cfg, port, tmp_path / "daemon2.log")
+    job = wait_job(api, jid, ("completed", "failed", "interrupted", "aborted"), 90, daemon2)
+    assert job["state"] == "completed", job
+    printed = watcher.stop()
+    store = JobStore(tmp_path / "data" / "helixhost.db", files_dir=tmp_path / "data" / "files")
+    revs = sorted(int(p.stem.split("_")[1]) for p in (rec / "sliced").glob("rev_*.png"))
+    assert revs, "nothing recorded as sliced"
+    eq = compare_records(rec, revs, printed)
+    assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
+    assert s["inkjet"]["state"] in ("HOST_LOST", "UNDERRUN") or s["inkjet"].get("faults"), s
+    try:
+        rec_events = [e for e in store.events(jid, limit=500) if e["kind"] == "recovery"]
+        assert rec_events and "after a restart" in rec_events[0]["message"]
+    finally:
+        store.close()
+
+
+async def test_unsafe_recovery_stops_and_says_why(procs, tmp_path):
+    """The store says a job was printing up to line X, but the driver knows nothing of it (it was
+    restarted): the controller must not resume; the job is interrupted with the reason."""
+    mini = Machine.load("helix-mini")
+    sim = Sim(procs, tmp_path / "rec", time_scale=4.0)
+    store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
+    job = small_job(store, tmp_path, mini, height_mm=1.0)
+    store.set_state(job["id"], "printing", "printing from line 0")
+    store.journal_write(job["id"], 5000)
+    pc = PrintController(sim.settings(tmp_path), store, mini)
+    await pc.start()
+    try:
+        j = store.get_job(job["id"])
+        assert j["state"] == "interrupted"
+        assert "driver" in j["message"] and "not resumed" in j["message"]
+        assert pc.state == "idle" and pc.job_id is None
+        # the operator may start it again by hand: it continues from the journal
+        await pc.start_job(job["id"])
+        await wait_state(pc, ("idle", "error"), 60)
+        assert store.get_job(job["id"])["state"] == "completed", pc.message
+        assert pc.last_report["first_line"] == 0 and pc.last_report["segments"] == 1
+    finally:
+        await pc.close()
+        store.close()
