@@ -1,6 +1,6 @@
 # Machine-readable message table of firmware_protocol/PROTOCOL.md (tests check the codec against it).
 protocol: helix inkjet driver link
-version: '1.0'
+version: '1.1'
 byte_order: little
 frame:
   sync:
@@ -46,6 +46,8 @@ constants:
   NO_LINE: -2147483648
   CODEC_DRLE: 1
   BLOCK_HEADER_LEN: 12
+  CODEC_TILE: 2
+  TILE_DATA_HEADER_LEN: 8
 states:
   IDLE: 0
   ACTIVE: 1
@@ -68,6 +70,7 @@ errors:
   NO_JOB: 5
   OVERRUN: 6
   VERSION: 7
+  BAD_TILE: 8
 status_flags:
   NAK: '0x01'
 line_codes:
@@ -125,7 +128,20 @@ messages:
   - name: reserved
     type: u8
     offset: 19
-  doc: 'set up a job: flush the buffer, clear faults, last_fired=first_line-1, stop_line=last_line, state ACTIVE'
+  doc: 'set up a job: flush the buffer, clear faults, last_fired=first_line-1, stop_line=last_line, state ACTIVE; 1.1: codec
+    2 needs the driver to hold tile tile_id (READY, same nozzles and bpp), else BAD_CONFIG'
+  extension:
+    since: '1.1'
+    size: 28
+    doc: sent only when codec != 1 or tile_id != 0; bytes 21-23 zero; a 1.0 driver refuses the 28-byte form (BAD_MESSAGE);
+      absent = codec 1, no tile
+    fields:
+    - name: codec
+      type: u8
+      offset: 20
+    - name: tile_id
+      type: u32
+      offset: 24
 - id: '0x03'
   name: LineBlock
   direction: host->driver
@@ -150,7 +166,8 @@ messages:
   - name: reserved
     type: u16
     offset: 10
-  doc: count consecutive absolute lines from first_line, DRLE-coded, self-contained
+  doc: count consecutive absolute lines from first_line, self-contained; codec 1 = DRLE drop levels, codec 2 (1.1) = coverage
+    runs on the tile
   tail:
     name: data
     type: bytes
@@ -191,6 +208,66 @@ messages:
     type: u32
     offset: 0
   doc: host alive; sent every 100 ms when nothing else was sent
+- id: '0x07'
+  name: TileBegin
+  direction: host->driver
+  sequenced: true
+  size: 20
+  fields:
+  - name: tile_id
+    type: u32
+    offset: 0
+  - name: period
+    type: u32
+    offset: 4
+  - name: nozzles
+    type: u16
+    offset: 8
+  - name: bits_per_pixel
+    type: u8
+    offset: 10
+  - name: reserved
+    type: u8
+    offset: 11
+  - name: total_bytes
+    type: u32
+    offset: 12
+  - name: crc
+    type: u32
+    offset: 16
+  doc: 'start uploading a drop tile: period rows x nozzles, packed as lines (total_bytes = period*W), crc = CRC-32 of the
+    packed bytes; the held tile is dropped; BAD_TILE while a codec-2 job is ACTIVE/STOPPED or if it does not fit'
+  since: '1.1'
+- id: '0x08'
+  name: TileData
+  direction: host->driver
+  sequenced: true
+  size: 8
+  fields:
+  - name: tile_id
+    type: u32
+    offset: 0
+  - name: offset
+    type: u32
+    offset: 4
+  doc: packed tile bytes at offset, in order without gaps (offset = bytes received so far)
+  since: '1.1'
+  tail:
+    name: data
+    type: bytes
+    offset: 8
+- id: '0x09'
+  name: TileEnd
+  direction: host->driver
+  sequenced: true
+  size: 4
+  fields:
+  - name: tile_id
+    type: u32
+    offset: 0
+  doc: 'upload complete: the driver checks size and CRC, holds the tile (READY) and answers TileStatus; else Error BAD_TILE
+    and TileStatus NONE'
+  since: '1.1'
 - id: '0x81'
   name: HelloReply
   direction: driver->host
@@ -218,16 +295,18 @@ messages:
   - name: bpp_mask
     type: u8
     offset: 14
-  - name: reserved
+  - name: codec_mask
     type: u8
     offset: 15
+    doc: '1.1: bit c set = codec c supported (6 = codecs 1 and 2); 1.0 drivers send 0 = codec 1 only'
   - name: nonce
     type: u32
     offset: 16
   - name: next_seq
     type: u16
     offset: 20
-  doc: driver identity, limits and the sequence number it expects next
+  doc: driver identity, limits and the sequence number it expects next; a 1.1 driver answering a 1.1 Hello sends TileStatus
+    right after it
   tail:
     name: firmware
     type: utf8
@@ -307,3 +386,49 @@ messages:
     name: text
     type: utf8
     offset: 6
+- id: '0x84'
+  name: TileStatus
+  direction: driver->host
+  sequenced: false
+  size: 24
+  fields:
+  - name: tile_id
+    type: u32
+    offset: 0
+  - name: period
+    type: u32
+    offset: 4
+  - name: nozzles
+    type: u16
+    offset: 8
+  - name: bits_per_pixel
+    type: u8
+    offset: 10
+  - name: tile_state
+    type: u8
+    offset: 11
+  - name: received
+    type: u32
+    offset: 12
+  - name: total_bytes
+    type: u32
+    offset: 16
+  - name: capacity
+    type: u32
+    offset: 20
+  doc: the tile the driver holds (tile_state READY) or loads; after HelloReply to a 1.1 host and after every TileEnd; capacity
+    = largest packed tile in bytes
+  since: '1.1'
+tile_states:
+  NONE: 0
+  LOADING: 1
+  READY: 2
+codec2_line_codes:
+  REPEAT: '0x00-0x3F: previous line''s coverage runs again (H&0x3F)+1 times'
+  ZERO: '0x40-0x7F: (H&0x3F)+1 lines without coverage'
+  DELTA: '0x80: one run byte per run of the previous line: dstart<<4 | dstop (4-bit two''s complement, -7..7); 0x88 = escape:
+    zigzag uvarint dstart, zigzag uvarint dstop follow; other bytes with a nibble 0x8: reserved'
+  LITERAL: '0x81: uvarint run count, then per run uvarint gap (start - previous stop, first from 0), uvarint length (>= 1)'
+  reserved: 0x82-0xFF
+  uvarint: LEB128, 7 bits per byte, LSB group first, bit 7 = more; at most 3 bytes
+  levels: level[A][j] = tile[A mod P][j] if nozzle j is in a run of absolute line A, else 0 (floor modulo)

@@ -13,6 +13,10 @@ loop is never blocked by the port.
   NAK status (the driver's duplicate ack after a gap).
 * Credits: a LINES frame is sent only when ``status.free_lines`` / ``status.free_bytes`` minus the
   lines/bytes of every unacked LINES frame leaves room for it: the driver's buffer is never overrun.
+* Protocol 1.1: ``upload_tile`` sends the machine's drop tile (chunked TILE_DATA over the same window,
+  checked by CRC on the driver, skipped when the driver already reports that tile) and
+  ``configure(..., codec=2, tile_id=...)`` starts a job whose LINES blocks carry only coverage runs
+  (``protocol.encode_run_blocks``). Codec 1 stays the default and is byte-identical to protocol 1.0.
 * Heartbeat every ``heartbeat_s``; no frame from the driver for ``driver_timeout_s`` -> event
   ``driver_lost`` (pending sends raise :class:`DriverLostError`); the port is reopened when it fails.
 """
@@ -112,6 +116,8 @@ class InkjetLink:
         self._tick_task = None
         self._listeners: list = []
         self._status: P.Status | None = None
+        self._tile: P.TileStatus | None = None
+        self._tile_waiters: list = []
         self._seq = 0
         self._unacked: collections.OrderedDict[int, _Tx] = collections.OrderedDict()
         self._pending: collections.deque[_Tx] = collections.deque()
@@ -155,14 +161,98 @@ class InkjetLink:
         return self.info
 
     async def configure(self, job_id: int, nozzles: int, bits_per_pixel: int, lines_per_rev: int,
-                        start_line: int, end_line: int) -> None:
+                        start_line: int, end_line: int, codec: int = P.CODEC_DRLE, tile_id: int | None = None) -> None:
         """Configure a job (absolute lines start_line..end_line inclusive); flushes the driver's buffer.
-        Returns when the driver has taken it (acked); raises DriverRefusedError if it refuses."""
+        Returns when the driver has taken it (acked); raises DriverRefusedError if it refuses.
+
+        codec 1 (default): LINES carry drop levels (``encode_line_blocks``), the 1.0 message.
+        codec 2 (protocol 1.1): LINES carry coverage runs (``encode_run_blocks``); the driver must hold the
+        tile ``tile_id`` (``await upload_tile(...)`` first)."""
+        codec = int(codec)
+        if codec not in (P.CODEC_DRLE, P.CODEC_TILE):
+            raise LinkError(f"codec {codec} unknown: use 1 (drop levels) or 2 (coverage runs on the driver's tile)")
+        if codec == P.CODEC_TILE:
+            self._need_codec2("configure(codec=2)")
+            if not tile_id:
+                raise LinkError("configure(codec=2) needs the tile: await link.upload_tile(tile_id, planner.tile, "
+                                "bpp) first and pass tile_id=")
+        elif tile_id:
+            raise LinkError("tile_id is only used with codec=2; pass codec=2 or leave tile_id out")
         msg = P.Configure(job_id=int(job_id) & 0xFFFFFFFF, first_line=int(start_line), last_line=int(end_line),
                           lines_per_rev=int(lines_per_rev), nozzles=int(nozzles),
-                          bits_per_pixel=int(bits_per_pixel))
+                          bits_per_pixel=int(bits_per_pixel), codec=codec, tile_id=int(tile_id or 0))
         await self._reliable(msg, wait_ack=True)
         # the status that acked it reports the new job (buffer flushed, fresh credits)
+
+    @property
+    def tile(self) -> dict | None:
+        """The tile the driver reports holding (TILE_STATUS as a dict), None before 1.1 or before a report."""
+        return self._tile.as_dict() if self._tile is not None else None
+
+    def _need_codec2(self, what: str) -> None:
+        self._check_open()
+        info = self.info or {}
+        if (info.get("version_major"), info.get("version_minor", 0)) < (1, 1) or \
+                P.CODEC_TILE not in P.codecs_of(info.get("codec_mask", 0)):
+            raise LinkError(f"{what}: the inkjet driver at {self.url} speaks protocol "
+                            f"{info.get('version_major')}.{info.get('version_minor')} without codec 2 (needs 1.1): "
+                            f"update the driver firmware, or print with codec 1")
+
+    async def upload_tile(self, tile_id: int, tile, bits_per_pixel: int, timeout_s: float | None = None) -> dict:
+        """Make the driver hold drop tile ``tile`` (uint8 (P, N), e.g. ``FiringPlanner.tile``) as ``tile_id``.
+
+        Skipped when the driver already reports that tile READY with the same shape. Otherwise TILE_BEGIN,
+        TILE_DATA chunks (reliable, in the send window) and TILE_END, then waits for the driver's TILE_STATUS
+        confirming it (size and CRC checked there). Returns {"uploaded", "bytes", "seconds", "tile"}.
+        Raises LinkError (driver without codec 2, bad tile), DriverRefusedError (the driver's reason),
+        LinkTimeout (no confirmation within timeout_s, default: twice the link time of the tile + 5 s).
+        """
+        self._need_codec2("upload_tile")
+        try:
+            t = P._check_tile(tile, bits_per_pixel)
+        except P.ProtocolError as e:
+            raise LinkError(f"upload_tile: {e}") from None
+        tid = int(tile_id)
+        if not 1 <= tid <= 0xFFFFFFFF:
+            raise LinkError(f"upload_tile: tile_id must be 1..2**32-1 (0 means no tile), got {tile_id!r}; "
+                            f"protocol.tile_id_of(tile, bpp) gives a content hash")
+        Pn, N = t.shape
+        cur = self._tile
+        if cur is not None and cur.ready and cur.tile_id == tid and cur.period == Pn and cur.nozzles == N \
+                and cur.bits_per_pixel == int(bits_per_pixel):
+            return {"uploaded": False, "bytes": 0, "seconds": 0.0, "tile": cur.as_dict()}
+        total = Pn * P.line_bytes(N, int(bits_per_pixel))
+        cap = cur.capacity if cur is not None else 0
+        if cap and total > cap:
+            raise LinkError(f"tile of {total} bytes ({Pn} x {N} at {bits_per_pixel} bpp) does not fit the driver's "
+                            f"{cap} bytes: use a shorter period_lines")
+        msgs = P.tile_messages(tid, t, int(bits_per_pixel), self.max_payload)
+        if timeout_s is None:
+            timeout_s = 2.0 * total / (self.baudrate / 10) + 5.0
+        t0 = time.monotonic()
+        self._tile = None
+        fut = self._loop.create_future()
+        w = (tid, fut)
+        self._tile_waiters.append(w)
+        sent = 0
+        try:
+            await self._reliable(msgs[0], wait_ack=True)
+            for m in msgs[1:-1]:
+                await self._reliable(m, wait_ack=False)
+                sent += P.frame_len(m)
+            await self._reliable(msgs[-1], wait_ack=True)
+            try:
+                st = await asyncio.wait_for(fut, max(0.5, timeout_s - (time.monotonic() - t0)))
+            except asyncio.TimeoutError:
+                raise LinkTimeout(f"inkjet driver at {self.url} did not confirm tile {tid:#010x} within "
+                                  f"{timeout_s:.0f} s") from None
+        finally:
+            self._tile_waiters.remove(w)
+        if not (st.ready and st.tile_id == tid):
+            raise DriverRefusedError(f"inkjet driver at {self.url} does not hold tile {tid:#010x} after the upload "
+                                     f"(reports {st.as_dict()}): upload it again")
+        return {"uploaded": True, "bytes": sum(P.frame_len(m) for m in msgs), "seconds": time.monotonic() - t0,
+                "tile": st.as_dict()}
 
     async def send_block(self, block: P.LineBlock) -> None:
         """Queue a LineBlock; returns once it is on the wire (within window and credit)."""
@@ -403,6 +493,7 @@ class InkjetLink:
         self.max_payload = min(self.max_payload, rep.max_payload)
         self._seq = rep.next_seq
         self.info = {f: getattr(rep, f) for f in rep.FIELDS if f != "reserved"}
+        self.info["codecs"] = sorted(P.codecs_of(rep.codec_mask)) if rep.version_minor >= 1 else [P.CODEC_DRLE]
         self.info["firmware"] = rep.firmware
         self.info["url"] = self.url
         self._connected = True
@@ -513,6 +604,12 @@ class InkjetLink:
             return
         if isinstance(m, P.Status):
             self._on_status(m, now)
+            return
+        if isinstance(m, P.TileStatus):
+            self._tile = m
+            for tid, fut in list(self._tile_waiters):
+                if not fut.done() and (m.tile_id == tid or m.tile_state == P.TileState.NONE):
+                    fut.set_result(m)
             return
         if isinstance(m, P.Error):
             self._stats["driver_errors"] += 1

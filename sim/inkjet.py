@@ -18,6 +18,10 @@
 * Record: every fired line (``fired_ranges()``, ``fired_levels()``) and, with ``record_dir``,
   ``printed/rev_NNNNN.png`` per completed revolution (or at job end/abort/re-configure for a partial one):
   x = line k, y = N-1-j (outermost nozzle on top), level 0 white .. max level black, mode "L".
+* Protocol 1.1 (``version=(1, 1)``, the default): holds one drop tile (TILE_BEGIN/DATA/END, checked by size and
+  CRC-32, up to ``tile_capacity`` packed bytes), reports it in TILE_STATUS after HELLO_REPLY and TILE_END, and
+  decodes codec-2 blocks into ``tile[A mod P]`` on the covered nozzles, exactly as ``FiringPlanner`` does.
+  ``version=(1, 0)`` behaves as 1.0 firmware: tile messages and extended CONFIGUREs are BAD_MESSAGE.
 * Faults: ``inject("drop_link")``, ``inject("corrupt", bytes=N, direction="rx"|"tx")``,
   ``inject("stall", duration_s=...)``, ``inject("mute", duration_s=...)``; ``clear()``.
 """
@@ -29,6 +33,7 @@ import math
 import os
 import random
 import time
+import zlib
 from collections import deque
 from pathlib import Path
 
@@ -39,7 +44,7 @@ from helixhost import protocol as P
 log = logging.getLogger("helixsim.inkjet")
 
 FAULTS = ("drop_link", "corrupt", "stall", "mute")
-FIRMWARE = "helixsim-inkjet 1.0"
+FIRMWARE = "helixsim-inkjet 1.1"
 SEQ_MOD = 1 << 16
 
 
@@ -129,7 +134,8 @@ class InkjetSim:
     def __init__(self, clock, encoder, record_dir=None, buffer_lines: int = 16384,
                  buffer_bytes: int = 8 << 20, baudrate: int = 3_000_000, max_nozzles: int = 65535,
                  host_timeout_s: float = 1.0, status_interval_s: float = 0.05, poll_s: float = 0.001,
-                 keep_levels: bool | None = None, max_payload: int = P.MAX_PAYLOAD):
+                 keep_levels: bool | None = None, max_payload: int = P.MAX_PAYLOAD,
+                 version: tuple[int, int] = P.VERSION, tile_capacity: int = 32 << 20):
         if buffer_lines < 1 or buffer_bytes < P.MAX_PAYLOAD:
             raise ValueError(f"buffer_lines must be >= 1 and buffer_bytes >= {P.MAX_PAYLOAD} (one frame), "
                              f"got {buffer_lines}, {buffer_bytes}")
@@ -144,6 +150,13 @@ class InkjetSim:
         self.status_interval_s = float(status_interval_s)
         self.poll_s = float(poll_s)
         self.max_payload = int(max_payload)
+        self.version = (int(version[0]), int(version[1]))
+        self.tile_capacity = int(tile_capacity)
+        # drop tile (1.1): the one held (READY) and the one being uploaded
+        self.tile: np.ndarray | None = None          # uint8 (P, N) levels, READY
+        self.tile_info: P.TileBegin | None = None    # its TILE_BEGIN
+        self._tile_load: dict | None = None          # {"begin": TileBegin, "buf": bytearray, "received": int}
+        self.tiles_loaded = 0
         self.keep_levels = (self.record_dir is not None) if keep_levels is None else bool(keep_levels)
         self._t_boot = time.monotonic()
         self._dec = P.FrameDecoder(max_payload=self.max_payload)
@@ -391,9 +404,14 @@ class InkjetSim:
             self._error(P.ErrorCode.BAD_MESSAGE, msg, msg.reason)
             return bool(sequenced)
         if isinstance(msg, P.Hello):
-            self._send(P.HelloReply(max_payload=self.max_payload, buffer_lines=self.buffer_lines,
+            v11 = self.version >= (1, 1)
+            self._send(P.HelloReply(version_major=self.version[0], version_minor=self.version[1],
+                                    max_payload=self.max_payload, buffer_lines=self.buffer_lines,
                                     buffer_bytes=self.buffer_bytes, max_nozzles=self.max_nozzles,
-                                    nonce=msg.nonce, next_seq=self._expected, firmware=FIRMWARE))
+                                    codec_mask=0b110 if v11 else 0, nonce=msg.nonce, next_seq=self._expected,
+                                    firmware=FIRMWARE if v11 else "helixsim-inkjet 1.0"))
+            if v11 and msg.version_minor >= 1 and msg.version_major == self.version[0]:
+                self._send(self._tile_status())
             if msg.version_major != P.VERSION[0]:
                 self._error(P.ErrorCode.VERSION, msg, f"protocol {msg.version_major}.{msg.version_minor} not "
                                                       f"supported; this driver speaks {P.VERSION[0]}.x")
@@ -404,8 +422,16 @@ class InkjetSim:
         if isinstance(msg, P.Abort):
             self._abort(msg)
             return False
+        if self.version < (1, 1) and (isinstance(msg, (P.TileBegin, P.TileData, P.TileEnd))
+                                      or (isinstance(msg, P.Configure) and msg.extended)):
+            why = (f"unknown message type 0x{msg.TYPE:02x}" if not isinstance(msg, P.Configure) else
+                   f"Configure: payload is {len(msg._pack())} bytes, must be {P.Configure.FMT.size}")
+            self._error(P.ErrorCode.BAD_MESSAGE, msg, why)       # what 1.0 firmware answers
+            return bool(sequenced)
         if isinstance(msg, P.Configure):
             self._configure(msg)
+        elif isinstance(msg, (P.TileBegin, P.TileData, P.TileEnd)):
+            self._tile_msg(msg)
         elif isinstance(msg, P.LineBlock):
             self._lines(msg)
         elif isinstance(msg, P.StopAt):
@@ -447,6 +473,19 @@ class InkjetSim:
             why = f"last_line {c.last_line} < first_line {c.first_line}"
         elif P.line_bytes(c.nozzles, c.bits_per_pixel) + 64 > self.max_payload:
             why = f"a line of {c.nozzles} nozzles at {c.bits_per_pixel} bpp does not fit one frame"
+        elif c.codec not in (P.CODEC_DRLE, P.CODEC_TILE):
+            why = f"codec {c.codec} not supported (this driver decodes codecs 1 and 2)"
+        elif c.codec == P.CODEC_TILE:
+            t = self.tile_info
+            if self.tile is None or t is None:
+                why = (f"codec 2 needs a drop tile and this driver holds none: upload tile {c.tile_id:#010x} "
+                       f"(TILE_BEGIN/DATA/END) before CONFIGURE")
+            elif t.tile_id != c.tile_id:
+                why = (f"codec 2 with tile {c.tile_id:#010x}, but this driver holds tile {t.tile_id:#010x}: "
+                       f"upload the machine's tile first")
+            elif t.nozzles != c.nozzles or t.bits_per_pixel != c.bits_per_pixel:
+                why = (f"tile {t.tile_id:#010x} is {t.nozzles} nozzles at {t.bits_per_pixel} bpp, the job "
+                       f"{c.nozzles} at {c.bits_per_pixel}: upload the tile of this machine profile")
         if why:
             self._error(P.ErrorCode.BAD_CONFIG, c, why)
             return
@@ -468,7 +507,11 @@ class InkjetSim:
             self._error(P.ErrorCode.NO_JOB, b, f"LINES {b.first_line}..{b.last_line} with no job configured")
             return
         try:
-            lv = P.decode_line_block(b.payload, job.nozzles, job.bits_per_pixel)
+            if b.codec == P.CODEC_TILE and job.codec != P.CODEC_TILE:
+                raise P.ProtocolError(f"line block at line {b.first_line} is codec 2, the job was configured for "
+                                      f"codec {job.codec} (CONFIGURE with codec 2 and the tile id)")
+            lv = P.decode_block(b.payload, job.nozzles, job.bits_per_pixel,
+                                self.tile if job.codec == P.CODEC_TILE else None)
         except P.ProtocolError as e:
             self.faults |= P.Fault.BAD_DATA
             self._error(P.ErrorCode.BAD_BLOCK, b, str(e))
@@ -497,6 +540,81 @@ class InkjetSim:
         self._buf_lines += lv.shape[0]
         self._buf_bytes += b.nbytes
         self.buffered_end += lv.shape[0]
+
+    # ------------------------------------------------------------------ drop tile (1.1)
+    def _tile_status(self) -> P.TileStatus:
+        ld = self._tile_load
+        if ld is not None:
+            b = ld["begin"]
+            return P.TileStatus(tile_id=b.tile_id, period=b.period, nozzles=b.nozzles,
+                                bits_per_pixel=b.bits_per_pixel, tile_state=P.TileState.LOADING,
+                                received=ld["received"], total_bytes=b.total_bytes, capacity=self.tile_capacity)
+        t = self.tile_info
+        if t is None or self.tile is None:
+            return P.TileStatus(capacity=self.tile_capacity)
+        return P.TileStatus(tile_id=t.tile_id, period=t.period, nozzles=t.nozzles, bits_per_pixel=t.bits_per_pixel,
+                            tile_state=P.TileState.READY, received=t.total_bytes, total_bytes=t.total_bytes,
+                            capacity=self.tile_capacity)
+
+    def _tile_msg(self, m):
+        if isinstance(m, P.TileBegin):
+            job = self.job
+            if job is not None and job.codec == P.CODEC_TILE and self.state in (P.State.ACTIVE, P.State.STOPPED):
+                self._error(P.ErrorCode.BAD_TILE, m, f"tile {m.tile_id:#010x}: a codec-2 job is {P.State.NAMES[self.state]} "
+                                                     f"on the current tile: abort or finish it first")
+                return
+            why = None
+            W = P.line_bytes(m.nozzles, m.bits_per_pixel) if m.bits_per_pixel in (1, 2, 4) else 0
+            if m.tile_id == 0:
+                why = "tile_id 0 is reserved (no tile)"
+            elif not W or not 1 <= m.nozzles <= self.max_nozzles:
+                why = f"{m.nozzles} nozzles at {m.bits_per_pixel} bpp not supported"
+            elif m.period < 1 or m.total_bytes != m.period * W:
+                why = (f"total_bytes {m.total_bytes} is not period {m.period} x {W} bytes per line "
+                       f"({m.nozzles} nozzles at {m.bits_per_pixel} bpp)")
+            elif m.total_bytes > self.tile_capacity:
+                why = (f"tile of {m.total_bytes} bytes does not fit this driver's {self.tile_capacity} bytes: use a "
+                       f"shorter period_lines")
+            if why:
+                self._error(P.ErrorCode.BAD_TILE, m, f"tile {m.tile_id:#010x}: {why}")
+                return
+            self.tile = self.tile_info = None            # the old tile is gone once a new upload starts
+            self._tile_load = {"begin": m, "buf": bytearray(m.total_bytes), "received": 0}
+            return
+        ld = self._tile_load
+        if ld is None or ld["begin"].tile_id != m.tile_id:
+            self._error(P.ErrorCode.BAD_TILE, m, f"{type(m).__name__} for tile {m.tile_id:#010x} without its "
+                                                 f"TILE_BEGIN: start the upload again")
+            return
+        b = ld["begin"]
+        if isinstance(m, P.TileData):
+            n = len(m.data)
+            if m.offset != ld["received"] or m.offset + n > b.total_bytes:
+                self._error(P.ErrorCode.BAD_TILE, m, f"tile {m.tile_id:#010x}: data at {m.offset}..{m.offset + n - 1}, "
+                                                     f"expected offset {ld['received']} of {b.total_bytes}")
+                return
+            ld["buf"][m.offset:m.offset + n] = m.data
+            ld["received"] += n
+            return
+        # TileEnd
+        self._tile_load = None
+        why = None
+        if ld["received"] != b.total_bytes:
+            why = f"{ld['received']} of {b.total_bytes} bytes received"
+        elif zlib.crc32(ld["buf"]) != b.crc:
+            why = f"CRC-32 {zlib.crc32(ld['buf']):#010x} does not match TILE_BEGIN's {b.crc:#010x}"
+        else:
+            try:
+                tile = P.unpack_tile(ld["buf"], b.period, b.nozzles, b.bits_per_pixel)
+            except P.ProtocolError as e:
+                why = str(e)
+        if why:
+            self._error(P.ErrorCode.BAD_TILE, m, f"tile {m.tile_id:#010x} not taken: {why}; upload it again")
+        else:
+            tile.setflags(write=False)
+            self.tile, self.tile_info = tile, b
+            self.tiles_loaded += 1
+        self._send(self._tile_status())
 
     # ------------------------------------------------------------------ firing
     def _fire(self, now_s: float):
@@ -625,7 +743,8 @@ class InkjetSim:
                   bytes_rx=self.bytes_rx, bytes_tx=self.bytes_tx, frames_rx=self.frames_rx,
                   decoder=dict(self._dec.stats), connected=self._conn is not None,
                   connections=self.connections, errors=[list(e) for e in self.errors_sent[-10:]],
-                  expected_seq=self._expected, pngs_written=len(self.pngs_written))
+                  expected_seq=self._expected, pngs_written=len(self.pngs_written),
+                  tile=self._tile_status().as_dict(), version=f"{self.version[0]}.{self.version[1]}")
         return st
 
     def fired_ranges(self) -> list[tuple[int, int]]:

@@ -25,8 +25,10 @@ BY_NAME = {m["name"]: m for m in TABLE["messages"]}
 def table_encode(name: str, fields: dict, seq: int, ack: int) -> bytes:
     """An encoder written from messages.yaml alone (independent of helixhost.protocol)."""
     m = BY_NAME[name]
-    payload = bytearray(m["size"])
-    for f in m["fields"]:
+    ext = m.get("extension")
+    use_ext = ext is not None and any(f["name"] in fields for f in ext["fields"])
+    payload = bytearray(ext["size"] if use_ext else m["size"])
+    for f in m["fields"] + (ext["fields"] if use_ext else []):
         struct.pack_into("<" + FMT[f["type"]], payload, f["offset"], fields[f["name"]])
     if "tail" in m:
         v = fields[m["tail"]["name"]]
