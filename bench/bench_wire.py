@@ -1,6 +1,10 @@
 """Wire figures for helix-ref: bytes on the wire per revolution, link utilisation at 10 kHz / 3 Mbaud,
 compression ratio, host CPU from mesh to bytes per revolution (slicing + firing + encoding, one core).
 
+Codec 1 (drop levels, DRLE) and codec 2 (protocol 1.1: coverage runs on the driver's tile) are measured on the
+same revolutions in the same run; codec 2's CPU is slicing + run coding (no levels on the host), and its
+one-off cost is the tile upload (bytes and seconds at 3 Mbaud, per machine profile, kept across jobs).
+
     python bench/bench_wire.py [--revs 5]
 
 Parts: the shared propeller (metres -> mm, hub axis +y -> +z, largest body, axis at r=250 mm, bottom z=0),
@@ -76,7 +80,20 @@ def measure(name: str, mesh, m: Machine, revs: int) -> dict:
             wire += sum(P.frame_len(b) for b in blocks)
             nblocks += len(blocks)
         cpu = time.process_time() - c0
-        rows.append({"rev": n, "wire_bytes": wire, "blocks": nblocks, "cpu_s": cpu, "encode_s": t_enc})
+        # codec 2: slicing (runs) + run coding of the same revolution, in the print loop's 4096-line chunks
+        c0 = time.process_time()
+        runs = sl.runs(n)
+        e0 = time.process_time()
+        wire2 = 0
+        nb2 = 0
+        for k0 in range(0, L, 4096):
+            b2 = P.encode_run_blocks(n * L + k0, runs, N, bpp, k0, min(L, k0 + 4096))
+            wire2 += sum(P.frame_len(b) for b in b2)
+            nb2 += len(b2)
+        enc2 = time.process_time() - e0
+        cpu2 = time.process_time() - c0
+        rows.append({"rev": n, "wire_bytes": wire, "blocks": nblocks, "cpu_s": cpu, "encode_s": t_enc,
+                     "c2_wire_bytes": wire2, "c2_blocks": nb2, "c2_cpu_s": cpu2, "c2_encode_s": enc2})
     raw = P.raw_line_bytes(L, N, bpp)
     wire = np.array([r["wire_bytes"] for r in rows], float)
     cpu = np.array([r["cpu_s"] for r in rows])
@@ -92,11 +109,41 @@ def measure(name: str, mesh, m: Machine, revs: int) -> dict:
            "encode_s_per_rev_median": round(float(np.median(enc)), 4), "encode_s_per_rev_max": round(float(enc.max()), 4),
            "realtime_factor_median": round(m.rev_period_s / float(np.median(cpu)), 1),
            "realtime_factor_worst": round(m.rev_period_s / float(cpu.max()), 1)}
+    w2 = np.array([r["c2_wire_bytes"] for r in rows], float)
+    c2 = np.array([r["c2_cpu_s"] for r in rows])
+    e2 = np.array([r["c2_encode_s"] for r in rows])
+    u2 = w2 / m.rev_period_s / link_bps
+    out["codec2"] = {"wire_bytes_per_rev_median": int(np.median(w2)), "wire_bytes_per_rev_max": int(w2.max()),
+                     "utilisation_median": round(float(np.median(u2)), 5), "utilisation_max": round(float(u2.max()), 5),
+                     "compression_ratio_median": round(raw / float(np.median(w2)), 1),
+                     "compression_ratio_worst": round(raw / float(w2.max()), 1),
+                     "cpu_s_per_rev_median": round(float(np.median(c2)), 4), "cpu_s_per_rev_max": round(float(c2.max()), 4),
+                     "encode_s_per_rev_median": round(float(np.median(e2)), 4),
+                     "encode_s_per_rev_max": round(float(e2.max()), 4),
+                     "realtime_factor_worst": round(m.rev_period_s / float(c2.max()), 1)}
     for r in rows:
-        print(f"  {name} rev {r['rev']:5d}: {r['wire_bytes']:9d} B on the wire ({r['blocks']} frames), "
+        print(f"  {name} rev {r['rev']:5d}: codec 1 {r['wire_bytes']:9d} B ({r['blocks']} frames), "
               f"utilisation {r['wire_bytes'] / m.rev_period_s / link_bps * 100:5.1f} %, cpu {r['cpu_s'] * 1000:6.1f} ms "
-              f"(encode {r['encode_s'] * 1000:5.1f} ms)")
+              f"(encode {r['encode_s'] * 1000:5.1f} ms) | codec 2 {r['c2_wire_bytes']:8d} B ({r['c2_blocks']} frames), "
+              f"{r['c2_wire_bytes'] / m.rev_period_s / link_bps * 100:5.2f} %, cpu {r['c2_cpu_s'] * 1000:6.1f} ms "
+              f"(encode {r['c2_encode_s'] * 1000:5.1f} ms)")
     return out
+
+
+def tile_upload(m: Machine) -> dict:
+    """Codec 2's one-off cost: the machine's tile on the wire (frames incl. overhead) at 3 Mbaud."""
+    t0 = time.process_time()
+    planner = FiringPlanner(m)
+    t_plan = time.process_time() - t0
+    t0 = time.process_time()
+    tid = P.tile_id_of(planner.tile, m.bits_per_pixel)
+    msgs = P.tile_messages(tid, planner.tile, m.bits_per_pixel)
+    t_msgs = time.process_time() - t0
+    wire = sum(P.frame_len(x) for x in msgs)
+    return {"tile_id": f"{tid:#010x}", "period": planner.period, "nozzles": m.num_nozzles,
+            "packed_bytes": msgs[0].total_bytes, "frames": len(msgs), "wire_bytes": wire,
+            "seconds_at_3mbaud": round(wire / (BAUD / 10), 2), "host_cpu_s": round(t_msgs, 3),
+            "planner_cpu_s": round(t_plan, 3)}
 
 
 def main() -> None:
@@ -111,6 +158,9 @@ def main() -> None:
           f"{P.raw_line_bytes(m.line_rate_hz, m.num_nozzles, m.bits_per_pixel) / 1e6:.1f} MB/s; link "
           f"{BAUD} baud 8N1 = {BAUD / 10 / 1000:.0f} kB/s; real-time budget {m.rev_period_s:.3f} s/rev")
     figures = {"machine": info}
+    tu = tile_upload(m)
+    print(f"codec 2 tile upload (once per machine profile, kept by the driver across jobs): {json.dumps(tu)}")
+    figures["tile_upload"] = tu
     if not MODELS.is_dir():
         print(f"{MODELS} absent: no figures")
         print(json.dumps(figures))
