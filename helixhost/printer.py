@@ -855,10 +855,12 @@ class PrintController:
             if st is not None and seg["ramped"] and status_age < 0.15:
                 # the drive read at st.t_host, the driver's report up to one status period (50 ms) old:
                 # the fired line must lie in [drive line - slack, drive line + travel since + slack]
-                rate = max(self._wall_rate, 0.0)
+                # rates: the highest seen in this segment bounds what the arm can have travelled
+                seg["peak_rate"] = max(seg.get("peak_rate", 0.0), self._wall_rate)
+                rate = 1.2 * seg["peak_rate"]
                 drive_line = math.floor(st.turns * L)
                 since = max(0.0, now - st.t_host)
-                slack = tol + rate * (0.06 + 1.0 / max(self.cfg.poll_hz, 1.0)) + 2
+                slack = tol + rate * (0.1 + 2.0 / max(self.cfg.poll_hz, 1.0)) + 2
                 lo, hi = drive_line - slack, drive_line + rate * since + slack
                 in_job = seg["start_line"] + tol < drive_line < min(info.last_line, seg["stop_line"] or
                                                                     info.last_line)
@@ -905,16 +907,23 @@ class PrintController:
             high = min(self.HIGH_WATER_S, 0.75 * cap_s)
             prod = self._production_rate()
             sustain = self.cfg.speed_margin * prod / full_rate if prod > 0 else None
+            # the driver's own buffer: if it drains while data is ready, the link/sender is the
+            # bottleneck (a busy CPU): slow down as well
+            buffered = int(ls.get("buffered", 0) or 0)
+            buf_low = min(0.3, 0.35 * buf_cap / full_rate) if buf_cap else 0.0
+            starving = buffered / rate < buf_low
             target = self.speed_factor
-            if secs < low:
+            if starving and secs >= low:
+                target = max(0.05, self.speed_factor * 0.75)
+            elif secs < low:
                 want = sustain if sustain is not None else self.speed_factor * 0.7
                 target = max(0.05, min(self.speed_factor * 0.8, want))
             elif self.speed_factor < 1.0:
                 up = min(1.0, self.speed_factor * 1.15)
                 if sustain is not None:
                     up = min(up, max(self.speed_factor, sustain))
-                # raise only if the lookahead lasts at the raised speed too
-                if ahead / (full_rate * up) > high:
+                # raise only if the lookahead and the driver's buffer last at the raised speed too
+                if ahead / (full_rate * up) > high and buffered / (full_rate * up) > 2 * buf_low:
                     target = up
         if abs(target - self.speed_factor) > 1e-3:
             old = self.speed_factor

@@ -1,0 +1,291 @@
+"""``helixhost demo [--out DIR] [--time-scale X] [--machine helix-mini]``: a whole simulated print.
+
+Starts the simulated machine (``helixhost-sim``: drive + inkjet driver, recording what it fires) and
+the daemon (``helixhost serve``) on free loopback ports, submits the built-in propeller through the
+HTTP API, shows progress, waits for the end, stops everything it started (also on Ctrl-C or an
+error), and writes into DIR:
+
+- ``model.stl``: what it printed, in machine coordinates (mm);
+- ``machine.yaml``: the machine profile used;
+- ``sliced/rev_NNNNN.png``: the drop levels the host sent; ``printed/rev_NNNNN.png``: what the
+  simulated driver fired (same format);
+- ``printed.png``: an oblique 3-D picture of the fired drops;
+- ``report.json``: revolutions, lines_sent, lines_fired, underruns, retransmits, printed_identical,
+  iou (0.5 mm voxels), duration_s, time_scale, ...
+"""
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+DEFAULT_TIME_SCALE = 3.0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="print the built-in propeller on the simulated machine, end to end",
+                       description="Start the simulated machine and the daemon, print the built-in propeller "
+                                   "through the API and write what was sliced, what was printed, a picture and "
+                                   "a report into --out.")
+    p.add_argument("--out", default="demo-out", metavar="DIR", help="output folder (default ./demo-out)")
+    p.add_argument("--time-scale", type=float, default=DEFAULT_TIME_SCALE, metavar="X",
+                   help=f"simulated seconds per wall second (default {DEFAULT_TIME_SCALE:g})")
+    p.add_argument("--machine", default="helix-mini", help="machine profile (default helix-mini)")
+    p.add_argument("--timeout", type=float, default=600.0, metavar="S", help="give up after S seconds")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+class DemoError(RuntimeError):
+    pass
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_port(port: int, proc: subprocess.Popen, what: str, log: Path | None, timeout: float = 60.0) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            tail = log.read_text(errors="replace")[-2000:] if log and log.exists() else ""
+            raise DemoError(f"{what} exited with status {proc.returncode} before listening on port {port}\n{tail}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise DemoError(f"{what} does not listen on 127.0.0.1:{port} after {timeout:g} s")
+
+
+class _Api:
+    def __init__(self, port: int, key: str):
+        self.base, self.key = f"http://127.0.0.1:{port}", key
+
+    def call(self, method: str, path: str, body=None, timeout: float = 60.0) -> dict:
+        data = None if body is None else json.dumps(body).encode()
+        req = urllib.request.Request(self.base + path, data=data, method=method,
+                                     headers={"X-Api-Key": self.key, "Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(req, timeout=timeout) as r:
+                return json.loads(r.read() or b"{}")
+        except urllib.error.HTTPError as e:
+            raise DemoError(f"{method} {path}: HTTP {e.code}: {e.read().decode(errors='replace')}") from None
+
+    def upload(self, name: str, data: bytes) -> str:
+        boundary = "helixhost" + secrets.token_hex(8)
+        body = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"{name}\"\r\n"
+                f"Content-Type: application/octet-stream\r\n\r\n").encode() + data + \
+            f"\r\n--{boundary}--\r\n".encode()
+        req = urllib.request.Request(self.base + "/api/files", data=body, method="POST",
+                                     headers={"X-Api-Key": self.key,
+                                              "Content-Type": f"multipart/form-data; boundary={boundary}"})
+        try:
+            with urllib.request.urlopen(req, timeout=60) as r:
+                out = json.loads(r.read())
+        except urllib.error.HTTPError as e:
+            raise DemoError(f"upload of {name}: HTTP {e.code}: {e.read().decode(errors='replace')}") from None
+        f = out.get("file")
+        return (f.get("name") if isinstance(f, dict) else f) or out.get("name") or name
+
+
+class _Procs:
+    """Processes this command started, each in its own session; stopped by pid, never by name."""
+
+    def __init__(self):
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, args, **kw) -> subprocess.Popen:
+        p = subprocess.Popen(args, start_new_session=True, **kw)
+        self.procs.append(p)
+        return p
+
+    def stop_all(self) -> None:
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    continue
+        for p in reversed(self.procs):
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait(5)
+
+
+def run(args) -> int:
+    if not (args.time_scale > 0):
+        print(f"helixhost demo: --time-scale must be > 0, got {args.time_scale}", file=sys.stderr)
+        return 2
+    out = Path(args.out).resolve()
+    procs = _Procs()
+
+    def _term(signum, frame):
+        raise KeyboardInterrupt
+    old_term = signal.signal(signal.SIGTERM, _term)
+    work = Path(tempfile.mkdtemp(prefix="helixhost-demo-"))
+    try:
+        report = _demo(args, out, work, procs)
+    except DemoError as e:
+        print(f"helixhost demo: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("helixhost demo: interrupted; stopping the simulator and the daemon", file=sys.stderr)
+        return 130
+    finally:
+        procs.stop_all()
+        signal.signal(signal.SIGTERM, old_term)
+        shutil.rmtree(work, ignore_errors=True)
+    ok = report["printed_identical"] and report["underruns"] == 0
+    print(f"helixhost demo: {report['revolutions']} revolutions, {report['lines_fired']} lines fired, "
+          f"{report['underruns']} underruns, printed identical to sliced: {report['printed_identical']}, "
+          f"IoU {report['iou']:.3f}, {report['duration_s']:.1f} s at time scale {report['time_scale']:g}")
+    print(f"helixhost demo: wrote {out}/ (model.stl, machine.yaml, sliced/, printed/, printed.png, report.json)")
+    return 0 if ok else 1
+
+
+def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
+    from ..builtin import propeller
+    from ..machine import Machine
+    from .. import report as R
+
+    t0 = time.monotonic()
+    machine = Machine.load(args.machine)
+    out.mkdir(parents=True, exist_ok=True)
+    for sub in ("sliced", "printed"):
+        shutil.rmtree(out / sub, ignore_errors=True)
+    for f in ("model.stl", "printed.png", "report.json"):
+        (out / f).unlink(missing_ok=True)
+    (out / "machine.yaml").write_text(machine.to_yaml())
+    model = propeller(machine)
+    stl = work / "propeller.stl"
+    model.export(stl)
+
+    # the simulated machine
+    mb, ink, ctl = _free_port(), _free_port(), _free_port()
+    sim_log = work / "sim.log"
+    sim = procs.start([sys.executable, "-m", "helixsim", "--modbus-port", str(mb), "--inkjet-port", str(ink),
+                       "--control-port", str(ctl), "--time-scale", str(args.time_scale), "--record", str(out)],
+                      stdout=subprocess.PIPE, stderr=open(sim_log, "wb"), text=True)
+    line = sim.stdout.readline()
+    if not line:
+        raise DemoError(f"the simulator exited ({sim.wait()}):\n{sim_log.read_text(errors='replace')[-2000:]}")
+    ready = json.loads(line)
+
+    # the daemon
+    port = _free_port()
+    key = secrets.token_urlsafe(18)
+    settings = {"server": {"host": "127.0.0.1", "port": port, "api_key": key, "data_dir": str(work / "data"),
+                           "log_file": "helixhost.log"},
+                "machine": {"profile": machine.source or args.machine},
+                "inkjet": {"url": ready["inkjet_url"]},
+                "drive": {"url": f"tcp://127.0.0.1:{mb}", "map": ready.get("drive_map", "generic-cia402")},
+                "print": {"record_dir": str(out), "accel_rps2": 2.0}}
+    import yaml
+    cfg = work / "helixhost.yaml"
+    cfg.write_text(yaml.safe_dump(settings))
+    dlog = work / "daemon.log"
+    daemon = procs.start([sys.executable, "-m", "helixhost.cli", "serve", "--config", str(cfg)],
+                         stdout=open(dlog, "wb"), stderr=subprocess.STDOUT)
+    _wait_port(port, daemon, "the daemon (helixhost serve)", dlog)
+    api = _Api(port, key)
+
+    # the job
+    name = api.upload("propeller.stl", stl.read_bytes())
+    job = api.call("POST", "/api/jobs", {"file": name, "name": "built-in propeller"})["job"]
+    jid = job["id"]
+    api.call("POST", f"/api/jobs/{jid}/start")
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+        bar = tqdm(total=1000, desc="printing", unit="‰", bar_format="{l_bar}{bar}| {elapsed} {postfix}")
+    t_end = time.monotonic() + args.timeout
+    resumes = []
+    try:
+        while True:
+            job = api.call("GET", f"/api/jobs/{jid}")["job"]
+            if job["state"] in ("completed", "failed", "aborted", "interrupted"):
+                break
+            if job["state"] == "paused":
+                # the print engine paused by itself (an underrun, the driver's link lost): the cause is
+                # gone in a simulation, so resume, as an operator would, a few times at most
+                if len(resumes) >= 3:
+                    raise DemoError(f"job {jid} paused a fourth time: {job.get('message')}")
+                resumes.append(job.get("message"))
+                if bar is not None:
+                    bar.write(f"paused by the print engine: {job.get('message')}; resuming")
+                time.sleep(0.5)
+                api.call("POST", f"/api/jobs/{jid}/resume")
+                continue
+            if daemon.poll() is not None:
+                raise DemoError(f"the daemon died (status {daemon.returncode}):\n"
+                                f"{dlog.read_text(errors='replace')[-2000:]}")
+            if time.monotonic() > t_end:
+                raise DemoError(f"the print did not finish within {args.timeout:g} s (job {jid} {job['state']})")
+            if bar is not None:
+                try:
+                    pr = api.call("GET", "/api/printer", timeout=5)
+                    st = pr.get("printer") or pr.get("status") or pr
+                    prog = float(st.get("progress") or job.get("progress") or 0)
+                    bar.n = int(prog * 1000)
+                    bar.set_postfix_str(f"rev {st.get('revolution', '?')}/{st.get('revolutions_total', '?')} "
+                                        f"z {st.get('z_mm', 0):.2f} mm buffer {100 * (st.get('buffer_fill') or 0):.0f}%")
+                    bar.refresh()
+                except (DemoError, OSError, ValueError):
+                    pass
+            time.sleep(0.2)
+        if bar is not None:
+            bar.n = 1000 if job["state"] == "completed" else bar.n
+            bar.refresh()
+    finally:
+        if bar is not None:
+            bar.close()
+    if job["state"] != "completed":
+        raise DemoError(f"job {jid} ended {job['state']}: {job.get('message')}")
+    duration = time.monotonic() - t0
+    procs.stop_all()                 # the simulator writes its last records as it stops
+
+    # the print's own report (kept by the print engine as a job event)
+    from ..store import JobStore
+    store = JobStore(work / "data" / "helixhost.db", files_dir=work / "data" / "files")
+    try:
+        rep = next((json.loads(e["message"]) for e in store.events(jid, limit=1000) if e["kind"] == "report"), {})
+    finally:
+        store.close()
+    cmp = R.compare_revolutions(out / "sliced", out / "printed")
+    import trimesh
+    printed_model = trimesh.load(out / "model.stl", force="mesh") if (out / "model.stl").exists() else model
+    if not (out / "model.stl").exists():
+        model.export(out / "model.stl")
+    drops = R.drop_positions(out / "printed", machine)
+    iou = R.volume_iou(drops, printed_model, 0.5)
+    (out / "printed.png").write_bytes(R.render_drops(
+        drops, title=f"helixhost demo: built-in propeller on {machine.name}, {len(drops):,} drops"))
+    report = {"revolutions": rep.get("revolutions", cmp["revolutions"]), "lines_sent": rep.get("lines_sent"),
+              "lines_fired": rep.get("lines_fired"), "lines_total": rep.get("lines_total"),
+              "underruns": rep.get("underruns"), "retransmits": rep.get("retransmits"),
+              "printed_identical": cmp["identical"], "compare": cmp, "iou": iou["iou"], "iou_detail": iou,
+              "drops": int(len(drops)), "duration_s": round(duration, 2),
+              "print_duration_s": rep.get("duration_s"), "time_scale": args.time_scale,
+              "machine": machine.name, "loop_lag_ms": rep.get("loop_lag_ms"),
+              "speed_changes": rep.get("speed_changes"), "min_speed_factor": rep.get("min_speed_factor"),
+              "job_id": jid, "interruptions": resumes}
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    return report
