@@ -662,7 +662,7 @@ class PrintController:
 
     @staticmethod
     def _new_totals() -> dict:
-        return {"lines_sent": 0, "blocks_sent": 0, "bytes_sent": 0, "segments": 0, "speed_changes": 0,
+        return {"lines_sent": 0, "blocks_sent": 0, "bytes_sent": 0, "segments": 0, "speed_changes": 0, "streaming_s": 0.0,
                 "min_speed_factor": 1.0, "duration_s": 0.0, "underruns_at_start": None,
                 "retransmits_at_start": None, "first_fired": None}
 
@@ -731,6 +731,7 @@ class PrintController:
             self._set_state("printing", f"printing job {self.job_id} from line {start_line}")
             await drive.set_velocity(rps * self.speed_factor, self.cfg.accel_rps2)
             seg["ramped"] = True
+            seg["t_ramp"] = time.monotonic()
             if ready is not None and not ready.done():
                 ready.set_result(None)
             return await self._monitor(seg, sender)
@@ -741,6 +742,8 @@ class PrintController:
         except Exception as e:
             raise _Stop(f"printing stopped at line {self._read_last_fired()}: {type(e).__name__}: {e}") from e
         finally:
+            if "t_ramp" in seg:
+                self._totals["streaming_s"] += time.monotonic() - seg["t_ramp"]
             if sender.done() and not sender.cancelled():
                 sender.exception()           # retrieved: reported through the monitor or not needed
             if not sender.done():
@@ -783,7 +786,11 @@ class PrintController:
             for n in [k for k in self._preview if k < rev.n - 2]:
                 del self._preview[n]
             seg["rev"] = rev
-            for block in rev.blocks:
+            firsts = np.array([block_range(b)[0] for b in rev.blocks], dtype=np.int64)
+            cum = np.cumsum([getattr(b, "nbytes", 0) + 16 for b in rev.blocks], dtype=np.int64)
+            seg["firsts"], seg["cum"] = firsts, cum
+            for i, block in enumerate(rev.blocks):
+                seg["idx"] = i
                 first, count = block_range(block)
                 seg["sender_blocked_since"] = time.monotonic()
                 await link.send_block(block)
@@ -888,13 +895,60 @@ class PrintController:
                 await self._adapt_speed(seg, last)
             self._progress(seg, last, st)
 
+    #: share of the nominal byte rate (baud / 10) left for line data after framing, acks and status
+    LINK_EFFICIENCY = 0.8
+
+    def _update_link_rate(self, seg: dict, now: float) -> float | None:
+        """Bytes per wall second the link can carry: LINK_EFFICIENCY x baudrate / 10, times the time
+        scale observed from the drive (wall turns per second over the drive's reported velocity: 1 on
+        a real machine, X on a simulator running X times faster)."""
+        st = self.drive.state if self.drive is not None else None
+        if st is not None and abs(st.velocity_rps) > 0.05 * self._print_rps() and self._wall_rate > 0:
+            ts = self._wall_rate / (abs(st.velocity_rps) * self.machine.lines_per_rev)
+            if 1e-3 < ts < 1e4:
+                old = seg.get("ts_est")
+                seg["ts_est"] = ts if old is None else 0.8 * old + 0.2 * ts
+        ts = seg.get("ts_est")
+        if ts is None:
+            return None
+        return self.LINK_EFFICIENCY * self.cfg.baudrate / 10.0 * ts
+
+    def _link_limit(self, seg: dict, full_rate: float, now: float) -> float | None:
+        """Feed-forward: the largest speed factor at which the link delivers every block not yet sent
+        (of the revolution in hand and the next one ready) before the arm reaches its first line."""
+        B = self._update_link_rate(seg, now)
+        st = self.drive.state if self.drive is not None else None
+        if B is None or st is None or "firsts" not in seg or full_rate <= 0:
+            return None
+        L = self.machine.lines_per_rev
+        i = seg.get("idx", 0)
+        firsts, cum = seg["firsts"][i:], seg["cum"][i:] - (seg["cum"][i - 1] if i > 0 else 0)
+        if self._pipe is not None and self._pipe.head_ready():
+            nxt = self._pipe._queue[0][2].result()
+            f2 = np.array([block_range(b)[0] for b in nxt.blocks[:400]], dtype=np.int64)
+            c2 = np.cumsum([getattr(b, "nbytes", 0) + 16 for b in nxt.blocks[:400]], dtype=np.int64)
+            firsts = np.concatenate([firsts, f2])
+            cum = np.concatenate([cum, c2 + (cum[-1] if len(cum) else 0)])
+        if not len(firsts):
+            return None
+        arm = st.turns * L + self._wall_rate * max(0.0, now - st.t_host)
+        ahead = firsts - arm
+        ok = ahead > 0
+        if not ok.any():
+            return None
+        v = ahead[ok] / (cum[ok] / B + 0.15)
+        return float(v.min() / full_rate)
+
     async def _adapt_speed(self, seg: dict, last: int) -> None:
         info = self.info
         rate = self._wall_rate
         if rate <= 1:
             return
+        now = time.monotonic()
         remaining = info.last_line - last
         ahead = self._lookahead(seg, last)
+        full_rate0 = rate / max(self.speed_factor, 1e-3)
+        link_cap = self._link_limit(seg, full_rate0, now)
         if ahead >= remaining:                       # everything to the end is ready
             target = 1.0 if self.speed_factor < 1.0 and ahead >= remaining else self.speed_factor
         else:
@@ -925,7 +979,12 @@ class PrintController:
                 # raise only if the lookahead and the driver's buffer last at the raised speed too
                 if ahead / (full_rate * up) > high and buffered / (full_rate * up) > 2 * buf_low:
                     target = up
-        if abs(target - self.speed_factor) > 1e-3:
+        if link_cap is not None:
+            cap = max(0.05, min(1.0, 0.85 * link_cap))
+            if cap < target:
+                target = cap if cap < self.speed_factor * 0.97 or target <= self.speed_factor else \
+                    self.speed_factor
+        if abs(target - self.speed_factor) > 0.02 or (target == 1.0 and self.speed_factor != 1.0):
             old = self.speed_factor
             self.speed_factor = target
             self._totals["speed_changes"] += 1
@@ -933,7 +992,10 @@ class PrintController:
             await self.drive.set_velocity(self._print_rps() * target, self.cfg.accel_rps2)
             self._publish("speed", factor=round(target, 3), previous=round(old, 3),
                           lookahead_lines=self._lookahead(seg, last))
-            log.info("speed factor %.3f -> %.3f (lookahead %d lines)", old, target, self._lookahead(seg, last))
+            ls = self._link_status()
+            log.info("speed factor %.3f -> %.3f (lookahead %d lines: %d buffered in the driver, %d encoded; "
+                     "%.0f lines/s)", old, target, self._lookahead(seg, last), int(ls.get("buffered", 0) or 0),
+                     self._pipe.ready_lines() if self._pipe else 0, self._wall_rate)
 
     def _production_rate(self) -> float:
         """Lines per wall second the workers produce (from their wall time per revolution)."""
@@ -1128,7 +1190,8 @@ class PrintController:
                 "retransmits": max(0, retx), "crc_errors": int(stats.get("crc_errors", 0) or 0),
                 "blocks_sent": t["blocks_sent"], "bytes_sent": t["bytes_sent"], "segments": t["segments"],
                 "speed_changes": t["speed_changes"], "min_speed_factor": round(t["min_speed_factor"], 3),
-                "duration_s": round(t["duration_s"], 3), "loop_lag_ms": self._lag.job_snapshot(),
+                "duration_s": round(t["duration_s"], 3), "streaming_s": round(t["streaming_s"], 3),
+                "loop_lag_ms": self._lag.job_snapshot(),
                 "worker_cpu_s": round(pipe.worker_cpu_s, 3) if pipe else None}
 
     # ------------------------------------------------------------------ live pictures

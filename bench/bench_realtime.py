@@ -1,0 +1,214 @@
+"""Real-time print benchmark: helix-ref at its real 10 kHz line rate against the simulated machine.
+
+The shared propeller (``../shared/models/propeller.stl``: metres -> mm, hub axis +y turned to +z,
+largest body only, axis at radius ~250 mm), cut to a slab of ``--revs`` revolutions through its
+blades (the densest part) and moved down to z0, printed by an in-process ``PrintController`` against
+``helixhost-sim`` (a subprocess) at time scale 1, then again at rising time scales.
+
+Figures: underruns (goal 0); the host's own CPU (this process: event loop + link threads; the
+simulator and the worker processes excluded) in % of one core (goal <= 25 %), the workers' CPU
+reported separately; event-loop lag p50/p99/max (goal p99 <= 5 ms); and the highest line rate the host
+sustains: the time scale is raised until the print needs the arm slowed (speed factor < 1) or
+underruns; line rate = 10 kHz x the highest time scale that ran at full speed with no underrun.
+
+    python bench/bench_realtime.py [--revs 4] [--sweep 2,3,4,6] [--sweep-revs 3]
+
+Last line: one JSON object of named figures.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import trimesh
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine_info import machine_info  # noqa: E402
+
+from helixhost.machine import Machine  # noqa: E402
+from helixhost.printer import PrintController  # noqa: E402
+from helixhost.settings import Settings  # noqa: E402
+from helixhost.store import JobStore  # noqa: E402
+
+MODELS = Path(__file__).resolve().parents[1].parent / "shared" / "models"
+
+
+def propeller_slab(machine: Machine, revs: int) -> trimesh.Trimesh:
+    """The shared propeller in mm on helix-ref, cut to ``revs`` layers through the blades, at z0."""
+    mesh = trimesh.load(MODELS / "propeller.stl", force="mesh")
+    body = max(mesh.split(only_watertight=False), key=lambda b: len(b.faces))
+    body.apply_scale(1000.0)
+    body.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [1, 0, 0]))   # +y -> +z
+    c = body.bounds.mean(axis=0)
+    body.apply_translation([250.0 - c[0], -c[1], -body.bounds[0, 2]])
+    # the blades: vertices far from the hub axis
+    v = body.vertices
+    r = ((v[:, 0] - 250.0) ** 2 + v[:, 1] ** 2) ** 0.5
+    zb = v[r > 0.6 * r.max(), 2]
+    z_mid = float(0.5 * (zb.min() + zb.max()))
+    h = revs * machine.layer_mm
+    lo = [body.bounds[0][0] - 1, body.bounds[0][1] - 1, z_mid - h / 2]
+    hi = [body.bounds[1][0] + 1, body.bounds[1][1] + 1, z_mid + h / 2]
+    slab = trimesh.boolean.intersection([body, trimesh.creation.box(bounds=[lo, hi])], engine="manifold")
+    slab.apply_translation([0, 0, machine.z0_mm - slab.bounds[0][2]])
+    return slab
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def proc_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) of a process from /proc (0 if it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            parts = f.read().rsplit(")", 1)[1].split()
+        return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+async def one_print(stl: Path, machine: Machine, time_scale: float, work: Path, buffer_lines=None) -> dict:
+    mb, ink = free_port(), free_port()
+    extra = ["--buffer-lines", str(buffer_lines)] if buffer_lines else []
+    sim = subprocess.Popen([sys.executable, "-m", "helixsim", "--modbus-port", str(mb), "--inkjet-port", str(ink),
+                            "--time-scale", str(time_scale), "--drive-map", "generic-cia402", *extra],
+                           stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        ready = json.loads(sim.stdout.readline())
+        settings = Settings.from_dict({
+            "machine": {"profile": "helix-ref"}, "inkjet": {"url": ready["inkjet_url"]},
+            "drive": {"url": f"tcp://127.0.0.1:{mb}", "poll_hz": 50},
+            "print": {"lookahead_revs": 3, "workers": 2}, "server": {"data_dir": str(work), "log_file": ""}},
+            source="<bench>", base_dir=work)
+        db = work / f"bench-{time_scale:g}.db"
+        store = JobStore(db, files_dir=work / "files")
+        name = store.add_file("slab.stl", stl.read_bytes()) if "slab.stl" not in \
+            [f["name"] for f in store.list_files()] else "slab.stl"
+        job = store.create_job(name)
+        pc = PrintController(settings, store, machine)
+        await pc.start()
+        sim_cpu0 = proc_cpu_s(sim.pid)
+        try:
+            cpu0, t0 = time.process_time(), time.monotonic()
+            await pc.start_job(job["id"])
+            # streaming starts once prepared: measure the host from here
+            cpu1, t1 = time.process_time(), time.monotonic()
+            while pc.state not in ("idle", "error", "paused"):
+                await asyncio.sleep(0.05)
+            cpu2, t2 = time.process_time(), time.monotonic()
+            rep = dict(pc.last_report or {})
+            rep.update(state=pc.state, message=pc.message, time_scale=time_scale,
+                       host_cpu_s=round(cpu2 - cpu1, 3), print_wall_s=round(t2 - t1, 3),
+                       prepare_wall_s=round(t1 - t0, 3), prepare_cpu_s=round(cpu1 - cpu0, 3),
+                       host_cpu_pct_of_core=round(100 * (cpu2 - cpu1) / max(t2 - t1, 1e-9), 1),
+                       effective_line_rate_hz=round(rep.get("lines_fired", 0) * time_scale
+                                                    / max(rep.get("streaming_s") or (t2 - t1), 1e-9), 1),
+                       sim_cpu_s=round(proc_cpu_s(sim.pid) - sim_cpu0, 3))
+        finally:
+            await pc.close()
+            store.close()
+        return rep
+    finally:
+        sim.terminate()
+        try:
+            sim.wait(10)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            sim.wait(5)
+
+
+async def main_async(args) -> dict:
+    machine = Machine.load("helix-ref")
+    info = machine_info()
+    print(f"machine: {info['platform']}, {info['cpu_count']} cores, {info['cpu_model']}, python {info['python']}")
+    print(machine.summary())
+    if not (MODELS / "propeller.stl").is_file():
+        print(f"{MODELS}/propeller.stl absent: nothing to benchmark")
+        return {"skipped": "no shared models", **info}
+    work = Path(tempfile.mkdtemp(prefix="bench-realtime-"))
+    slab = propeller_slab(machine, args.revs)
+    stl = work / "slab.stl"
+    slab.export(stl)
+    print(f"model: propeller slab {slab.bounds[0].round(1).tolist()}..{slab.bounds[1].round(1).tolist()} mm, "
+          f"{len(slab.faces)} faces")
+    out = {"machine": info}
+    rt = await one_print(stl, machine, 1.0, work, args.buffer_lines)
+    ok = rt["state"] == "idle"
+    if "revolutions" not in rt:
+        print(f"time scale 1: the print did not run: {rt['state']}: {rt['message']}")
+        return {**out, "error": rt["message"]}
+    print(f"time scale 1 ({machine.line_rate_hz:g} lines/s): {rt['revolutions']} revolutions, "
+          f"{rt['lines_fired']}/{rt['lines_total']} lines fired, underruns {rt['underruns']}, "
+          f"speed changes {rt['speed_changes']} (min factor {rt['min_speed_factor']}), "
+          f"host CPU {rt['host_cpu_s']} s in {rt['print_wall_s']} s = {rt['host_cpu_pct_of_core']} % of a core, "
+          f"effective {rt['effective_line_rate_hz']:.0f} lines/s, workers {rt['worker_cpu_s']} s CPU, sim {rt['sim_cpu_s']} s CPU, loop lag ms {rt['loop_lag_ms']}"
+          + ("" if ok else f"; ended {rt['state']}: {rt['message']}"))
+    # the highest line rate without underruns: raise the time scale until the first underrun (the
+    # controller slows the arm where the link or the workers cannot keep up, so the effective line
+    # rate, lines fired per simulated second of printing, is the figure; full speed is noted)
+    best = rt["effective_line_rate_hz"] if ok and rt["underruns"] == 0 else None
+    best_ts = 1.0 if best is not None else None
+    sweep = []
+    if args.sweep_revs != args.revs:
+        slab2 = propeller_slab(machine, args.sweep_revs)
+        stl2 = work / "slab2.stl"
+        slab2.export(stl2)
+    else:
+        stl2 = stl
+    for ts in [float(x) for x in args.sweep.split(",") if x]:
+        if best is None:
+            break
+        r = await one_print(stl2, machine, ts, work, args.buffer_lines)
+        good = r["state"] == "idle" and r["underruns"] == 0
+        sweep.append({"time_scale": ts, "underruns": r["underruns"], "speed_changes": r["speed_changes"],
+                      "min_speed_factor": r["min_speed_factor"], "state": r["state"],
+                      "effective_line_rate_hz": r["effective_line_rate_hz"],
+                      "host_cpu_pct_of_core": r["host_cpu_pct_of_core"], "loop_lag_p99_ms": r["loop_lag_ms"]["p99"]})
+        print(f"time scale {ts:g} (arm at up to {ts * machine.line_rate_hz:g} lines/s): underruns {r['underruns']}, "
+              f"speed changes {r['speed_changes']} (min factor {r['min_speed_factor']}), state {r['state']}, "
+              f"effective {r['effective_line_rate_hz']:.0f} lines/s, host CPU {r['host_cpu_pct_of_core']} %, "
+              f"loop lag p99 {r['loop_lag_ms']['p99']} ms")
+        if not good:
+            break
+        if r["effective_line_rate_hz"] > best:
+            best, best_ts = r["effective_line_rate_hz"], ts
+    out.update({"revolutions": rt["revolutions"], "underruns": rt["underruns"],
+                "lines_fired": rt["lines_fired"], "lines_total": rt["lines_total"],
+                "host_cpu_pct_of_core": rt["host_cpu_pct_of_core"], "host_cpu_s": rt["host_cpu_s"],
+                "print_wall_s": rt["print_wall_s"], "worker_cpu_s": rt["worker_cpu_s"],
+                "worker_cpu_pct_of_core": round(100 * (rt["worker_cpu_s"] or 0) / max(rt["print_wall_s"], 1e-9), 1),
+                "sim_cpu_s": rt["sim_cpu_s"], "loop_lag_p50_ms": rt["loop_lag_ms"]["p50"],
+                "loop_lag_p99_ms": rt["loop_lag_ms"]["p99"], "loop_lag_max_ms": rt["loop_lag_ms"]["max"],
+                "speed_changes": rt["speed_changes"], "min_speed_factor": rt["min_speed_factor"],
+                "effective_line_rate_hz": rt["effective_line_rate_hz"],
+                "max_sustained_line_rate_hz": best, "max_sustained_at_time_scale": best_ts,
+                "buffer_lines": args.buffer_lines or "sim default",
+                "sweep": sweep})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--revs", type=int, default=4, help="revolutions printed at time scale 1")
+    ap.add_argument("--sweep", default="2,3,4,6,8", help="time scales tried after time scale 1")
+    ap.add_argument("--sweep-revs", type=int, default=3, help="revolutions per sweep print")
+    ap.add_argument("--buffer-lines", type=int, default=None, help="simulated driver's line buffer (default: sim's)")
+    args = ap.parse_args()
+    out = asyncio.run(main_async(args))
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
