@@ -113,7 +113,8 @@ async def one_print(stl: Path, machine: Machine, time_scale: float, work: Path, 
                        host_cpu_s=round(cpu2 - cpu1, 3), print_wall_s=round(t2 - t1, 3),
                        prepare_wall_s=round(t1 - t0, 3), prepare_cpu_s=round(cpu1 - cpu0, 3),
                        host_cpu_pct_of_core=round(100 * (cpu2 - cpu1) / max(t2 - t1, 1e-9), 1),
-                       effective_line_rate_hz=round(rep.get("lines_fired", 0) * time_scale
+                       # lines fired per wall second of streaming: the line rate the host sustained
+                       effective_line_rate_hz=round(rep.get("lines_fired", 0)
                                                     / max(rep.get("streaming_s") or (t2 - t1), 1e-9), 1),
                        sim_cpu_s=round(proc_cpu_s(sim.pid) - sim_cpu0, 3))
         finally:

@@ -231,6 +231,7 @@ class PrintController:
         self._disk_map = None
         self._pause_req: asyncio.Future | None = None
         self._resume_fut: asyncio.Future | None = None
+        self._start_paused = False
         self._stop_reason: _Stop | None = None
         self._wake: asyncio.Event | None = None
         self.speed_factor = 1.0
@@ -546,8 +547,19 @@ class PrintController:
                 raise _Stop(str(e)) from e
             start_line = self.info.first_line if resume_from is None else int(resume_from)
             new_job = resume_from is None
+            paused_first = bool(self._start_paused)
+            self._start_paused = False
             while True:
-                result, value = await self._segment(start_line, new_job, ready)
+                if paused_first:
+                    # recovered a job the operator had paused: it stays paused until resume()
+                    paused_first, new_job = False, False
+                    result, value = "paused", start_line - 1
+                    self._set_state("paused", f"job {self.job_id} paused after line {value} (recovered after "
+                                              f"a restart); resume to continue")
+                    if ready is not None and not ready.done():
+                        ready.set_result(None)
+                else:
+                    result, value = await self._segment(start_line, new_job, ready)
                 ready, new_job = None, False
                 if result == "done":
                     break
@@ -1124,6 +1136,7 @@ class PrintController:
             self.store.add_event(self.job_id, "recovery", msg)
             if last is not None:
                 self._journal(last, force=True)
+            self._start_paused = job.get("state") == "paused" and last is not None
             await self._begin(pipe_job, resume_from=None if last is None else last + 1)
         except PrintError as e:
             self.job_id = job["id"]

@@ -142,3 +142,41 @@ async def test_unsafe_recovery_stops_and_says_why(procs, tmp_path):
     finally:
         await pc.close()
         store.close()
+
+
+async def test_restart_while_paused_stays_paused_then_resumes_exactly(procs, tmp_path):
+    """The daemon stops (close) while a job is paused; a new controller finds it paused, keeps it
+    paused, and a resume finishes it with printed == sliced."""
+    mini = Machine.load("helix-mini")
+    rec = tmp_path / "rec"
+    sim = Sim(procs, rec, time_scale=5.0)
+    watcher = RecordWatcher(rec)
+    store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
+    job = small_job(store, tmp_path, mini, height_mm=3.0)
+    pc = PrintController(sim.settings(tmp_path), store, mini, record_dir=rec)
+    await pc.start()
+    try:
+        await pc.start_job(job["id"])
+        t_end = time.monotonic() + 30
+        while (pc.status()["last_fired"] or -1) < pc.info.first_line + mini.lines_per_rev:
+            assert time.monotonic() < t_end and pc.state in ("printing", "starting"), pc.message
+            await asyncio.sleep(0.01)
+        last = await pc.pause()
+    finally:
+        await pc.close()
+    assert store.get_job(job["id"])["state"] == "paused"
+    pc2 = PrintController(sim.settings(tmp_path), store, mini, record_dir=rec)
+    await pc2.start()
+    try:
+        assert pc2.state == "paused" and pc2.job_id == job["id"], pc2.message
+        await asyncio.sleep(0.3)
+        assert pc2.status()["last_fired"] == last            # nothing fired while it stayed paused
+        await pc2.resume()
+        await wait_state(pc2, ("idle", "error"), 60)
+        assert store.get_job(job["id"])["state"] == "completed", pc2.message
+        info = pc2.info
+        eq = compare_records(rec, range(info.revolutions.start, info.revolutions.stop), watcher.stop())
+        assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
+    finally:
+        await pc2.close()
+        store.close()
