@@ -453,10 +453,7 @@ class PrintController:
     async def abort(self) -> None:
         """Stop now: driver abort + drive quick stop; the job is aborted."""
         if self.job_id is None or self._task is None or self._task.done():
-            if self.state == "paused" and self.job_id is not None:
-                pass
-            else:
-                raise PrintError(f"nothing to abort: the printer is {self.state}")
+            raise PrintError(f"nothing to abort: the printer is {self.state}")
         self._request_stop(_Stop("aborted by the operator", state="aborted"))
         await self._hard_stop()
         if self._task is not None:
@@ -869,6 +866,9 @@ class PrintController:
             if last >= info.last_line:
                 await drive.stop(self.cfg.accel_rps2)
                 self._journal(last, force=True)
+                fut, self._pause_req = self._pause_req, None
+                if fut is not None and not fut.done():       # a pause that reached the end: finished
+                    fut.set_result(last)
                 return "done", last
             # sync check: the driver's line against the drive's position (extrapolated to now)
             if st is not None and seg["ramped"] and status_age < 0.15:

@@ -328,3 +328,24 @@ async def test_starved_host_slows_the_arm_instead_of_underrunning(procs, tmp_pat
         assert rep["speed_changes"] >= 1 and rep["min_speed_factor"] < 0.9
         eq = r.identical()
         assert all(eq.values())
+
+
+async def test_abort_while_paused_and_commands_in_wrong_states(procs, tmp_path, mini):
+    async with Rig(procs, tmp_path, mini, time_scale=5.0) as r:
+        with pytest.raises(PrintError, match="nothing to pause"):
+            await r.pc.pause()
+        with pytest.raises(PrintError, match="nothing to resume"):
+            await r.pc.resume()
+        with pytest.raises(PrintError, match="nothing to abort"):
+            await r.pc.abort()
+        job = small_job(r.store, tmp_path, mini, height_mm=3.0)
+        await r.pc.start_job(job["id"])
+        with pytest.raises(PrintError, match="pause or abort it first"):
+            await r.pc.start_job(job["id"])
+        await wait_line(r.pc, r.pc.info.first_line + 3000)
+        last = await r.pc.pause()
+        await r.pc.abort()
+        assert r.store.get_job(job["id"])["state"] == "aborted" and r.pc.state == "idle"
+        assert r.pc.status()["last_fired"] == last
+        with pytest.raises(PrintError, match="queued or interrupted"):
+            await r.pc.start_job(job["id"])
