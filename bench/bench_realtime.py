@@ -102,7 +102,10 @@ async def one_print(stl: Path, machine: Machine, time_scale: float, work: Path, 
         sim_cpu0 = proc_cpu_s(sim.pid)
         try:
             cpu0, t0 = time.process_time(), time.monotonic()
-            await pc.start_job(job["id"])
+            try:
+                await pc.start_job(job["id"])
+            except Exception as e:                 # reported as a figure, not a crash of the benchmark
+                return {"state": "error", "message": str(e), "time_scale": time_scale}
             # streaming starts once prepared: measure the host from here
             cpu1, t1 = time.process_time(), time.monotonic()
             while pc.state not in ("idle", "error", "paused"):
@@ -172,6 +175,10 @@ async def main_async(args) -> dict:
         if best is None:
             break
         r = await one_print(stl2, machine, ts, work, args.buffer_lines)
+        if "revolutions" not in r:
+            print(f"time scale {ts:g}: the print did not run: {r['message']}")
+            sweep.append({"time_scale": ts, "state": r["state"], "message": r["message"]})
+            break
         good = r["state"] == "idle" and r["underruns"] == 0
         sweep.append({"time_scale": ts, "underruns": r["underruns"], "speed_changes": r["speed_changes"],
                       "min_speed_factor": r["min_speed_factor"], "state": r["state"],

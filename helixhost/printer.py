@@ -749,7 +749,9 @@ class PrintController:
                 raise
             return await self._interrupted(seg, stop)
         except Exception as e:
-            raise _Stop(f"printing stopped at line {self._read_last_fired()}: {type(e).__name__}: {e}") from e
+            lf = self._read_last_fired()
+            where = f"after line {lf}" if lf is not None and lf >= start_line else f"before line {start_line}"
+            raise _Stop(f"printing stopped {where}: {type(e).__name__}: {e}") from e
         finally:
             if "t_ramp" in seg:
                 self._totals["streaming_s"] += time.monotonic() - seg["t_ramp"]
