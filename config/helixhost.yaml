@@ -45,3 +45,7 @@ print:
   speed_margin: 0.8        # print at this fraction of the speed the host can sustain (0 .. 1]
   record_dir:              # if set, write every sent revolution as a PNG here (relative to data_dir)
   auto_resume: true        # after a crash or power loss, resume an interrupted print when it is safe
+  codec: auto              # line data on the link: auto = 2 when the driver supports it, else 1;
+  #                        # 1 = drop levels (works with every driver, up to ~67 % of a 3 Mbaud link);
+  #                        # 2 = coverage runs on the driver's drop tile (protocol 1.1, < 1.1 % of the
+  #                        # link; the tile is uploaded once per machine profile, ~21 s on helix-ref)

@@ -98,6 +98,7 @@ class PrintSettings:
     speed_margin: float = 0.8
     record_dir: Path | None = None
     auto_resume: bool = True
+    codec: str | int = "auto"           # "auto", 1 (drop levels) or 2 (coverage runs on the driver's tile)
 
 
 @dataclass(frozen=True)
@@ -209,7 +210,8 @@ class Settings:
             accel_rps2=pr.getfloat("accel_rps2", 0.5, above=0.0, maxval=100.0),
             speed_margin=pr.getfloat("speed_margin", 0.8, above=0.0, maxval=1.0),
             record_dir=path_of(pr, "record_dir", None, data_dir),
-            auto_resume=pr.getbool("auto_resume", True))
+            auto_resume=pr.getbool("auto_resume", True),
+            codec=_codec(pr, "codec", "auto"))
 
         top.check_unused()
         return cls(server=server, machine=machine, inkjet=inkjet, drive=drive, print=prt, source=source)
@@ -267,6 +269,23 @@ def _origin(x, where):
     if not isinstance(x, str) or not (x == "*" or x.startswith(("http://", "https://"))):
         raise ConfigError(f"{where}: must be an origin like 'http://192.168.1.20:8080' or '*', got {x!r}")
     return x.rstrip("/")
+
+
+#: print.codec values: auto = codec 2 when the driver's hello reports it, else codec 1
+CODEC_CHOICES = ("auto", 1, 2)
+
+
+def _codec(sec: Section, key: str, default) -> str | int:
+    """``auto``, 1 or 2 (YAML gives 1/2 as numbers; "1"/"2" as strings are taken too)."""
+    v = sec.get(key, default)
+    if isinstance(v, str) and v.strip() in ("auto", "1", "2"):
+        v = v.strip()
+        return v if v == "auto" else int(v)
+    if isinstance(v, int) and not isinstance(v, bool) and v in (1, 2):
+        return v
+    raise sec.error(key, f"value {v!r} is not one of: auto, 1, 2 (auto = codec 2 when the inkjet driver "
+                         f"supports it, else codec 1; 1 = drop levels; 2 = coverage runs on the driver's "
+                         f"drop tile, needs a protocol 1.1 driver)")
 
 
 def _url(sec: Section, key: str, default: str, schemes: tuple) -> str:

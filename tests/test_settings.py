@@ -58,6 +58,8 @@ def test_overrides_and_env(tmp_path, monkeypatch):
     ({"server": {"cors_origins": ["example.com"]}}, "server.cors_origins[0]"),
     ({"server": {"api_key": "short"}}, "server.api_key"),
     ({"print": {"auto_resume": "yes"}}, "print.auto_resume"),
+    ({"print": {"codec": 3}}, "print.codec"),
+    ({"print": {"codec": "tile"}}, "print.codec"),
 ])
 def test_bad_values_name_file_and_key(tmp_path, data, needle):
     p = write(tmp_path, data)
@@ -65,6 +67,18 @@ def test_bad_values_name_file_and_key(tmp_path, data, needle):
         Settings.load(p)
     msg = str(ei.value)
     assert str(p) in msg and needle in msg
+
+
+def test_print_codec_auto_1_2_and_refusals(tmp_path):
+    assert Settings.load().print.codec == "auto"                         # the shipped default
+    assert Settings.load(write(tmp_path, {"print": {}})).print.codec == "auto"
+    for given, want in (("auto", "auto"), (1, 1), (2, 2), ("2", 2), ("1", 1)):
+        assert Settings.load(write(tmp_path, {"print": {"codec": given}})).print.codec == want
+    for bad in (0, 3, "tile", True, 2.0, [2]):
+        with pytest.raises(ConfigError) as ei:
+            Settings.load(write(tmp_path, {"print": {"codec": bad}}))
+        msg = str(ei.value)
+        assert "print.codec" in msg and "auto, 1, 2" in msg, msg
 
 
 def test_missing_file_and_bad_yaml(tmp_path):
