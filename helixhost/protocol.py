@@ -726,6 +726,57 @@ def _runs(mask: np.ndarray, c0: int):
     return row, start, length, skip, cost
 
 
+def _split_blocks(T: np.ndarray, cost: np.ndarray, lcost: np.ndarray, first_abs_line: int,
+                  max_payload: int, max_lines: int):
+    """Cut coded lines into self-contained blocks of at most ``max_payload`` bytes and ``max_lines`` lines.
+
+    ``T`` (count,) line codes, ``cost`` (count,) bytes of each line as coded, ``lcost`` (count,) bytes of
+    each line coded on its own (a block's first line cannot refer to the line before it). Returns
+    ``(bstart, bend, Tf)``: first and end line of each block, and the line codes with every block's
+    first REPEAT/DELTA line turned LITERAL. Both codecs share this rule.
+    """
+    count = T.size
+    budget = max_payload - BLOCK_HEADER_LEN
+    cum = np.zeros(count + 1, np.int64)
+    np.cumsum(cost, out=cum[1:])
+    starts = []
+    s = 0
+    while s < count:
+        fc = int(lcost[s]) if T[s] in (_T_REPEAT, _T_DELTA) else int(cost[s])
+        if fc > budget:
+            raise ProtocolError(f"line {first_abs_line + s} codes to {fc} bytes, more than the block budget "
+                                f"{budget} (max_payload {max_payload} - {BLOCK_HEADER_LEN}); raise max_payload to "
+                                f">= {fc + BLOCK_HEADER_LEN}")
+        e = int(np.searchsorted(cum, cum[s + 1] + budget - fc, side="right")) - 1
+        e = max(s + 1, min(e, s + max_lines, count))
+        starts.append(s)
+        s = e
+    bstart = np.array(starts, np.int64)
+    bend = np.append(bstart[1:], count)
+    Tf = T.copy()
+    fs = bstart[(T[bstart] == _T_REPEAT) | (T[bstart] == _T_DELTA)]
+    Tf[fs] = _T_LITERAL
+    return bstart, bend, Tf
+
+
+def _group_items(Tf: np.ndarray, bstart: np.ndarray):
+    """Items of a coded stream: ZERO/REPEAT lines in groups of <= 64, one item per DELTA/LITERAL line.
+
+    Returns ``(items, item_end)``: first line and end line of each item; no item crosses a block start.
+    """
+    count = Tf.size
+    is_run = (Tf == _T_ZERO) | (Tf == _T_REPEAT)
+    newseg = np.ones(count, bool)
+    newseg[1:] = Tf[1:] != Tf[:-1]
+    newseg[bstart] = True
+    seg_id = np.cumsum(newseg) - 1
+    seg_start = np.flatnonzero(newseg)
+    pos_in_seg = np.arange(count) - seg_start[seg_id]
+    items = np.flatnonzero(newseg | ~is_run | (pos_in_seg % 64 == 0))
+    return items, np.append(items[1:], count)
+
+
+
 def encode_line_blocks(first_abs_line: int, levels: np.ndarray, bits_per_pixel: int,
                        max_payload: int = DEFAULT_PAYLOAD, max_lines: int = BLOCK_MAX_LINES) -> list[LineBlock]:
     """Pack and compress drop levels into self-contained line blocks.
@@ -798,40 +849,9 @@ def encode_line_blocks(first_abs_line: int, levels: np.ndarray, bits_per_pixel: 
         cA = np.where(rep, 1, np.minimum(costD, costL))
         cost[act] = cA
         lcost[act] = costL
-    # -- split into blocks ----------------------------------------------------------------------
-    budget = max_payload - BLOCK_HEADER_LEN
-    cum = np.zeros(count + 1, np.int64)
-    np.cumsum(cost, out=cum[1:])
-    starts = []
-    s = 0
-    while s < count:
-        fc = int(lcost[s]) if T[s] in (_T_REPEAT, _T_DELTA) else int(cost[s])
-        if fc > budget:
-            raise ProtocolError(f"line {first_abs_line + s} codes to {fc} bytes, more than the block budget "
-                                f"{budget} (max_payload {max_payload} - {BLOCK_HEADER_LEN}); raise max_payload to "
-                                f">= {fc + BLOCK_HEADER_LEN}")
-        e = int(np.searchsorted(cum, cum[s + 1] + budget - fc, side="right")) - 1
-        e = max(s + 1, min(e, s + max_lines, count))
-        starts.append(s)
-        s = e
-    bstart = np.array(starts, np.int64)
-    bend = np.append(bstart[1:], count)
-    # force block starts to be self-contained
-    Tf = T.copy()
-    fs = bstart[(T[bstart] == _T_REPEAT) | (T[bstart] == _T_DELTA)]
-    Tf[fs] = _T_LITERAL
-    # -- items: Z/R groups of <= 64 lines, one item per D/L line --------------------------------
-    is_run = (Tf == _T_ZERO) | (Tf == _T_REPEAT)
-    newseg = np.ones(count, bool)
-    newseg[1:] = Tf[1:] != Tf[:-1]
-    newseg[bstart] = True
-    seg_id = np.cumsum(newseg) - 1
-    seg_start = np.flatnonzero(newseg)
-    pos_in_seg = np.arange(count) - seg_start[seg_id]
-    item_start = newseg | ~is_run | (pos_in_seg % 64 == 0)
-    items = np.flatnonzero(item_start)            # first line of each item
+    bstart, bend, Tf = _split_blocks(T, cost, lcost, first_abs_line, max_payload, max_lines)
+    items, item_end = _group_items(Tf, bstart)
     nitem = items.size
-    item_end = np.append(items[1:], count)
     itype = Tf[items]
     isize = np.ones(nitem, np.int64)
     # runs of coded lines
@@ -1200,36 +1220,8 @@ def encode_run_blocks(first_abs_line: int, runs, nozzles: int, bits_per_pixel: i
                                            np.where(sameR & (costD < costL), _T_DELTA, _T_LITERAL))).astype(np.int8)
     cost = np.where((T == _T_ZERO) | (T == _T_REPEAT), 1, np.where(T == _T_DELTA, costD, costL)).astype(np.int64)
     lcost = np.where(R == 0, 1, costL)
-    # -- blocks (same rule as codec 1) ----------------------------------------------------------------
-    budget = max_payload - BLOCK_HEADER_LEN
-    cum = np.zeros(count + 1, np.int64)
-    np.cumsum(cost, out=cum[1:])
-    starts = []
-    s = 0
-    while s < count:
-        fc = int(lcost[s])
-        if fc > budget:
-            raise ProtocolError(f"line {first_abs_line + s} codes to {fc} bytes, more than the block budget "
-                                f"{budget}; raise max_payload to >= {fc + BLOCK_HEADER_LEN}")
-        e = int(np.searchsorted(cum, cum[s + 1] + budget - fc, side="right")) - 1
-        e = max(s + 1, min(e, s + max_lines, count))
-        starts.append(s)
-        s = e
-    bstart = np.array(starts, np.int64)
-    bend = np.append(bstart[1:], count)
-    Tf = T.copy()
-    fs = bstart[(T[bstart] == _T_REPEAT) | (T[bstart] == _T_DELTA)]
-    Tf[fs] = _T_LITERAL
-    # -- items: Z/R groups of <= 64 lines, one item per D/L line ----------------------------------------
-    is_run = (Tf == _T_ZERO) | (Tf == _T_REPEAT)
-    newseg = np.ones(count, bool)
-    newseg[1:] = Tf[1:] != Tf[:-1]
-    newseg[bstart] = True
-    seg_start = np.flatnonzero(newseg)
-    seg_id = np.cumsum(newseg) - 1
-    pos_in_seg = np.arange(count) - seg_start[seg_id]
-    items = np.flatnonzero(newseg | ~is_run | (pos_in_seg % 64 == 0))
-    item_end = np.append(items[1:], count)
+    bstart, bend, Tf = _split_blocks(T, cost, lcost, first_abs_line, max_payload, max_lines)
+    items, item_end = _group_items(Tf, bstart)
     itype = Tf[items]
     lineD, lineL = Tf == _T_DELTA, Tf == _T_LITERAL
     lsize = np.where(lineD, costD, np.where(lineL, costL, 1))
