@@ -18,6 +18,12 @@
 * Record: every fired line (``fired_ranges()``, ``fired_levels()``) and, with ``record_dir``,
   ``printed/rev_NNNNN.png`` per completed revolution (or at job end/abort/re-configure for a partial one):
   x = line k, y = N-1-j (outermost nozzle on top), level 0 white .. max level black, mode "L".
+  The record is kept per job id, as firmware logging would: a re-CONFIGURE of the same job id (resume after a
+  pause, recovery after a host crash) continues the job's record, so a revolution written partially and fired
+  on later is *merged* into its PNG (the columns fired since are written over the file on disk, the others are
+  kept); a new job id (or the same id with another geometry) starts a fresh record. A line fired a second time
+  in the same job is a fault the record makes visible: ``status()["lines_fired_twice"]`` counts such lines
+  (the PNG holds the levels of the last firing); a correct host keeps it 0.
 * Protocol 1.1 (``version=(1, 1)``, the default): holds one drop tile (TILE_BEGIN/DATA/END, checked by size and
   CRC-32, up to ``tile_capacity`` packed bytes), reports it in TILE_STATUS after HELLO_REPLY and TILE_END, and
   decodes codec-2 blocks into ``tile[A mod P]`` on the covered nozzles, exactly as ``FiringPlanner`` does.
@@ -28,10 +34,12 @@
 from __future__ import annotations
 
 import asyncio
+import bisect
 import logging
 import math
 import os
 import random
+import threading
 import time
 import zlib
 from collections import deque
@@ -203,6 +211,11 @@ class InkjetSim:
         self._fired = []                   # [first_line, last_line] ranges in firing order (merged)
         self._fired_levels = []            # (first_line, levels view) when keep_levels
         self._rev_parts: dict[int, list] = {}
+        self._rec_key = None               # (job_id, nozzles, lines_per_rev, bpp) the record belongs to
+        self._rec_ranges: list[list[int]] = []   # lines fired in this job: sorted, disjoint [first, last]
+        self._revs_on_disk: set[int] = set()     # revolutions of this job with a PNG written (merge into it)
+        self._rev_last_write: dict[int, tuple] = {}  # rev -> (threading.Event, [ok]) of its latest PNG write
+        self.lines_fired_twice = 0         # lines fired again in the same job (a host fault; must stay 0)
         self.pngs_written = []
         self._png_tasks = set()
 
@@ -490,6 +503,11 @@ class InkjetSim:
             self._error(P.ErrorCode.BAD_CONFIG, c, why)
             return
         self._finish_record()
+        key = (c.job_id, c.nozzles, c.lines_per_rev, c.bits_per_pixel)
+        if key != self._rec_key:           # a new job: a fresh record (same job id = the same job, resumed)
+            self._rec_key = key
+            self._rec_ranges = []
+            self._revs_on_disk = set()
         self.job = c
         self._segs.clear()
         self._buf_lines = self._buf_bytes = 0
@@ -670,8 +688,34 @@ class InkjetSim:
         self.last_fired = b
         self.next_line = b + 1
 
+    def _mark_fired(self, a: int, b: int) -> int:
+        """Add lines a..b to the job's fired ranges; returns how many of them had fired before in this job."""
+        R = self._rec_ranges
+        if not R or R[-1][1] < a - 1:
+            R.append([a, b])                        # the usual case: firing moves forward
+            return 0
+        i = max(bisect.bisect_right(R, a, key=lambda r: r[0]) - 1, 0)
+        j, lo, hi, again = i, a, b, 0
+        while j < len(R) and R[j][0] <= b + 1:
+            s, e = R[j]
+            if e >= a - 1:
+                again += max(0, min(e, b) - max(s, a) + 1)
+                lo, hi = min(lo, s), max(hi, e)
+                j += 1
+            elif j == i:
+                i = j = j + 1                       # R[i] ends before a: not touched
+            else:
+                break
+        R[i:j] = [[lo, hi]]
+        return again
+
     def _record(self, a: int, lv: np.ndarray):
         last = a + lv.shape[0] - 1
+        again = self._mark_fired(a, last)
+        if again:
+            self.lines_fired_twice += again
+            log.error("job %s: %d of lines %d..%d had fired before in this job (fired twice; the host resumed "
+                      "before last_fired + 1)", self.job.job_id if self.job else None, again, a, last)
         if self._fired and self._fired[-1][1] == a - 1:
             self._fired[-1][1] = last
         else:
@@ -700,18 +744,42 @@ class InkjetSim:
         job = self.job
         path = self.record_dir / "printed" / f"rev_{n:05d}.png"
         maxlev = (1 << job.bits_per_pixel) - 1
+        merge = n in self._revs_on_disk             # written before in this job: merge into that file
+        self._revs_on_disk.add(n)
+        prev = self._rev_last_write.get(n)          # writes of one revolution run in order, each after the last
+        done, ok = threading.Event(), [False]
+        self._rev_last_write[n] = (done, ok)
 
         def work():
             from PIL import Image
-            img = np.full((job.nozzles, job.lines_per_rev), 255, np.uint8)
-            for k0, lv in parts:
-                grey = (255 - (lv.astype(np.uint16) * 255) // maxlev).astype(np.uint8)
-                img[:, k0:k0 + lv.shape[0]] = grey.T[::-1]
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp.png")
-            Image.fromarray(img, mode="L").save(tmp)
-            os.replace(tmp, path)
-            return str(path)
+            try:
+                img = None
+                if prev is not None:
+                    prev[0].wait()                  # submitted earlier to the same FIFO pool: running or done
+                if merge and (prev is None or prev[1][0]):
+                    try:
+                        old = np.asarray(Image.open(path))
+                        if old.shape == (job.nozzles, job.lines_per_rev):
+                            img = old.copy()
+                        else:
+                            log.error("%s is %s, not %s: the earlier part of this revolution is lost", path,
+                                      old.shape, (job.nozzles, job.lines_per_rev))
+                    except OSError as e:
+                        log.error("cannot read %s to merge into it (%s): the earlier part of this revolution "
+                                  "is lost", path, e)
+                if img is None:
+                    img = np.full((job.nozzles, job.lines_per_rev), 255, np.uint8)
+                for k0, lv in parts:
+                    grey = (255 - (lv.astype(np.uint16) * 255) // maxlev).astype(np.uint8)
+                    img[:, k0:k0 + lv.shape[0]] = grey.T[::-1]
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(".tmp.png")
+                Image.fromarray(img, mode="L").save(tmp)
+                os.replace(tmp, path)
+                ok[0] = True
+                return str(path)
+            finally:
+                done.set()
 
         try:
             loop = asyncio.get_running_loop()
@@ -744,6 +812,7 @@ class InkjetSim:
                   decoder=dict(self._dec.stats), connected=self._conn is not None,
                   connections=self.connections, errors=[list(e) for e in self.errors_sent[-10:]],
                   expected_seq=self._expected, pngs_written=len(self.pngs_written),
+                  lines_fired_twice=self.lines_fired_twice,
                   tile=self._tile_status().as_dict(), version=f"{self.version[0]}.{self.version[1]}")
         return st
 

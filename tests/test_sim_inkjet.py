@@ -138,3 +138,96 @@ async def test_mute_makes_the_host_see_the_driver_lost_and_drop_link_reconnects(
     finally:
         await link.close()
         await sim.close()
+
+
+def _grey(lv):
+    """The record's picture of levels (lines, N) at 2 bpp: x = line, y = N-1-nozzle, 0 white .. 3 black."""
+    return (255 - lv.astype(int) * 255 // 3).T[::-1]
+
+
+async def _run_to(sim, link, enc, clock, start_line, L, state, timeout=10):
+    """Park the encoder just before ``start_line``, then turn forward at 1000 lines/s until ``state``."""
+    enc.set((start_line - 5) / L, 0.0)
+    await asyncio.sleep(0.01)
+    enc.set(enc.turns_at(clock.now()), 2.0)
+    return await link.wait_status(lambda s: s.state == state, timeout)
+
+
+async def test_record_survives_pause_and_resume_of_the_same_job(tmp_path):
+    """Paused by STOP_AT mid-revolution, resumed by CONFIGURE from last_fired+1: every revolution's PNG holds
+    all the lines fired for it (the partial file written at the re-configure is merged, not overwritten)."""
+    clock = SimClock(1.0)
+    enc = Enc(clock)
+    L, N, last = 500, 40, 1249
+    sim = InkjetSim(clock, enc, record_dir=tmp_path)
+    port = await sim.serve_tcp("127.0.0.1", 0)
+    link = InkjetLink(f"socket://127.0.0.1:{port}")
+    rng = np.random.default_rng(7)
+    lv = rng.integers(0, 4, (last + 1, N)).astype(np.uint8)
+    try:
+        await link.open()
+        await link.configure(5, N, 2, L, 0, last)
+        await link.stop_at(700)
+        for b in P.encode_line_blocks(0, lv[:900], 2):
+            await link.send_block(b)
+        await link.drain()
+        st = await _run_to(sim, link, enc, clock, 0, L, P.State.STOPPED)
+        assert st.last_fired == 700
+        enc.set(enc.turns_at(clock.now()), 0.0)
+        await link.configure(5, N, 2, L, 701, last)          # resume: same job, from last_fired + 1
+        await asyncio.sleep(0.2)                  # the re-configure wrote the partial rev 1 (500..700)
+        part = np.asarray(Image.open(tmp_path / "printed" / "rev_00001.png"))
+        assert np.array_equal(part[:, :201], _grey(lv[500:701])) and (part[:, 201:] == 255).all()
+        for b in P.encode_line_blocks(701, lv[701:], 2):
+            await link.send_block(b)
+        await link.drain()
+        await _run_to(sim, link, enc, clock, 701, L, P.State.DONE)
+        assert sim.status()["lines_fired_twice"] == 0
+    finally:
+        await link.close()
+        await sim.close()
+    for n in range(3):
+        img = np.asarray(Image.open(tmp_path / "printed" / f"rev_{n:05d}.png"))
+        sent = lv[n * L:min((n + 1) * L, last + 1)]
+        assert np.array_equal(img[:, :sent.shape[0]], _grey(sent)), f"rev {n} is not what was sent"
+        assert (img[:, sent.shape[0]:] == 255).all()
+
+
+async def test_record_new_job_id_starts_fresh_and_a_line_fired_twice_is_counted(tmp_path):
+    clock = SimClock(1.0)
+    enc = Enc(clock)
+    L, N = 500, 40
+    sim = InkjetSim(clock, enc, record_dir=tmp_path)
+    port = await sim.serve_tcp("127.0.0.1", 0)
+    link = InkjetLink(f"socket://127.0.0.1:{port}")
+    rng = np.random.default_rng(8)
+    lv1 = rng.integers(1, 4, (400, N)).astype(np.uint8)      # never white: a stale column would show
+    lv2 = rng.integers(0, 4, (300, N)).astype(np.uint8)
+    try:
+        await link.open()
+        # job 1: 0..399, paused at 249, resumed from 200 (a host bug): 50 lines fire twice
+        await link.configure(1, N, 2, L, 0, 399)
+        await link.stop_at(249)
+        for b in P.encode_line_blocks(0, lv1[:260], 2):
+            await link.send_block(b)
+        await link.drain()
+        await _run_to(sim, link, enc, clock, 0, L, P.State.STOPPED)
+        enc.set(enc.turns_at(clock.now()), 0.0)
+        await link.configure(1, N, 2, L, 200, 399)
+        for b in P.encode_line_blocks(200, lv1[200:], 2):
+            await link.send_block(b)
+        await link.drain()
+        await _run_to(sim, link, enc, clock, 200, L, P.State.DONE)
+        assert sim.status()["lines_fired_twice"] == 50
+        # job 2 over the same revolution: its record starts fresh (nothing of job 1 is merged in)
+        await link.configure(2, N, 2, L, 0, 299)
+        for b in P.encode_line_blocks(0, lv2, 2):
+            await link.send_block(b)
+        await link.drain()
+        await _run_to(sim, link, enc, clock, 0, L, P.State.DONE)
+        assert sim.status()["lines_fired_twice"] == 50            # job 2 fired each line once
+    finally:
+        await link.close()
+        await sim.close()
+    img = np.asarray(Image.open(tmp_path / "printed" / "rev_00000.png"))
+    assert np.array_equal(img[:, :300], _grey(lv2)) and (img[:, 300:] == 255).all()
