@@ -76,3 +76,59 @@ def test_iou_and_compare_detect_differences(tmp_path):
     with pytest.raises(R.ReportError, match="lines x"):
         Image.fromarray(img[:, :100], "L").save(tmp_path / "printed" / "rev_00001.png")
         R.drop_positions(tmp_path / "printed", mini)
+
+
+@pytest.fixture(scope="module")
+def box_print():
+    """A perfect print of a 6 x 6 x 4 mm box at r = 50 mm on helix-mini (its faces off the 0.5 mm voxel grid):
+    (machine, mesh, {revolution: (nozzles, absolute lines) fired})."""
+    from helixhost.datapath import planner_for
+    from helixhost.slicer import HelixSlicer
+    mini = Machine.load("helix-mini")
+    mesh = trimesh.creation.box(extents=(6.0, 6.0, 4.0))
+    mesh.apply_translation([50.13, 0.13, 2.13 + mini.z0_mm])
+    sl = HelixSlicer(mesh, mini)
+    planner = planner_for(mini)
+    by_rev = {}
+    for n in sl.revolutions:
+        k, j = np.nonzero(planner.firing(sl, n))
+        if len(k):
+            by_rev[n] = (j.astype(np.int64), n * mini.lines_per_rev + k.astype(np.int64))
+    return mini, mesh, by_rev
+
+
+def _cat(parts):
+    parts = list(parts)
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def test_iou_of_a_perfect_box_print_is_near_one_and_says_how(box_print):
+    mini, mesh, by_rev = box_print
+    r = R.volume_iou(_cat(by_rev.values()), mesh, mini, 0.5)
+    assert r["iou"] > 0.95, r
+    assert "sub-sample" in r["method"] and "cell of a fired drop" in r["method"]
+    assert r["subsamples"] == 27 and r["model_voxels"] > 0.9 * (6 * 6 * 4) / 0.5 ** 3
+    # the earlier, lopsided figure is kept and is lower on the same print
+    assert r["iou_any_drop_vs_centre"] < r["iou"]
+
+
+def test_iou_drops_for_missing_revolutions_and_for_drops_outside(box_print):
+    mini, mesh, by_rev = box_print
+    base = R.volume_iou(_cat(by_rev.values()), mesh, mini, 0.5)
+    full = base["iou"]
+    revs = sorted(by_rev)
+    kept = [by_rev[n] for i, n in enumerate(revs) if i % 4 != 3]          # a quarter of the revolutions lost
+    missing = R.volume_iou(_cat(kept), mesh, mini, 0.5)["iou"]
+    assert missing < full - 0.1, (missing, full)
+    # the same drops again, plus a copy of the part's first layers 10 mm further out: outside the model
+    j, t = _cat(by_rev.values())
+    pitches = int(round(10.0 / mini.heads[1].pitch_mm))
+    low = (t < revs[0] * mini.lines_per_rev + 3 * mini.lines_per_rev) & (j + pitches < mini.num_nozzles)
+    extra = R.volume_iou((np.concatenate([j, j[low] + pitches]), np.concatenate([t, t[low]])), mesh, mini, 0.5)
+    assert extra["iou"] < full - 0.05 and extra["printed_voxels"] > base["printed_voxels"] + 300 and extra["intersection"] > 0
+
+
+def test_iou_refuses_voxels_thinner_than_a_layer(box_print):
+    mini, mesh, by_rev = box_print
+    with pytest.raises(R.ReportError, match="layer pitch"):
+        R.volume_iou(_cat(by_rev.values()), mesh, mini, 0.5, voxel_z_mm=0.3)

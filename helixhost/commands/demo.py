@@ -11,7 +11,8 @@ error), and writes into DIR:
   simulated driver fired (same format);
 - ``printed.png``: an oblique 3-D picture of the fired drops;
 - ``report.json``: revolutions, lines_sent, lines_fired, underruns, retransmits, printed_identical,
-  iou (0.5 mm voxels), duration_s, time_scale, ...
+  iou (0.5 mm voxels, printed and model by the same sub-sample rule: ``report.volume_iou``; the
+  method and the earlier any-drop figure in ``iou_detail``), duration_s, time_scale, ...
 """
 from __future__ import annotations
 
@@ -274,8 +275,9 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
     printed_model = trimesh.load(out / "model.stl", force="mesh") if (out / "model.stl").exists() else model
     if not (out / "model.stl").exists():
         model.export(out / "model.stl")
-    drops = R.drop_positions(out / "printed", machine)
-    iou = R.volume_iou(drops, printed_model, 0.5)
+    fired = R.fired_drops(out / "printed", machine)
+    drops = R.drop_xyz(fired, machine)
+    iou = R.volume_iou(fired, printed_model, machine, 0.5)
     (out / "printed.png").write_bytes(R.render_drops(
         drops, title=f"helixhost demo: built-in propeller on {machine.name}, {len(drops):,} drops"))
     report = {"revolutions": rep.get("revolutions", cmp["revolutions"]), "lines_sent": rep.get("lines_sent"),
