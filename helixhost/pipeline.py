@@ -3,7 +3,8 @@
 The streaming event loop of :mod:`helixhost.printer` must never block, so everything
 CPU-heavy for a revolution runs here, in worker processes started once per job:
 
-    slicer.runs(n) -> FiringPlanner drop levels (chunks of lines) -> encode_line_blocks
+    codec 1: slicer.runs(n) -> FiringPlanner drop levels (chunks of lines) -> encode_line_blocks
+    codec 2: slicer.runs(n) -> encode_run_blocks (coverage runs; the driver holds the drop tile)
 
 Each worker is initialised once with the model (a path the job store holds, or a
 ``trimesh.Trimesh`` in machine coordinates) and the machine profile; then
@@ -12,7 +13,9 @@ LineBlocks of revolution ``n`` from absolute line ``from_line`` on (the whole re
 by default; resume uses a later line), plus small extras: a downscaled preview of the
 drop levels for the live picture and counts.  With a record dir the worker also writes
 ``sliced/rev_NNNNN.png`` (the drop levels the host sends, the format the simulated
-driver writes to ``printed/``).
+driver writes to ``printed/``).  On the codec-2 path no drop levels are computed unless a
+record dir is set (then they are computed from the runs and the tile, only for the PNG); the
+preview is then the coverage, each nozzle group at the highest level its tile columns fire.
 
 :class:`RevolutionPipeline` keeps at most ``lookahead_revs`` revolutions in flight or
 waiting, hands them over strictly in order and reports how many lines are encoded and
@@ -76,19 +79,23 @@ class RevolutionData:
     """One revolution, ready to send.
 
     ``blocks``: encoded LineBlocks covering absolute lines ``first_line`` .. ``end_line - 1``
-    in order; ``preview``: uint8 (PREVIEW_ROWS', PREVIEW_COLS') max-pooled drop levels of the
-    whole revolution, row 0 = outermost nozzle, column = line group; ``drops``: drops fired in
-    the sent lines; ``lines_with_drops``; ``encoded_bytes`` (sum of the blocks' payload sizes
-    where known); ``cpu_s``: worker CPU seconds spent on it.
+    in order (codec ``codec``); ``preview``: uint8 (PREVIEW_ROWS', PREVIEW_COLS') max-pooled drop
+    levels of the whole revolution, row 0 = outermost nozzle, column = line group; ``drops``:
+    drops fired in the sent lines (None on the codec-2 path without a record dir: the host does
+    not compute levels then); ``lines_with_drops`` (codec 2 without record dir: lines with
+    coverage); ``covered``: covered nozzle samples in the sent lines; ``encoded_bytes`` (sum of
+    the blocks' payload sizes where known); ``cpu_s``: worker CPU seconds spent on it.
     """
     n: int
     first_line: int
     end_line: int
     blocks: list
     preview: np.ndarray
-    drops: int = 0
+    drops: int | None = 0
     lines_with_drops: int = 0
     encoded_bytes: int = 0
+    codec: int = 1
+    covered: int = 0
     cpu_s: float = 0.0
     wall_s: float = 0.0
 
@@ -102,7 +109,7 @@ _W: dict = {}
 
 
 def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_s: float,
-                 units: str | None = None) -> None:
+                 units: str | None = None, codec: int = 1) -> None:
     """Runs once in each worker process: build the slicer and the firing planner for the job."""
     from .slicer import HelixSlicer
     _watch_parent()
@@ -112,6 +119,7 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
     _W["model"] = model
     _W["chunk_lines"] = int(chunk_lines)
     _W["record_dir"] = Path(record_dir) if record_dir else None
+    _W["codec"] = int(codec)
     env = os.environ.get("HELIXHOST_TEST_WORKER_DELAY_S")
     _W["delay_s"] = float(env) if env else float(delay_s)
     try:
@@ -190,6 +198,84 @@ def _block_size(b) -> int:
     return 0
 
 
+def _write_record(n: int, levels: np.ndarray, bpp: int) -> None:
+    path = _W["record_dir"] / "sliced" / f"rev_{n:05d}.png"
+    if not path.exists():
+        from PIL import Image
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.png")
+        Image.fromarray(levels_to_image(levels, bpp), mode="L").save(tmp)
+        os.replace(tmp, path)
+
+
+def _group_top(planner, rows: np.ndarray) -> np.ndarray:
+    """uint8 (groups,): the highest level any nozzle of each preview group fires in the tile (cached)."""
+    key = ("group_top", len(rows))
+    top = _W.get(key)
+    if top is None:
+        top = _W[key] = np.maximum.reduceat(planner.tile.max(axis=0), rows).astype(np.uint8)
+    return top
+
+
+def _coverage_preview(runs, L: int, N: int, rows: np.ndarray, cols_n: int, top: np.ndarray) -> np.ndarray:
+    """Preview (groups, cols) from CSR runs without levels: a group/column cell that any run touches gets
+    the group's top level. Vectorised: a difference array over groups per column."""
+    offsets, start, stop = runs
+    G = len(rows)
+    out = np.zeros((cols_n, G), dtype=np.uint8)
+    if not len(start):
+        return out.T.copy()
+    line = np.repeat(np.arange(L, dtype=np.int64), np.diff(offsets))
+    keep = stop > start
+    line, st, sp = line[keep], start[keep], stop[keep]
+    col = (line * cols_n) // L
+    g0 = np.searchsorted(rows, st, side="right") - 1
+    g1 = np.searchsorted(rows, sp - 1, side="right") - 1
+    W = G + 1
+    d = np.bincount(col * W + g0, minlength=cols_n * W) - np.bincount(col * W + g1 + 1, minlength=cols_n * W)
+    hit = np.cumsum(d.reshape(cols_n, W)[:, :G], axis=1) > 0
+    out[hit] = np.broadcast_to(top, (cols_n, G))[hit]
+    return out.T.copy()
+
+
+def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float) -> RevolutionData:
+    """Codec 2: the revolution's coverage runs as codec-2 blocks; no levels unless recording."""
+    from .protocol import encode_run_blocks
+    s = _slicer()
+    m: Machine = _W["machine"]
+    L, N, bpp = m.lines_per_rev, m.num_nozzles, m.bits_per_pixel
+    base = n * L
+    planner = _W["planner"]
+    runs = planner.check_runs(s.runs(n), n)
+    offsets, start, stop = runs
+    rows = _pool_edges(N, PREVIEW_ROWS)
+    cols_n = min(PREVIEW_COLS, L)
+    preview = np.ascontiguousarray(_coverage_preview(runs, L, N, rows, cols_n, _group_top(planner, rows))[::-1])
+    blocks = encode_run_blocks(base + k_from, runs, N, bpp, k0=k_from, k1=L)
+    i0 = int(offsets[k_from])
+    covered = int((stop[i0:] - start[i0:]).sum())
+    per_line = np.diff(offsets[k_from:])
+    lines_with = int(np.count_nonzero(per_line))
+    drops = None
+    if _W["record_dir"] is not None:
+        full = np.empty((L, N), dtype=np.uint8)
+        step = _W["chunk_lines"]
+        for k0 in range(0, L, step):
+            k1 = min(L, k0 + step)
+            full[k0:k1] = planner.levels_from_runs(runs, n, k0, k1, checked=True)
+        nz = np.count_nonzero(full[k_from:], axis=1)
+        drops, lines_with = int(nz.sum()), int(np.count_nonzero(nz))
+        _write_record(n, full, bpp)
+        del full
+    delay = _W["delay_s"]
+    if delay > 0:
+        time.sleep(delay)
+    return RevolutionData(n=n, first_line=base + k_from, end_line=base + L, blocks=blocks, preview=preview,
+                          drops=drops, lines_with_drops=lines_with, covered=covered, codec=2,
+                          encoded_bytes=sum(_block_size(b) for b in blocks),
+                          cpu_s=time.process_time() - t_cpu, wall_s=time.perf_counter() - t_wall)
+
+
 def _worker_produce(n: int, from_line: int | None) -> RevolutionData:
     """Revolution ``n`` from absolute line ``from_line`` (None = its first line)."""
     from .datapath import FiringPlanner
@@ -205,6 +291,8 @@ def _worker_produce(n: int, from_line: int | None) -> RevolutionData:
     planner = _W.get("planner")
     if planner is None:
         planner = _W["planner"] = FiringPlanner(m)
+    if _W.get("codec", 1) == 2:
+        return _produce_tile(n, k_from, t_wall, t_cpu)
     rows = _pool_edges(N, PREVIEW_ROWS)
     cols_n = min(PREVIEW_COLS, L)
     preview = np.zeros((len(rows), cols_n), dtype=np.uint8)
@@ -237,13 +325,7 @@ def _worker_produce(n: int, from_line: int | None) -> RevolutionData:
     # the preview is flipped so row 0 is the outermost nozzle group, as the flattened images
     preview = np.ascontiguousarray(preview[::-1])
     if record is not None:
-        path = record / "sliced" / f"rev_{n:05d}.png"
-        if not path.exists():
-            from PIL import Image
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp.png")
-            Image.fromarray(levels_to_image(full, bpp), mode="L").save(tmp)
-            os.replace(tmp, path)
+        _write_record(n, full, bpp)
     delay = _W["delay_s"]
     if delay > 0:
         time.sleep(delay)
@@ -265,7 +347,8 @@ class RevolutionPipeline:
 
     ``model``: a mesh/job path or a ``trimesh.Trimesh`` in machine coordinates; ``machine``: a
     :class:`Machine`; ``workers``: processes; ``lookahead_revs``: revolutions in flight or waiting
-    (bounded: memory and wasted work on abort); ``record_dir``: write ``sliced/rev_NNNNN.png``.
+    (bounded: memory and wasted work on abort); ``record_dir``: write ``sliced/rev_NNNNN.png``;
+    ``codec``: 1 (drop levels, DRLE) or 2 (coverage runs on the driver's tile, protocol 1.1).
 
     Use from one asyncio task::
 
@@ -279,7 +362,10 @@ class RevolutionPipeline:
 
     def __init__(self, model, machine: Machine, *, workers: int = 2, lookahead_revs: int = 4,
                  record_dir: str | os.PathLike | None = None, chunk_lines: int = 2048,
-                 worker_delay_s: float = 0.0, mp_context: str = "spawn", units: str | None = None):
+                 worker_delay_s: float = 0.0, mp_context: str = "spawn", units: str | None = None,
+                 codec: int = 1):
+        if codec not in (1, 2):
+            raise ValueError(f"codec must be 1 (drop levels) or 2 (coverage runs on the tile), got {codec!r}")
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         if lookahead_revs < 1:
@@ -292,6 +378,7 @@ class RevolutionPipeline:
         self.chunk_lines = int(chunk_lines)
         self.worker_delay_s = float(worker_delay_s)
         self.units = units
+        self.codec = int(codec)
         self._ctx = multiprocessing.get_context(mp_context)
         self._pool: concurrent.futures.ProcessPoolExecutor | None = None
         self.info: JobInfo | None = None
@@ -309,7 +396,7 @@ class RevolutionPipeline:
         self._pool = concurrent.futures.ProcessPoolExecutor(
             max_workers=self.workers, mp_context=self._ctx, initializer=_worker_init,
             initargs=(self.model, self.machine.to_dict(), self.record_dir, self.chunk_lines,
-                      self.worker_delay_s, self.units))
+                      self.worker_delay_s, self.units, self.codec))
         loop = asyncio.get_running_loop()
         try:
             self.info = await loop.run_in_executor(self._pool, _worker_info)

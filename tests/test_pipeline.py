@@ -9,7 +9,7 @@ from helixhost.builtin import propeller
 from helixhost.datapath import FiringPlanner
 from helixhost.machine import Machine
 from helixhost.pipeline import PipelineError, RevolutionPipeline, image_to_levels, levels_to_image
-from helixhost.protocol import decode_line_block
+from helixhost.protocol import CODEC_TILE, decode_block, decode_line_block
 from helixhost.slicer import HelixSlicer
 
 
@@ -81,6 +81,65 @@ async def test_seek_mid_revolution_and_end(mini, model):
             pipe.seek(info.last_line + 5)
     finally:
         await pipe.aclose()
+
+
+def _decode_tile(rev, m, tile):
+    parts, line = [], rev.first_line
+    for b in rev.blocks:
+        assert b.first_line == line and b.codec == CODEC_TILE, "codec-2 blocks, contiguous and in order"
+        parts.append(decode_block(b, m.num_nozzles, m.bits_per_pixel, tile))
+        line += b.count
+    assert line == rev.end_line
+    return np.concatenate(parts)
+
+
+async def test_codec2_revolutions_fire_the_data_path_and_record_levels(mini, model, tmp_path):
+    pipe = RevolutionPipeline(model, mini, workers=1, lookahead_revs=2, record_dir=tmp_path, codec=2)
+    info = await pipe.start()
+    try:
+        slicer, planner = HelixSlicer(model, mini), FiringPlanner(mini)
+        mid = info.revolutions.start + len(info.revolutions) // 2
+        pipe.seek(mid * mini.lines_per_rev)
+        for _ in range(2):
+            rev = await pipe.next()
+            want = planner.firing(slicer, rev.n)
+            assert rev.codec == 2
+            assert np.array_equal(_decode_tile(rev, mini, planner.tile), want)
+            assert rev.drops == int(np.count_nonzero(want))            # levels exist only for the record
+            img = np.asarray(Image.open(tmp_path / "sliced" / f"rev_{rev.n:05d}.png"))
+            assert np.array_equal(image_to_levels(img, mini.bits_per_pixel), want)
+            # the preview is the coverage: the same cells as the levels' preview would light
+            assert rev.preview.shape == (128, min(720, mini.lines_per_rev)) and rev.preview.max() == want.max()
+            assert rev.encoded_bytes == sum(b.nbytes for b in rev.blocks) > 0
+    finally:
+        await pipe.aclose()
+
+
+async def test_codec2_resume_mid_revolution_without_levels(mini, model):
+    pipe = RevolutionPipeline(model, mini, workers=1, lookahead_revs=1, codec=2)
+    info = await pipe.start()
+    try:
+        L = mini.lines_per_rev
+        n = info.revolutions.start + len(info.revolutions) // 2
+        start = n * L + 1234
+        pipe.seek(start)
+        rev = await pipe.next()
+        assert rev.n == n and rev.first_line == start and rev.blocks[0].first_line == start
+        planner = FiringPlanner(mini)
+        full = planner.firing(HelixSlicer(model, mini), n)
+        assert np.array_equal(_decode_tile(rev, mini, planner.tile), full[1234:])
+        off, st, sp = HelixSlicer(model, mini).runs(n)
+        assert rev.drops is None                     # no record dir: no levels computed on this path
+        assert rev.covered == int((sp[off[1234]:] - st[off[1234]:]).sum()) > 0
+        nxt = await pipe.next()
+        assert nxt.n == n + 1 and nxt.first_line == (n + 1) * L
+    finally:
+        await pipe.aclose()
+
+
+def test_codec_must_be_1_or_2(mini, model):
+    with pytest.raises(ValueError, match="codec must be 1"):
+        RevolutionPipeline(model, mini, codec=3)
 
 
 def test_image_format_round_trip():
