@@ -9,8 +9,10 @@ A segment of printing (a new job, or a resume from the line after the last one f
 1. the drive is fault-reset and enabled; the arm is put a ramp distance before the first line
    (backing up over lines already fired never fires them again: the driver fires a buffered
    line only when the encoder crosses it moving forward, and only lines >= the configured start);
-2. the driver is configured for ``start_line .. last_line`` (this flushes its buffer) and its
-   buffer pre-filled with ``prefill_lines``;
+2. codec 2 (``print.codec`` auto on a protocol 1.1 driver, or 2): the machine's drop tile is uploaded
+   unless the driver reports holding it (``tile`` events with progress; counted in ``status()["tile"]``);
+   the driver is configured for ``start_line .. last_line`` (this flushes its buffer; codec 2 with the
+   tile id) and its buffer pre-filled with ``prefill_lines`` (codec-2 blocks carry coverage runs only);
 3. the arm ramps to print speed ``line_rate / L`` turns/s times a speed factor <= 1;
 4. a sender task streams encoded blocks (``send_block`` waits for credit, so the driver is never
    overrun) while a monitor task, ten times a second: checks sync (the driver's last fired line
@@ -76,6 +78,7 @@ class PrintConfig:
     speed_margin: float = 0.8
     record_dir: str | None = None
     auto_resume: bool = True
+    codec: str | int = "auto"        # auto: 2 when the driver reports it, else 1
 
 
 def read_settings(settings) -> PrintConfig:
@@ -93,7 +96,8 @@ def read_settings(settings) -> PrintConfig:
                        accel_rps2=float(g(pr, "accel_rps2", 0.5)),
                        speed_margin=float(g(pr, "speed_margin", 0.8)),
                        record_dir=os.fspath(rd) if rd else None,
-                       auto_resume=bool(g(pr, "auto_resume", True)))
+                       auto_resume=bool(g(pr, "auto_resume", True)),
+                       codec=g(pr, "codec", "auto"))
 
 
 # ------------------------------------------------------------------------------------------ helpers
@@ -239,6 +243,10 @@ class PrintController:
         self._totals = self._new_totals()
         self._wall_rate = 0.0            # observed lines per wall second (EMA)
         self._last_journal = None
+        self.codec: int | None = None    # codec of the job in hand (1 drop levels, 2 coverage runs on the tile)
+        self._tile_of: tuple | None = None   # (tile_id, tile uint8 (P, N)) of this machine, computed once
+        self.tile_status = {"state": "none", "tile_id": None, "bytes": 0, "sent_bytes": 0, "uploads": 0,
+                            "skipped": 0, "upload_s": 0.0, "message": ""}
 
     # ------------------------------------------------------------------ events
     def subscribe(self) -> asyncio.Queue:
@@ -420,6 +428,7 @@ class PrintController:
                 # an interrupted print continues from its journal (the operator decided it is safe)
                 j = self.store.journal_read(job["id"])
                 resume_from = None if j is None else j + 1
+            self._resolve_codec()            # print.codec 2 on a driver without it: refused, the job stays queued
             await self._begin(job, resume_from=resume_from)
 
     async def _begin(self, job: dict, resume_from: int | None, started: asyncio.Future | None = None) -> None:
@@ -519,6 +528,91 @@ class PrintController:
             return 0.0
         return min(1.0, max(0.0, (last + 1 - info.first_line) / max(1, info.total_lines)))
 
+    def _resolve_codec(self) -> int:
+        """The line codec for a job from ``print.codec`` and the driver's hello: auto = 2 when the driver
+        decodes it, else 1; 2 on a driver without it is refused (PrintError saying what to do)."""
+        want = self.cfg.codec
+        info = (self.link.info if self.link is not None else None) or {}
+        codecs = set(info.get("codecs") or [1])
+        if want in ("auto", None):
+            return 2 if 2 in codecs else 1
+        want = int(want)
+        if want == 2 and 2 not in codecs:
+            raise PrintError(f"print.codec is 2, but the inkjet driver at {info.get('url', self.cfg.inkjet_url)} "
+                             f"({info.get('firmware') or 'firmware ?'}, protocol {info.get('version_major')}."
+                             f"{info.get('version_minor')}) decodes only codec {', '.join(map(str, sorted(codecs)))}: "
+                             f"update the driver firmware to protocol 1.1, or set print.codec to auto or 1")
+        if want not in (1, 2):
+            raise PrintError(f"print.codec {want!r} is not auto, 1 or 2: fix the settings file")
+        return want
+
+    def _machine_tile(self) -> tuple[int, np.ndarray]:
+        """(tile_id, tile) of this machine's drop schedule (FiringPlanner.tile; runs in a thread, once)."""
+        from .datapath import FiringPlanner
+        from .protocol import tile_id_of
+        tile = FiringPlanner(self.machine).tile
+        return tile_id_of(tile, self.machine.bits_per_pixel), tile
+
+    async def _ensure_tile(self) -> int:
+        """Make the driver hold this machine's drop tile (uploads it unless the driver reports it already);
+        publishes state and ``tile`` events with progress; returns the tile id for CONFIGURE."""
+        from .protocol import line_bytes
+        loop = asyncio.get_running_loop()
+        if self._tile_of is None:
+            self._tile_of = await loop.run_in_executor(None, self._machine_tile)
+        tid, tile = self._tile_of
+        m, ts = self.machine, self.tile_status
+        total = tile.shape[0] * line_bytes(m.num_nozzles, m.bits_per_pixel)
+        ts.update(tile_id=tid, bytes=total)
+        held = self.link.tile or {}
+        if held.get("tile_state") == "READY" and held.get("tile_id") == tid:
+            await self.link.upload_tile(tid, tile, m.bits_per_pixel)       # returns at once: skipped
+            ts.update(state="held", sent_bytes=0, skipped=ts["skipped"] + 1,
+                      message=f"the driver holds drop tile {tid:#010x}")
+            return tid
+        if self._link_status().get("state") in ("ACTIVE", "STOPPED"):
+            await self.link.abort()          # the driver refuses a new tile under a codec-2 job
+        est = total / (self.cfg.baudrate / 10.0)
+        msg = f"uploading drop tile, {total / 1e6:.1f} MB, ~{est:.0f} s"
+        ts.update(state="uploading", sent_bytes=0, message=msg)
+        prev_state = self.state
+        self._set_state("starting", msg)
+        self._publish("tile", state="uploading", tile_id=tid, bytes=total, sent_bytes=0, progress=0.0,
+                      estimate_s=round(est, 1), message=msg)
+        tx0 = int(self._link_stats().get("bytes_tx", 0) or 0)
+        t0 = time.monotonic()
+        task = loop.create_task(self.link.upload_tile(tid, tile, m.bits_per_pixel), name="tile-upload")
+        try:
+            while not task.done():
+                await asyncio.wait({task}, timeout=0.5)
+                if self._stop_reason is not None:
+                    raise self._stop_reason
+                sent = min(total, int(self._link_stats().get("bytes_tx", 0) or 0) - tx0)
+                ts["sent_bytes"] = sent
+                if not task.done():
+                    self._publish("tile", state="uploading", tile_id=tid, bytes=total, sent_bytes=sent,
+                                  progress=round(sent / total, 4), elapsed_s=round(time.monotonic() - t0, 2),
+                                  message=msg)
+            res = task.result()
+        except BaseException as e:
+            if not task.done():
+                task.cancel()
+            ts.update(state="none", message=f"drop tile upload failed: {e}")
+            self._publish("tile", state="failed", tile_id=tid, bytes=total, message=ts["message"])
+            raise
+        dt = time.monotonic() - t0
+        ts.update(state="held", sent_bytes=total, uploads=ts["uploads"] + int(bool(res.get("uploaded"))),
+                  upload_s=round(ts["upload_s"] + dt, 3),
+                  message=f"drop tile {tid:#010x} uploaded: {total / 1e6:.1f} MB in {dt:.1f} s")
+        self._publish("tile", state="held", tile_id=tid, bytes=total, sent_bytes=total, progress=1.0,
+                      elapsed_s=round(dt, 2), message=ts["message"])
+        log.info("%s", ts["message"])
+        if res.get("uploaded"):
+            self._totals["tile_upload_s"] = round(self._totals["tile_upload_s"] + dt, 3)
+            self._totals["tile_uploaded"] = True
+        self._set_state(prev_state, f"{ts['message']}; preparing job {self.job_id}")
+        return tid
+
     def _job_options(self, job: dict) -> dict:
         return dict(job.get("options") or {})
 
@@ -532,9 +626,10 @@ class PrintController:
             try:
                 model = self._model_of(job)
                 units = self._job_options(job).get("units")
+                self.codec = self._resolve_codec()
                 self._pipe = RevolutionPipeline(model, self.machine, workers=self.cfg.workers, units=units,
                                                 lookahead_revs=self.cfg.lookahead_revs,
-                                                record_dir=self.cfg.record_dir,
+                                                record_dir=self.cfg.record_dir, codec=self.codec,
                                                 worker_delay_s=self.worker_delay_s, mp_context=self.mp_context)
                 self.info = await self._pipe.start()
                 if len(self.info.revolutions) == 0:
@@ -563,6 +658,8 @@ class PrintController:
                 # paused: wait for resume() or a stop request
                 self._resume_fut = loop.create_future()
                 self._wake.clear()
+                if self._stop_reason is not None:     # an abort that came in as the pause completed
+                    self._wake.set()
                 waiter = loop.create_task(self._wake.wait())
                 await asyncio.wait({self._resume_fut, waiter}, return_when=asyncio.FIRST_COMPLETED)
                 waiter.cancel()
@@ -673,7 +770,7 @@ class PrintController:
     def _new_totals() -> dict:
         return {"lines_sent": 0, "blocks_sent": 0, "bytes_sent": 0, "segments": 0, "speed_changes": 0, "streaming_s": 0.0,
                 "min_speed_factor": 1.0, "duration_s": 0.0, "underruns_at_start": None,
-                "retransmits_at_start": None, "first_fired": None}
+                "retransmits_at_start": None, "first_fired": None, "tile_upload_s": 0.0, "tile_uploaded": False}
 
     # ------------------------------------------------------------------ one segment of printing
     def _print_rps(self) -> float:
@@ -689,6 +786,17 @@ class PrintController:
         self._totals["segments"] += 1
         rps = self._print_rps()
         self.speed_factor = 1.0
+        # 0. codec 2: the driver must hold the machine's drop tile (skipped when it does)
+        tile_id = None
+        if self.codec == 2:
+            try:
+                tile_id = await self._ensure_tile()
+            except _Stop:
+                raise
+            except Exception as e:
+                raise _Stop(f"cannot start printing at line {start_line}: the drop tile for codec 2 did not "
+                            f"reach the driver: {type(e).__name__}: {e}; check the link, or set print.codec "
+                            f"to 1") from e
         # 1. drive up
         try:
             st = drive.state
@@ -702,7 +810,8 @@ class PrintController:
             await self._move_before(target)
             # 3. configure the driver (flushes it) and pre-fill
             await link.configure(wire_job_id(self.job_id), self.machine.num_nozzles, self.machine.bits_per_pixel,
-                                 L, start_line, info.last_line)
+                                 L, start_line, info.last_line,
+                                 **({"codec": 2, "tile_id": tile_id} if self.codec == 2 else {}))
         except _Stop:
             raise
         except Exception as e:
@@ -1187,6 +1296,7 @@ class PrintController:
                       "turns": round(turns, 6)},
             "progress": round(progress, 5), "time_left_s": time_left,
             "loop_lag_ms": self._lag.snapshot(), "message": self.message,
+            "codec": self.codec, "tile": dict(self.tile_status),
         }
 
     def _report(self) -> dict:
@@ -1206,7 +1316,8 @@ class PrintController:
                 "blocks_sent": t["blocks_sent"], "bytes_sent": t["bytes_sent"], "segments": t["segments"],
                 "speed_changes": t["speed_changes"], "min_speed_factor": round(t["min_speed_factor"], 3),
                 "duration_s": round(t["duration_s"], 3), "streaming_s": round(t["streaming_s"], 3),
-                "loop_lag_ms": self._lag.job_snapshot(),
+                "loop_lag_ms": self._lag.job_snapshot(), "codec": self.codec,
+                "tile_upload_s": t["tile_upload_s"], "tile_uploaded": t["tile_uploaded"],
                 "worker_cpu_s": round(pipe.worker_cpu_s, 3) if pipe else None}
 
     # ------------------------------------------------------------------ live pictures

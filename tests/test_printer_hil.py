@@ -154,11 +154,24 @@ def mini():
     return Machine.load("helix-mini")
 
 
+def tile_events(events) -> list:
+    return [e for e in events if e["type"] == "tile"]
+
+
+def drain(q) -> list:
+    out = []
+    while not q.empty():
+        out.append(q.get_nowait())
+    return out
+
+
 # ---------------------------------------------------------------------------- tests
-async def test_whole_print_bit_identical(procs, tmp_path, mini):
+@pytest.mark.parametrize("codec", [1, "auto"])
+async def test_whole_print_bit_identical(procs, tmp_path, mini, codec):
+    """codec 1 (forced) and auto (= codec 2 on the 1.1 simulator: tile upload, coverage runs)."""
     sim = Sim(procs, tmp_path / "rec", time_scale=10.0)
     store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
-    pc = PrintController(sim.settings(tmp_path), store, mini, record_dir=tmp_path / "rec")
+    pc = PrintController(sim.settings(tmp_path, codec=codec), store, mini, record_dir=tmp_path / "rec")
     q = pc.subscribe()
     await pc.start()
     try:
@@ -173,11 +186,24 @@ async def test_whole_print_bit_identical(procs, tmp_path, mini):
         eq = compare_records(tmp_path / "rec", range(pc.info.revolutions.start, pc.info.revolutions.stop))
         assert all(eq.values()), f"printed != sliced for revolutions {[n for n, v in eq.items() if not v]}"
         assert store.journal_read(job["id"]) == pc.info.last_line
-        kinds = set()
-        while not q.empty():
-            kinds.add(q.get_nowait()["type"])
+        events = drain(q)
+        kinds = {e["type"] for e in events}
         assert {"state", "job", "progress", "report"} <= kinds
         s = pc.status()
+        want = 1 if codec == 1 else 2
+        assert rep["codec"] == want and s["codec"] == want
+        if want == 2:
+            # the tile went up first, announced with its size and time, and is counted in the status
+            tev = tile_events(events)
+            assert tev[0]["state"] == "uploading" and tev[-1]["state"] == "held"
+            assert "uploading drop tile, 0.9 MB" in tev[0]["message"]
+            assert any(e["type"] == "state" and e["message"].startswith("uploading drop tile") for e in events)
+            assert s["tile"]["state"] == "held" and s["tile"]["uploads"] == 1 and s["tile"]["bytes"] == 884_736
+            assert rep["tile_uploaded"] and rep["tile_upload_s"] > 0
+            # coverage runs: the line data is a few bytes per line, not ~60 as with drop levels
+            assert rep["bytes_sent"] < 3 * rep["lines_total"], rep["bytes_sent"]
+        else:
+            assert not tile_events(events) and s["tile"]["uploads"] == 0 and not rep["tile_uploaded"]
         assert s["loop_lag_ms"]["samples"] > 0 and s["state"] == "idle"
         for kind in ("disk", "strip"):
             png = pc.live_png(kind)
@@ -222,8 +248,9 @@ async def wait_line(pc: PrintController, line: int, timeout: float = 30.0) -> No
         await asyncio.sleep(0.01)
 
 
-async def test_pause_resume_nothing_twice_nothing_skipped(procs, tmp_path, mini):
-    async with Rig(procs, tmp_path, mini, time_scale=5.0) as r:
+@pytest.mark.parametrize("codec", ["auto", 1])
+async def test_pause_resume_nothing_twice_nothing_skipped(procs, tmp_path, mini, codec):
+    async with Rig(procs, tmp_path, mini, time_scale=5.0, codec=codec) as r:
         job = small_job(r.store, tmp_path, mini, height_mm=3.0)
         await r.pc.start_job(job["id"])
         L = mini.lines_per_rev
@@ -243,6 +270,10 @@ async def test_pause_resume_nothing_twice_nothing_skipped(procs, tmp_path, mini)
         rep = r.pc.last_report
         assert rep["segments"] == 2 and rep["underruns"] == 0
         assert rep["lines_fired"] == rep["lines_total"]
+        assert rep["codec"] == (2 if codec == "auto" else 1)
+        if codec == "auto":      # the resumed segment found the tile held by the driver: not sent again
+            t = r.pc.status()["tile"]
+            assert t["uploads"] == 1 and t["skipped"] >= 1, t
         eq = r.identical()
         assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
 
@@ -349,3 +380,37 @@ async def test_abort_while_paused_and_commands_in_wrong_states(procs, tmp_path, 
         assert r.pc.status()["last_fired"] == last
         with pytest.raises(PrintError, match="queued or interrupted"):
             await r.pc.start_job(job["id"])
+
+
+async def test_codec2_refused_on_a_protocol_1_0_driver_and_auto_falls_back(procs, tmp_path, mini):
+    """A 1.0 driver (no codec 2): print.codec 2 refuses the job with what to do, the job stays queued;
+    auto picks codec 1 there."""
+    from helixsim.clock import SimClock
+    from helixsim.inkjet import InkjetSim
+
+    class Still:
+        def turns_at(self, t):
+            return -1.0
+
+    old = InkjetSim(SimClock(1.0), Still(), version=(1, 0))
+    port = await old.serve_tcp("127.0.0.1", 0)
+    sim = Sim(procs, tmp_path / "rec", time_scale=5.0)          # its drive; the old driver above
+    d = sim.settings_dict(tmp_path, codec=2)
+    d["inkjet"]["url"] = f"socket://127.0.0.1:{port}"
+    store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
+    pc = PrintController(Settings.from_dict(d, source="<test>", base_dir=tmp_path), store, mini)
+    await pc.start()
+    try:
+        assert pc.link.info["codecs"] == [1]
+        job = small_job(store, tmp_path, mini, height_mm=1.0)
+        with pytest.raises(PrintError, match=r"print\.codec is 2.*update the driver firmware.*auto or 1"):
+            await pc.start_job(job["id"])
+        assert store.get_job(job["id"])["state"] == "queued" and pc.state == "idle"
+        pc.cfg.codec = "auto"
+        assert pc._resolve_codec() == 1
+        pc.cfg.codec = 1
+        assert pc._resolve_codec() == 1
+    finally:
+        await pc.close()
+        store.close()
+        await old.close()

@@ -94,6 +94,7 @@ def test_kill9_mid_print_and_restart_resumes_exactly(procs, tmp_path):
         st = api.call("GET", "/api/printer")
         pr = st.get("printer") or st.get("status") or st
         if (pr.get("last_fired") or -1) > 2 * L:
+            assert pr["codec"] == 2 and pr["tile"]["uploads"] == 1, pr    # auto on the 1.1 simulator
             break
         assert time.monotonic() < t_end, f"printing did not get going: {st}"
         time.sleep(0.02)
@@ -104,6 +105,9 @@ def test_kill9_mid_print_and_restart_resumes_exactly(procs, tmp_path):
     daemon2 = start_daemon(procs, cfg, port, tmp_path / "daemon2.log")
     job = wait_job(api, jid, ("completed", "failed", "interrupted", "aborted"), 90, daemon2)
     assert job["state"] == "completed", job
+    # the driver kept its drop tile across the host's death: the new daemon did not upload it again
+    pr = api.call("GET", "/api/printer")
+    assert pr["codec"] == 2 and pr["tile"]["uploads"] == 0 and pr["tile"]["skipped"] >= 1, pr["tile"]
     printed = watcher.stop()
     store = JobStore(tmp_path / "data" / "helixhost.db", files_dir=tmp_path / "data" / "files")
     revs = sorted(int(p.stem.split("_")[1]) for p in (rec / "sliced").glob("rev_*.png"))
