@@ -36,6 +36,12 @@ def main(argv=None) -> int:
         parser.print_help()
         return 2
     from .config import ConfigError
+    import warnings
+    try:   # model warnings reach the operator through logging and the repair report; once is enough
+        from .model import MeshWarning
+        warnings.simplefilter("ignore", MeshWarning)
+    except ImportError:
+        pass
     try:
         return int(args.func(args) or 0)
     except ConfigError as e:
