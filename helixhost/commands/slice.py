@@ -48,8 +48,12 @@ def parse_revs(text: str | None, available: range) -> range:
         raise CliError(f"--revs {text!r} is empty: B must be larger than A (A:B means A to B-1)")
     r = range(max(lo, available.start), min(hi, available.stop))
     if len(r) == 0:
-        span = f"{available.start}:{available.stop}" if len(available) else "(none)"
-        raise CliError(f"--revs {text!r} holds no material; the model's revolutions are {span}")
+        if not len(available):
+            raise CliError(f"the model covers no print sample at all (no revolution holds material): it is "
+                           f"smaller than the machine's print grid or outside its annulus; check --units "
+                           f"(a model in metres or inches needs --units m / --units inch)")
+        raise CliError(f"--revs {text!r} holds no material; the model's revolutions are "
+                       f"{available.start}:{available.stop}")
     return r
 
 
