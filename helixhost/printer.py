@@ -925,9 +925,14 @@ class PrintController:
                 return
 
     def _lookahead(self, seg: dict, last_fired: int) -> int:
-        """Lines ready to send ahead of the arm: buffered in the driver + encoded and waiting."""
+        """Lines ready to send ahead of the arm: buffered in the driver + encoded and waiting (the rest of
+        the revolution in the sender's hand, waiting for credit, and the finished ones queued behind it).
+        With codec 2 the driver's buffer fills in an instant and the sender holds most of what is ready:
+        not counting it made the arm slow down for a lookahead that was there."""
         buffered = max(0, seg["sent_to"] - max(last_fired + 1, seg["start_line"]))
-        return buffered + (self._pipe.ready_lines() if self._pipe else 0)
+        rev = seg.get("rev")
+        in_hand = max(0, rev.end_line - max(seg["sent_to"], rev.first_line)) if rev is not None else 0
+        return buffered + in_hand + (self._pipe.ready_lines() if self._pipe else 0)
 
     async def _monitor(self, seg: dict, sender: asyncio.Task):
         info, L, drive = self.info, self.machine.lines_per_rev, self.drive
@@ -1056,7 +1061,9 @@ class PrintController:
             return None
         arm = st.turns * L + self._wall_rate * max(0.0, now - st.t_host)
         ahead = firsts - arm
-        ok = ahead > 0
+        # only blocks still to send: seg["idx"] stays on the last block of a revolution once it is sent
+        # (the sender then waits for the next one), and a sent block needs no link time
+        ok = (ahead > 0) & (firsts >= seg["sent_to"])
         if not ok.any():
             return None
         v = ahead[ok] / (cum[ok] / B + 0.15)
