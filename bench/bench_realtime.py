@@ -11,7 +11,11 @@ reported separately; event-loop lag p50/p99/max (goal p99 <= 5 ms); and the high
 sustains: the time scale is raised until the print needs the arm slowed (speed factor < 1) or
 underruns; line rate = 10 kHz x the highest time scale that ran at full speed with no underrun.
 
-    python bench/bench_realtime.py [--revs 4] [--sweep 2,3,4,6] [--sweep-revs 3]
+``--codec 2,1`` runs the whole measurement per line codec, in that order, in one run (``print.codec``:
+2 = coverage runs on the driver's drop tile, uploaded once per simulator start and not counted in the
+streaming figures but reported as ``tile_upload_s``; 1 = drop levels; auto = what the driver reports).
+
+    python bench/bench_realtime.py [--codec 2,1] [--revs 4] [--sweep 2,3,4,6] [--sweep-revs 3]
 
 Last line: one JSON object of named figures.
 """
@@ -79,7 +83,8 @@ def proc_cpu_s(pid: int) -> float:
         return 0.0
 
 
-async def one_print(stl: Path, machine: Machine, time_scale: float, work: Path, buffer_lines=None) -> dict:
+async def one_print(stl: Path, machine: Machine, time_scale: float, work: Path, buffer_lines=None,
+                    codec="auto") -> dict:
     mb, ink = free_port(), free_port()
     extra = ["--buffer-lines", str(buffer_lines)] if buffer_lines else []
     sim = subprocess.Popen([sys.executable, "-m", "helixsim", "--modbus-port", str(mb), "--inkjet-port", str(ink),
@@ -90,9 +95,9 @@ async def one_print(stl: Path, machine: Machine, time_scale: float, work: Path, 
         settings = Settings.from_dict({
             "machine": {"profile": "helix-ref"}, "inkjet": {"url": ready["inkjet_url"]},
             "drive": {"url": f"tcp://127.0.0.1:{mb}", "poll_hz": 50},
-            "print": {"lookahead_revs": 3, "workers": 2}, "server": {"data_dir": str(work), "log_file": ""}},
+            "print": {"lookahead_revs": 3, "workers": 2, "codec": codec}, "server": {"data_dir": str(work), "log_file": ""}},
             source="<bench>", base_dir=work)
-        db = work / f"bench-{time_scale:g}.db"
+        db = work / f"bench-{codec}-{time_scale:g}.db"
         store = JobStore(db, files_dir=work / "files")
         name = store.add_file("slab.stl", stl.read_bytes()) if "slab.stl" not in \
             [f["name"] for f in store.list_files()] else "slab.stl"
@@ -113,6 +118,7 @@ async def one_print(stl: Path, machine: Machine, time_scale: float, work: Path, 
             cpu2, t2 = time.process_time(), time.monotonic()
             rep = dict(pc.last_report or {})
             rep.update(state=pc.state, message=pc.message, time_scale=time_scale,
+                       tile_upload_s=pc.tile_status.get("upload_s"), tile_bytes=pc.tile_status.get("bytes"),
                        host_cpu_s=round(cpu2 - cpu1, 3), print_wall_s=round(t2 - t1, 3),
                        prepare_wall_s=round(t1 - t0, 3), prepare_cpu_s=round(cpu1 - cpu0, 3),
                        host_cpu_pct_of_core=round(100 * (cpu2 - cpu1) / max(t2 - t1, 1e-9), 1),
@@ -147,13 +153,36 @@ async def main_async(args) -> dict:
     slab.export(stl)
     print(f"model: propeller slab {slab.bounds[0].round(1).tolist()}..{slab.bounds[1].round(1).tolist()} mm, "
           f"{len(slab.faces)} faces")
-    out = {"machine": info}
-    rt = await one_print(stl, machine, 1.0, work, args.buffer_lines)
+    if args.sweep_revs != args.revs:
+        slab2 = propeller_slab(machine, args.sweep_revs)
+        stl2 = work / "slab2.stl"
+        slab2.export(stl2)
+    else:
+        stl2 = stl
+    out = {"machine": info, "codecs": {}}
+    t_all = time.monotonic()
+    for codec in [c.strip() for c in args.codec.split(",") if c.strip()]:
+        c = codec if codec == "auto" else int(codec)
+        print(f"--- codec {codec}")
+        t0 = time.monotonic()
+        figs = await run_codec(c, machine, stl, stl2, work, args)
+        figs["bench_wall_s"] = round(time.monotonic() - t0, 1)
+        out["codecs"][str(codec)] = figs
+        if len(out["codecs"]) == 1:
+            out.update({k: v for k, v in figs.items() if k != "sweep"}, sweep=figs.get("sweep"))
+    out["bench_wall_s"] = round(time.monotonic() - t_all, 1)
+    return out
+
+
+async def run_codec(codec, machine: Machine, stl: Path, stl2: Path, work: Path, args) -> dict:
+    out: dict = {"codec": codec}
+    rt = await one_print(stl, machine, 1.0, work, args.buffer_lines, codec)
     ok = rt["state"] == "idle"
     if "revolutions" not in rt:
         print(f"time scale 1: the print did not run: {rt['state']}: {rt['message']}")
         return {**out, "error": rt["message"]}
-    print(f"time scale 1 ({machine.line_rate_hz:g} lines/s): {rt['revolutions']} revolutions, "
+    print(f"time scale 1 ({machine.line_rate_hz:g} lines/s), codec {rt.get('codec')}: "
+          f"tile upload {rt.get('tile_upload_s')} s, {rt['bytes_sent']} line bytes sent, {rt['revolutions']} revolutions, "
           f"{rt['lines_fired']}/{rt['lines_total']} lines fired, underruns {rt['underruns']}, "
           f"speed changes {rt['speed_changes']} (min factor {rt['min_speed_factor']}), "
           f"host CPU {rt['host_cpu_s']} s in {rt['print_wall_s']} s = {rt['host_cpu_pct_of_core']} % of a core, "
@@ -165,16 +194,10 @@ async def main_async(args) -> dict:
     best = rt["effective_line_rate_hz"] if ok and rt["underruns"] == 0 else None
     best_ts = 1.0 if best is not None else None
     sweep = []
-    if args.sweep_revs != args.revs:
-        slab2 = propeller_slab(machine, args.sweep_revs)
-        stl2 = work / "slab2.stl"
-        slab2.export(stl2)
-    else:
-        stl2 = stl
     for ts in [float(x) for x in args.sweep.split(",") if x]:
         if best is None:
             break
-        r = await one_print(stl2, machine, ts, work, args.buffer_lines)
+        r = await one_print(stl2, machine, ts, work, args.buffer_lines, codec)
         if "revolutions" not in r:
             print(f"time scale {ts:g}: the print did not run: {r['message']}")
             sweep.append({"time_scale": ts, "state": r["state"], "message": r["message"]})
@@ -192,7 +215,10 @@ async def main_async(args) -> dict:
             break
         if r["effective_line_rate_hz"] > best:
             best, best_ts = r["effective_line_rate_hz"], ts
-    out.update({"revolutions": rt["revolutions"], "underruns": rt["underruns"],
+    out.update({"codec": rt.get("codec"), "tile_upload_s": rt.get("tile_upload_s"),
+                "tile_bytes": rt.get("tile_bytes"), "bytes_sent": rt.get("bytes_sent"),
+                "prepare_wall_s": rt.get("prepare_wall_s"),
+                "revolutions": rt["revolutions"], "underruns": rt["underruns"],
                 "lines_fired": rt["lines_fired"], "lines_total": rt["lines_total"],
                 "host_cpu_pct_of_core": rt["host_cpu_pct_of_core"], "host_cpu_s": rt["host_cpu_s"],
                 "print_wall_s": rt["print_wall_s"], "worker_cpu_s": rt["worker_cpu_s"],
@@ -209,6 +235,8 @@ async def main_async(args) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--codec", default="2,1",
+                    help="line codecs to measure, in order (comma list of auto, 1, 2; default 2,1)")
     ap.add_argument("--revs", type=int, default=4, help="revolutions printed at time scale 1")
     ap.add_argument("--sweep", default="2,3,4,6,8", help="time scales tried after time scale 1")
     ap.add_argument("--sweep-revs", type=int, default=3, help="revolutions per sweep print")
