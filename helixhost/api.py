@@ -462,9 +462,11 @@ class Api:
         kind = request.match_info["kind"]
         if kind not in ("disk", "strip"):
             raise ApiError(404, "not_found", f"no live picture {kind!r}; use disk.png or strip.png")
+        marker = request.query.get("marker", "1") not in ("0", "false", "no")
         ctl = await self.engine.get(timeout=1.0)
         try:
-            data = ctl.live_png(kind)
+            # rendering a PNG is milliseconds of CPU: keep it off the loop that streams to the driver
+            data = await asyncio.get_running_loop().run_in_executor(None, ctl.live_png, kind, marker)
             if inspect.isawaitable(data):
                 data = await data
         except Exception as e:

@@ -88,7 +88,10 @@ SPEC: dict = {
         "/api/printer/live/{kind}.png": {"get": _op("Live picture of the revolution being printed", {
             "200": _png("disk (projection with the arm) or strip (flattened revolution)"),
             "404": _err("unknown kind"), "503": _err("print engine unavailable")}, tag="printer",
-            params=[{"name": "kind", "in": "path", "required": True, "schema": {"enum": ["disk", "strip"]}}])},
+            params=[{"name": "kind", "in": "path", "required": True, "schema": {"enum": ["disk", "strip"]}},
+                    {"name": "marker", "in": "query", "required": False,
+                     "description": "0 leaves out the arm / current-line marker (for clients that draw their own)",
+                     "schema": {"type": "string", "enum": ["0", "1"], "default": "1"}}])},
         "/api/files": {
             "get": _op("Uploaded files", {"200": _json("files", schema={
                 "type": "object", "properties": {"files": {"type": "array", "items": {"$ref": "#/components/schemas/File"}}}})},

@@ -1330,13 +1330,15 @@ class PrintController:
     # ------------------------------------------------------------------ live pictures
     LIVE_MIN_PERIOD_S = 0.3
 
-    def live_png(self, kind: str) -> bytes:
+    def live_png(self, kind: str, marker: bool = True) -> bytes:
         """PNG of the revolution being printed: ``"disk"`` (projection disk with the arm at its angle)
-        or ``"strip"`` (flattened, current line marked). Downscaled, cached, at most ~3 renders/s."""
+        or ``"strip"`` (flattened, current line marked). Downscaled, cached, at most ~3 renders/s.
+        ``marker=False`` leaves the arm / line marker out (a client that draws its own, smoothly)."""
         if kind not in ("disk", "strip"):
             raise ValueError(f"live picture kind must be 'disk' or 'strip', got {kind!r}")
         now = time.monotonic()
-        hit = self._png_cache.get(kind)
+        key = (kind, bool(marker))
+        hit = self._png_cache.get(key)
         if hit is not None and now - hit[0] < self.LIVE_MIN_PERIOD_S:
             return hit[1]
         from PIL import Image
@@ -1353,18 +1355,20 @@ class PrintController:
         if kind == "strip":
             rgb = np.repeat(grey[:, :, None], 3, axis=2)
             col = min(rgb.shape[1] - 1, int(frac * rgb.shape[1]))
-            rgb[:, max(0, col - 1):col + 1] = (220, 30, 30)
+            if marker:
+                rgb[:, max(0, col - 1):col + 1] = (220, 30, 30)
             img = Image.fromarray(rgb, "RGB")
         else:
-            img = Image.fromarray(self._render_disk(grey, frac), "RGB")
+            img = Image.fromarray(self._render_disk(grey, frac if marker else None), "RGB")
         buf = io.BytesIO()
         img.save(buf, format="PNG")
         data = buf.getvalue()
-        self._png_cache[kind] = (now, data)
+        self._png_cache[key] = (now, data)
         return data
 
-    def _render_disk(self, grey: np.ndarray, frac: float, size: int = 256) -> np.ndarray:
-        """Projection disk uint8 (size, size, 3) from a preview (rows: outermost first, cols: lines)."""
+    def _render_disk(self, grey: np.ndarray, frac: float | None, size: int = 256) -> np.ndarray:
+        """Projection disk uint8 (size, size, 3) from a preview (rows: outermost first, cols: lines),
+        with the arm drawn at revolution fraction ``frac`` (None: no arm)."""
         m = self.machine
         rows, cols = grey.shape
         key = (rows, cols, size)
@@ -1383,6 +1387,8 @@ class PrintController:
         _, row, col, inside, R = self._disk_map
         g = np.where(inside, grey[row, col], 235).astype(np.uint8)
         rgb = np.repeat(g[:, :, None], 3, axis=2)
+        if frac is None:
+            return rgb
         a = m.phi0_rad + 2 * np.pi * frac
         t = np.linspace(m.r_min_mm, m.r_max_mm, size)
         px = ((t * np.cos(a) + R) / (2 * R) * size).astype(int)

@@ -82,7 +82,7 @@ class SlowStartController:
     def unsubscribe(self, q):
         pass
 
-    def live_png(self, kind):
+    def live_png(self, kind, marker=True):
         return b""
 
 

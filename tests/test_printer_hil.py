@@ -208,6 +208,13 @@ async def test_whole_print_bit_identical(procs, tmp_path, mini, codec):
         for kind in ("disk", "strip"):
             png = pc.live_png(kind)
             assert png[:8] == b"\x89PNG\r\n\x1a\n"
+            bare = pc.live_png(kind, marker=False)
+            assert bare[:8] == b"\x89PNG\r\n\x1a\n"
+        # without the marker the red arm is gone: the two pictures differ
+        import io as _io
+        from PIL import Image as _Image
+        red = lambda b: int((np.asarray(_Image.open(_io.BytesIO(b)).convert("RGB")) == (220, 30, 30)).all(axis=2).sum())
+        assert red(pc.live_png("disk")) > 0 and red(pc.live_png("disk", marker=False)) == 0
     finally:
         await pc.close()
         store.close()

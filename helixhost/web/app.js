@@ -834,7 +834,7 @@
   }
 
   async function fetchBitmap(kind) {
-    const blob = await api('GET', `/api/printer/live/${kind}.png`, { blob: true });
+    const blob = await api('GET', `/api/printer/live/${kind}.png?marker=0`, { blob: true });
     if (window.createImageBitmap) return createImageBitmap(blob);
     return new Promise((res, rej) => {
       const u = URL.createObjectURL(blob);
