@@ -57,6 +57,20 @@ log = logging.getLogger("helixhost.printer")
 ACTIVE_JOB_STATES = ("printing", "paused")
 
 
+def _as_dict(st) -> dict:
+    """A link report (dict, dataclass or plain object; None = nothing yet) as a plain dict."""
+    if st is None:
+        return {}
+    if isinstance(st, dict):
+        return st
+    if hasattr(st, "as_dict"):
+        return st.as_dict()
+    if hasattr(st, "__dataclass_fields__"):
+        import dataclasses
+        return dataclasses.asdict(st)
+    return dict(vars(st))
+
+
 class PrintError(RuntimeError):
     """A print command cannot be done now, or a print stopped; the message says why and what to do."""
 
@@ -730,32 +744,10 @@ class PrintController:
         return int(v) if isinstance(v, (int, np.integer)) and v >= 0 else None
 
     def _link_status(self) -> dict:
-        if self.link is None:
-            return {}
-        st = self.link.status
-        if st is None:
-            return {}
-        if isinstance(st, dict):
-            return st
-        if hasattr(st, "as_dict"):
-            return st.as_dict()
-        if hasattr(st, "__dataclass_fields__"):
-            import dataclasses
-            return dataclasses.asdict(st)
-        return dict(vars(st))
+        return _as_dict(self.link.status) if self.link is not None else {}
 
     def _link_stats(self) -> dict:
-        st = getattr(self.link, "stats", None) if self.link is not None else None
-        if st is None:
-            return {}
-        if isinstance(st, dict):
-            return st
-        if hasattr(st, "as_dict"):
-            return st.as_dict()
-        if hasattr(st, "__dataclass_fields__"):
-            import dataclasses
-            return dataclasses.asdict(st)
-        return dict(vars(st))
+        return _as_dict(getattr(self.link, "stats", None)) if self.link is not None else {}
 
     def _journal(self, line: int, force: bool = False) -> None:
         now = time.monotonic()
