@@ -77,41 +77,34 @@ class PrintError(RuntimeError):
 
 @dataclass
 class PrintConfig:
-    """Everything the controller reads from the daemon settings (one place: :func:`read_settings`)."""
+    """Everything the controller reads from the daemon settings (one place: :func:`read_settings`).
+    The defaults live in :mod:`helixhost.settings`, which validates them; none are repeated here."""
     inkjet_url: str
     baudrate: int
     drive_url: str
     drive_map: str
     device_id: int
     poll_hz: float
-    lookahead_revs: int = 3
-    workers: int = 2
-    sync_tolerance_lines: int = 8
-    prefill_lines: int = 2000
-    accel_rps2: float = 0.5
-    speed_margin: float = 0.8
-    record_dir: str | None = None
-    auto_resume: bool = True
-    codec: str | int = "auto"        # auto: 2 when the driver reports it, else 1
+    lookahead_revs: int
+    workers: int
+    sync_tolerance_lines: int
+    prefill_lines: int
+    accel_rps2: float
+    speed_margin: float
+    record_dir: str | None
+    auto_resume: bool
+    codec: str | int                 # auto: 2 when the driver reports it, else 1
 
 
 def read_settings(settings) -> PrintConfig:
-    """The controller's view of the daemon settings (``helixhost.settings.Settings`` or any object
-    with ``.inkjet``, ``.drive`` and ``.print`` sections as attributes)."""
+    """The controller's view of validated daemon settings (:class:`helixhost.settings.Settings`)."""
     ink, drv, pr = settings.inkjet, settings.drive, settings.print
-    g = lambda o, k, d=None: getattr(o, k, d)   # noqa: E731
-    rd = g(pr, "record_dir")
-    return PrintConfig(inkjet_url=ink.url, baudrate=int(g(ink, "baudrate", 3_000_000)),
-                       drive_url=drv.url, drive_map=str(g(drv, "map", "generic-cia402")),
-                       device_id=int(g(drv, "device_id", 1)), poll_hz=float(g(drv, "poll_hz", 50.0)),
-                       lookahead_revs=int(g(pr, "lookahead_revs", 3)), workers=int(g(pr, "workers", 2)),
-                       sync_tolerance_lines=int(g(pr, "sync_tolerance_lines", 8)),
-                       prefill_lines=int(g(pr, "prefill_lines", 2000)),
-                       accel_rps2=float(g(pr, "accel_rps2", 0.5)),
-                       speed_margin=float(g(pr, "speed_margin", 0.8)),
-                       record_dir=os.fspath(rd) if rd else None,
-                       auto_resume=bool(g(pr, "auto_resume", True)),
-                       codec=g(pr, "codec", "auto"))
+    return PrintConfig(inkjet_url=ink.url, baudrate=ink.baudrate, drive_url=drv.url, drive_map=drv.map,
+                       device_id=drv.device_id, poll_hz=drv.poll_hz, lookahead_revs=pr.lookahead_revs,
+                       workers=pr.workers, sync_tolerance_lines=pr.sync_tolerance_lines,
+                       prefill_lines=pr.prefill_lines, accel_rps2=pr.accel_rps2, speed_margin=pr.speed_margin,
+                       record_dir=os.fspath(pr.record_dir) if pr.record_dir else None,
+                       auto_resume=pr.auto_resume, codec=pr.codec)
 
 
 # ------------------------------------------------------------------------------------------ helpers
@@ -127,22 +120,8 @@ def wire_job_id(job_id) -> int:
 
 
 def block_range(block) -> tuple[int, int]:
-    """(first absolute line, line count) of an encoded LineBlock."""
-    first = None
-    for name in ("first_line", "first_abs_line", "start_line", "line", "first"):
-        v = getattr(block, name, None)
-        if isinstance(v, (int, np.integer)):
-            first = int(v)
-            break
-    count = None
-    for name in ("count", "line_count", "lines", "n_lines", "nlines"):
-        v = getattr(block, name, None)
-        if isinstance(v, (int, np.integer)):
-            count = int(v)
-            break
-    if first is None or count is None:
-        raise PrintError(f"cannot tell which lines a {type(block).__name__} carries (no first_line/count)")
-    return first, count
+    """(first absolute line, line count) of an encoded :class:`helixhost.protocol.LineBlock`."""
+    return int(block.first_line), int(block.count)
 
 
 class LoopLag:
@@ -473,27 +452,30 @@ class PrintController:
             self._resume_fut.set_result(started)
             await started
 
+    async def _wait_print_task(self, timeout_s: float = 15.0) -> None:
+        """Let the print task wind down after a stop (its own errors are reported by the task)."""
+        if self._task is not None:
+            try:
+                await asyncio.wait_for(asyncio.shield(self._task), timeout_s)
+            except asyncio.TimeoutError:
+                log.warning("the print task did not wind down within %.0f s after the stop; the machine was "
+                            "stopped, check the log above for what it was waiting on", timeout_s)
+            except Exception:
+                pass   # the task reports its own failure (state, event, log)
+
     async def abort(self) -> None:
         """Stop now: driver abort + drive quick stop; the job is aborted."""
         if self.job_id is None or self._task is None or self._task.done():
             raise PrintError(f"nothing to abort: the printer is {self.state}")
         self._request_stop(_Stop("aborted by the operator", state="aborted"))
         await self._hard_stop()
-        if self._task is not None:
-            try:
-                await asyncio.wait_for(asyncio.shield(self._task), 15)
-            except Exception:
-                pass
+        await self._wait_print_task()
 
     async def emergency_stop(self) -> None:
         """Quick stop and driver abort at once; printing is refused until :meth:`reset`."""
         self._request_stop(_Stop("emergency stop", state="aborted"))
         await self._hard_stop()
-        if self._task is not None:
-            try:
-                await asyncio.wait_for(asyncio.shield(self._task), 15)
-            except Exception:
-                pass
+        await self._wait_print_task()
         self._set_state("estop", "emergency stop: check the machine, then reset")
 
     async def reset(self) -> None:
