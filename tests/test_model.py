@@ -46,17 +46,20 @@ def test_formats_load_closed_and_same_volume(tmp_path, ext, kw):
 
 
 def test_3mf_without_lxml_says_what_to_install(tmp_path):
-    try:
-        import lxml  # noqa: F401
-        pytest.skip("lxml is installed")
-    except ImportError:
-        pass
+    # a controller PC without lxml, whatever this machine has installed: a fresh interpreter where
+    # "import lxml" fails (None in sys.modules) before trimesh is imported
+    import subprocess
+    import sys
     import zipfile
     p = tmp_path / "m.3mf"
     with zipfile.ZipFile(p, "w") as z:
         z.writestr("3D/3dmodel.model", "<model/>")
-    with pytest.raises(MeshError, match="pip install lxml"):
-        load_mesh(p)
+    code = ("import sys; sys.modules['lxml'] = None; sys.modules['lxml.etree'] = None\n"
+            "from helixhost.model import load_mesh, MeshError\n"
+            "try:\n    load_mesh(sys.argv[1])\nexcept MeshError as e:\n    print(e)\n    sys.exit(3)\n")
+    r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 3, r.stdout + r.stderr
+    assert "pip install lxml" in r.stdout and str(p) in r.stdout
 
 
 def test_ascii_stl_is_ascii_and_loads(tmp_path):
