@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     from .config import ConfigError
     import warnings
     try:   # model warnings reach the operator through logging and the repair report; once is enough
-        from .model import MeshWarning
+        from .geometry.model import MeshWarning
         warnings.simplefilter("ignore", MeshWarning)
     except ImportError:
         pass

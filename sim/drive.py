@@ -27,11 +27,11 @@ import math
 import time
 from dataclasses import dataclass
 
-from helixhost.motion import (CW_FAULT_RESET, DriveMap, FAULT, FAULT_REACTION_ACTIVE, MODE_HOMING,
+from helixhost.motion.maps import DriveMap, wrap_raw
+from helixhost.motion.cia402 import (CW_FAULT_RESET, FAULT, FAULT_REACTION_ACTIVE, MODE_HOMING,
                               MODE_PROFILE_VELOCITY, NOT_READY, OPERATION_ENABLED, QUICK_STOP_ACTIVE,
                               READY_TO_SWITCH_ON, STATE_STATUSWORD, SW_BIT12, SW_BIT13, SW_INTERNAL_LIMIT,
-                              SW_TARGET_REACHED, SWITCH_ON_DISABLED, SWITCHED_ON, HOMING_CURRENT_POSITION,
-                              wrap_raw)
+                              SW_TARGET_REACHED, SWITCH_ON_DISABLED, SWITCHED_ON, HOMING_CURRENT_POSITION)
 
 from .clock import SimClock
 

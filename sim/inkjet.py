@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from helixhost import protocol as P
+from helixhost import wire as P
 
 log = logging.getLogger("helixsim.inkjet")
 

@@ -163,9 +163,9 @@ def run(args) -> int:
 
 
 def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
-    from ..builtin import propeller
-    from ..machine import Machine
-    from .. import report as R
+    from ..geometry.builtin import propeller
+    from ..geometry.machine import Machine
+    from ..host import report as R
 
     t0 = time.monotonic()
     machine = Machine.load(args.machine)
@@ -264,7 +264,7 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
     procs.stop_all()                 # the simulator writes its last records as it stops
 
     # the print's own report (kept by the print engine as a job event)
-    from ..store import JobStore
+    from ..host.store import JobStore
     store = JobStore(work / "data" / "helixhost.db", files_dir=work / "data" / "files")
     try:
         rep = next((json.loads(e["message"]) for e in store.events(jid, limit=1000) if e["kind"] == "report"), {})

@@ -125,7 +125,7 @@ def _client(args) -> Client:
     url = args.url or os.environ.get("HELIXHOST_URL")
     key = args.api_key or os.environ.get("HELIXHOST_API_KEY")
     if not url or not key:
-        from ..settings import Settings
+        from ..host.settings import Settings
         settings = Settings.load(args.config, overrides={"data_dir": args.data_dir})
         url = url or settings.server.url
         if not key:

@@ -32,7 +32,7 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _preview(args) -> int:
-    from ..images import preview_image
+    from ..geometry.images import preview_image
     out = Path(args.out)
     if out.suffix.lower() != ".png":
         raise CliError(f"--out {out} must end in .png")

@@ -15,8 +15,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..daemon import serve
-    from ..settings import Settings
+    from ..host.daemon import serve
+    from ..host.settings import Settings
     settings = Settings.load(args.config, overrides={"port": args.port, "data_dir": args.data_dir,
                                                      "host": args.host})
     return serve(settings, verbose=getattr(args, "verbose", 0))

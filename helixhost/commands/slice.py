@@ -59,9 +59,9 @@ def parse_revs(text: str | None, available: range) -> range:
 
 def load_model(args):
     """(machine, prepared model, slicer) for the CLI; raises the library's errors as they are."""
-    from ..machine import Machine
-    from ..model import prepare
-    from ..slicer import HelixSlicer
+    from ..geometry.machine import Machine
+    from ..geometry.model import prepare
+    from ..geometry.slicer import HelixSlicer
     machine = Machine.load(args.machine)
     pm = prepare(args.model, machine, units=args.units)
     slicer = HelixSlicer(pm.mesh, machine)
@@ -76,9 +76,9 @@ def one_line(e: BaseException) -> str:
 def guarded(prog: str, func, args) -> int:
     """Run func(args); print a one-line error (no traceback) for bad input and return 2."""
     from ..config import ConfigError
-    from ..model import MeshError, PlacementError
+    from ..geometry.model import MeshError, PlacementError
     try:
-        from ..slicer import SlicerError
+        from ..geometry.slicer import SlicerError
     except ImportError:                      # pragma: no cover - the slicer always ships
         SlicerError = MeshError
     try:
@@ -111,7 +111,7 @@ def register(subparsers) -> None:
 
 def _slice(args) -> int:
     from tqdm import tqdm
-    from ..images import write_revolution
+    from ..geometry.images import write_revolution
     if args.disk_size < 0 or args.disk_size > 8192:
         raise CliError(f"--disk-size {args.disk_size} is out of range; use 0 (no disk images) .. 8192")
     out = Path(args.out)

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .config import ConfigError, Section, load_yaml_section, resolve_profile, available_profiles
+from ..config import ConfigError, Section, load_yaml_section, resolve_profile, available_profiles
 
 
 @dataclass(frozen=True)

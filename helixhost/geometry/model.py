@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from .config import ConfigError, Section, load_yaml
+from ..config import ConfigError, Section, load_yaml
 
 log = logging.getLogger(__name__)
 

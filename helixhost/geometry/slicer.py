@@ -107,7 +107,7 @@ def _load_mesh(model, machine: Machine) -> trimesh.Trimesh:
     try:
         from . import model as _model_mod          # written by another engineer; optional
     except ModuleNotFoundError as e:
-        if e.name not in ("helixhost.model",):
+        if e.name not in ("helixhost.model", "helixhost.geometry.model"):
             raise
         _model_mod = None
     if _model_mod is not None and hasattr(_model_mod, "prepare"):

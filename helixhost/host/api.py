@@ -30,15 +30,15 @@ from typing import Any
 
 from aiohttp import WSMsgType, web
 
-from . import __version__
-from .config import ConfigError
+from .. import __version__
+from ..config import ConfigError
 from .openapi import spec as openapi_spec
 from .store import (ACTIVE_STATES, Conflict, IllegalTransition, InvalidName, JobStore, NotFound, StoreError,
                     sanitize_filename)
 
 log = logging.getLogger("helixhost.api")
 
-WEB_DIR = Path(__file__).resolve().parent / "web"
+WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 API_VERSION = "0.1"
 STATIC_RE = r"[A-Za-z0-9_.-]+\.(?:html|js|mjs|css|png|svg|ico|json|map|woff2?|txt|webmanifest|jpg|webp)"
 PLACEHOLDER = """<!doctype html><html lang="en"><head><meta charset="utf-8"><title>helixhost</title></head>
@@ -121,7 +121,7 @@ class Engine:
             factory = self._factory
             if factory is None:
                 try:
-                    from .printer import PrintController as factory
+                    from .printing import PrintController as factory
                 except Exception as e:       # ImportError, or a bug in the module
                     self.error = (f"the print engine (helixhost.printer) cannot be loaded: {type(e).__name__}: {e}; "
                                   f"files, jobs and history still work, printing does not")
@@ -129,7 +129,7 @@ class Engine:
                     log.error("%s", self.error)
                     return
             if self.machine is None:
-                from .machine import Machine
+                from ..geometry.machine import Machine
                 self.machine = Machine.load(self.settings.machine.profile)
             try:
                 ctl = factory(self.settings, self.store, self.machine)
@@ -257,7 +257,7 @@ class Api:
     # -- helpers ---------------------------------------------------------------------------------
     def _machine(self):
         if self.machine is None:
-            from .machine import Machine
+            from ..geometry.machine import Machine
             self.machine = Machine.load(self.settings.machine.profile)
         return self.machine
 
@@ -491,7 +491,7 @@ class Api:
         """Run helixhost.model.prepare on a file (in a worker thread). Returns the report dict or None
         (model module unavailable). Raises ApiError 422 with the model's error text."""
         try:
-            from . import model as model_mod
+            from ..geometry import model as model_mod
         except Exception as e:
             log.warning("helixhost.model unavailable (%s); %s stored without validation", e, display)
             return None
@@ -645,9 +645,9 @@ class Api:
     # -- preview ---------------------------------------------------------------------------------
     def _render_preview(self, job: dict) -> bytes:
         try:
-            from .images import preview_image
-            from .model import prepare
-            from .slicer import HelixSlicer
+            from ..geometry.images import preview_image
+            from ..geometry.model import prepare
+            from ..geometry.slicer import HelixSlicer
         except Exception as e:
             raise ApiError(503, "preview_unavailable", f"previews are not available: {type(e).__name__}: {e}")
         machine = self._machine()

@@ -19,9 +19,9 @@ import sys
 
 from aiohttp import web
 
-from . import __version__
+from .. import __version__
 from .api import Engine, make_app
-from .config import ConfigError
+from ..config import ConfigError
 from .logs import setup_logging
 from .settings import API_KEY_FILE, Settings
 from .store import JobStore, StoreError
@@ -64,7 +64,7 @@ async def run(settings: Settings, verbose: int = 0, engine_factory=None) -> int:
         log.warning("generated a new API key: %s  (stored in %s, mode 0600; clients send it as X-Api-Key)",
                     key, settings.data_dir / API_KEY_FILE)
     try:
-        from .machine import Machine
+        from ..geometry.machine import Machine
         machine = Machine.load(settings.machine.profile)
     except ConfigError as e:
         print(f"helixhost: configuration error: machine.profile: {e}", file=sys.stderr, flush=True)

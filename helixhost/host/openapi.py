@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import copy
 
-from . import __version__
+from .. import __version__
 
 
 def _err(desc: str) -> dict:

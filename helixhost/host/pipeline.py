@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .machine import Machine
+from ..geometry.machine import Machine
 
 #: preview size (nozzle rows, line columns) of the live picture; max-pooled levels
 PREVIEW_ROWS = 128
@@ -111,7 +111,7 @@ _W: dict = {}
 def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_s: float,
                  units: str | None = None, codec: int = 1) -> None:
     """Runs once in each worker process: build the slicer and the firing planner for the job."""
-    from .slicer import HelixSlicer
+    from ..geometry.slicer import HelixSlicer
     _watch_parent()
     machine = Machine.from_dict(machine_dict, source=machine_dict.get("name", "<machine>"))
     _W.clear()
@@ -124,11 +124,11 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
     _W["delay_s"] = float(env) if env else float(delay_s)
     try:
         if isinstance(model, str):
-            from .model import prepare
+            from ..geometry.model import prepare
             model = prepare(model, machine, **({"units": units} if units else {})).mesh
         _W["mesh"] = model
         _W["slicer"] = HelixSlicer(model, machine)
-        from .datapath import FiringPlanner
+        from ..datapath import FiringPlanner
         _W["planner"] = FiringPlanner(machine)          # warm before the clock starts
         rd = _W["record_dir"]
         if rd is not None and not (rd / "model.stl").exists():
@@ -240,7 +240,7 @@ def _coverage_preview(runs, L: int, N: int, rows: np.ndarray, cols_n: int, top: 
 
 def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float) -> RevolutionData:
     """Codec 2: the revolution's coverage runs as codec-2 blocks; no levels unless recording."""
-    from .protocol import encode_run_blocks
+    from ..wire import encode_run_blocks
     s = _slicer()
     m: Machine = _W["machine"]
     L, N, bpp = m.lines_per_rev, m.num_nozzles, m.bits_per_pixel
@@ -278,8 +278,8 @@ def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float) -> Revolutio
 
 def _worker_produce(n: int, from_line: int | None) -> RevolutionData:
     """Revolution ``n`` from absolute line ``from_line`` (None = its first line)."""
-    from .datapath import FiringPlanner
-    from .protocol import encode_line_blocks
+    from ..datapath import FiringPlanner
+    from ..wire import encode_line_blocks
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     s = _slicer()
     m: Machine = _W["machine"]

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from .machine import Machine
+from ..geometry.machine import Machine
 
 _REV = re.compile(r"^rev_(\d{5,})\.png$")
 
@@ -106,7 +106,7 @@ def drop_positions(printed_dir: Path, machine: Machine) -> np.ndarray:
 def firing_rate(machine: Machine) -> np.ndarray:
     """float64 (N,): the fraction of lines nozzle j fires inside a solid region (the datapath's drop schedule,
     :class:`helixhost.datapath.FiringPlanner` tile; 0 for a disabled nozzle)."""
-    from .datapath import planner_for
+    from ..datapath import planner_for
     return (np.asarray(planner_for(machine).tile) > 0).mean(axis=0)
 
 

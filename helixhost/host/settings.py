@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from .config import ConfigError, Section, config_dir, load_yaml
+from ..config import ConfigError, Section, config_dir, load_yaml
 
 log = logging.getLogger("helixhost.settings")
 

@@ -31,7 +31,7 @@ import random
 import threading
 import time
 
-from . import protocol as P
+from .. import wire as P
 
 log = logging.getLogger("helixhost.link")
 SEQ_MOD = 1 << 16

@@ -48,8 +48,8 @@ from typing import Any
 
 import numpy as np
 
-from .machine import Machine
-from .pipeline import PipelineError, RevolutionData, RevolutionPipeline
+from ...geometry.machine import Machine
+from ..pipeline import PipelineError, RevolutionData, RevolutionPipeline
 
 log = logging.getLogger("helixhost.printer")
 
@@ -320,8 +320,8 @@ class PrintController:
             await self._recover(job)
 
     async def _connect(self) -> None:
-        from .link import InkjetLink
-        from .motion import DriveClient
+        from ...wire.link import InkjetLink
+        from ...motion import DriveClient
         if self.link is None:
             self.link = InkjetLink(self.cfg.inkjet_url, baudrate=self.cfg.baudrate)
             self.info_driver = await self.link.open()
@@ -508,7 +508,7 @@ class PrintController:
         """The model of a job: a stored file's path, or a built-in model (``builtin:propeller``)."""
         f = job.get("file") or ""
         if f.startswith("builtin:"):
-            from . import builtin
+            from ...geometry import builtin
             fn = getattr(builtin, f.split(":", 1)[1], None)
             if fn is None or not callable(fn):
                 raise PrintError(f"job {job.get('id')}: no built-in model {f!r} (there is builtin:propeller)")
@@ -544,15 +544,15 @@ class PrintController:
 
     def _machine_tile(self) -> tuple[int, np.ndarray]:
         """(tile_id, tile) of this machine's drop schedule (FiringPlanner.tile; runs in a thread, once)."""
-        from .datapath import FiringPlanner
-        from .protocol import tile_id_of
+        from ...datapath import FiringPlanner
+        from ...wire import tile_id_of
         tile = FiringPlanner(self.machine).tile
         return tile_id_of(tile, self.machine.bits_per_pixel), tile
 
     async def _ensure_tile(self) -> int:
         """Make the driver hold this machine's drop tile (uploads it unless the driver reports it already);
         publishes state and ``tile`` events with progress; returns the tile id for CONFIGURE."""
-        from .protocol import line_bytes
+        from ...wire import line_bytes
         loop = asyncio.get_running_loop()
         if self._tile_of is None:
             self._tile_of = await loop.run_in_executor(None, self._machine_tile)

@@ -1,0 +1,8 @@
+"""Kept for compatibility: the code now lives in :mod:`helixhost.host.api`; import it from there.
+
+This module IS that module (same object in sys.modules), so every name, and monkeypatching, still work.
+"""
+import importlib as _importlib
+import sys as _sys
+
+_sys.modules[__name__] = _importlib.import_module("helixhost.host.api")

@@ -1,0 +1,14 @@
+"""Stage 3 of the flow: drops become frames (the driver wire format, spec ``firmware_protocol/PROTOCOL.md``).
+
+This package is the protocol's namespace, as the one module ``helixhost.protocol`` was (``from helixhost
+import wire as P``): :mod:`.messages` (constants, states, messages), :mod:`.frames` (framing, CRC,
+:class:`FrameDecoder`, :func:`encode`), :mod:`.codec1` (packed levels, DRLE), :mod:`.tile` (the drop tile),
+:mod:`.codec2` (coverage runs on the tile). The transport and its reliability are apart, in
+:mod:`helixhost.wire.link` (not imported here: the simulator and the workers need only the format).
+"""
+from .messages import *  # noqa: F401,F403
+from .frames import *  # noqa: F401,F403
+from .codec1 import *  # noqa: F401,F403
+from .tile import *  # noqa: F401,F403
+from .codec2 import *  # noqa: F401,F403
+from .tile import _check_tile  # noqa: F401  (the link validates a tile before upload)
