@@ -1,0 +1,216 @@
+"""The package layout (issue 10): imports run one way down the data flow, the simulator depends on the
+wire and drive specs only, every module path of the flat layout still exports its old public names, and
+pyproject installs every package folder.
+
+Imports are read from the source with ``ast`` (not from what happens to be loaded), so a lazy import inside
+a function counts as much as one at the top of a module.
+"""
+from __future__ import annotations
+
+import ast
+import importlib
+import json
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PKG = ROOT / "helixhost"
+SIM = ROOT / "sim"
+
+# stage of each package, down the flow: a module may import its own stage and earlier ones, never later ones
+STAGES = {
+    "helixhost": 0, "helixhost.config": 0,
+    "helixhost.geometry": 1,
+    "helixhost.datapath": 2,
+    "helixhost.wire": 3,
+    "helixhost.motion": 4,
+    "helixhost.host": 5,
+    "helixhost.commands": 6, "helixhost.cli": 6,
+}
+# what the simulator may use of the host package: the specs of the two devices it plays, and the config reader
+SIM_ALLOWED = ("helixhost.config", "helixhost.wire", "helixhost.motion.cia402", "helixhost.motion.maps")
+SIM_FORBIDDEN = ("helixhost.wire.link",)
+
+NAMES_FILE = Path(__file__).parent / "data" / "public_names_387e46a.json"
+OLD = json.loads(NAMES_FILE.read_text())["modules"]
+COMPAT = sorted(p.stem for p in (PKG / "_compat").glob("*.py") if p.stem != "__init__")
+
+
+def module_name(path: Path, root: Path, top: str) -> tuple[str, bool]:
+    rel = path.relative_to(root).with_suffix("")
+    parts = [top, *rel.parts]
+    is_pkg = parts[-1] == "__init__"
+    if is_pkg:
+        parts = parts[:-1]
+    return ".".join(parts), is_pkg
+
+
+def is_module(name: str) -> bool:
+    """Is the dotted name a module or package of helixhost (in the source tree, old paths included)?"""
+    parts = name.split(".")
+    if parts[0] != "helixhost":
+        return False
+    base = ROOT.joinpath(*parts)
+    compat = PKG / "_compat" / f"{parts[1]}.py" if len(parts) == 2 else None
+    return base.with_suffix(".py").is_file() or (base / "__init__.py").is_file() or bool(compat and compat.is_file())
+
+
+def imports_of(path: Path, name: str, is_pkg: bool) -> list[tuple[int, str]]:
+    """(line, absolute module) of every import in the file, relative ones resolved."""
+    tree = ast.parse(path.read_text(), str(path))
+    pkg = name if is_pkg else name.rpartition(".")[0]
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = pkg.split(".")
+                base = base[:len(base) - (node.level - 1)]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module
+            for a in node.names:             # from pkg import x: x may be a module of pkg (from . import x is)
+                sub = f"{mod}.{a.name}"
+                out.append((node.lineno, sub if node.module is None or is_module(sub) else mod))
+    return out
+
+
+def stage_of(mod: str) -> int | None:
+    best = None
+    for prefix, stage in STAGES.items():
+        if (mod == prefix or mod.startswith(prefix + ".")) and (best is None or len(prefix) > len(best[0])):
+            best = (prefix, stage)
+    return None if best is None else best[1]
+
+
+def package_modules():
+    for path in sorted(PKG.rglob("*.py")):
+        if "_compat" in path.parts:
+            continue
+        yield path, *module_name(path, PKG, "helixhost")
+
+
+def test_the_layout_is_what_this_test_knows():
+    """Every package folder has a stage; a new folder must be placed in the flow here first."""
+    for path, name, is_pkg in package_modules():
+        assert stage_of(name) is not None, f"{path}: {name} has no stage in STAGES; add it where it sits in the flow"
+
+
+def test_imports_run_down_the_flow():
+    bad = []
+    for path, name, is_pkg in package_modules():
+        mine = stage_of(name)
+        for line, mod in imports_of(path, name, is_pkg):
+            if not mod.startswith("helixhost"):
+                continue
+            if mod.split(".")[1:2] and mod.split(".")[1] in COMPAT:
+                bad.append(f"{path.relative_to(ROOT)}:{line}: imports {mod}, an old path kept for "
+                           f"compatibility; import where the code lives now")
+                continue
+            theirs = stage_of(mod)
+            if theirs is not None and theirs > mine:
+                bad.append(f"{path.relative_to(ROOT)}:{line}: {name} (stage {mine}) imports {mod} (stage {theirs}), "
+                           f"against the flow")
+    assert not bad, "\n".join(bad)
+
+
+def test_the_checker_sees_a_wrong_way_import(tmp_path):
+    """The checker itself: an upward import, relative or absolute, is resolved and flagged."""
+    f = tmp_path / "slicer.py"
+    f.write_text("from ..host.store import JobStore\nimport helixhost.wire\nfrom . import machine\n"
+                 "from helixhost import host\nfrom helixhost import __version__\n")
+    got = imports_of(f, "helixhost.geometry.slicer", False)
+    assert got == [(1, "helixhost.host.store"), (2, "helixhost.wire"), (3, "helixhost.geometry.machine"),
+                   (4, "helixhost.host"), (5, "helixhost")]
+    assert [stage_of(m) for _, m in got] == [5, 3, 1, 5, 0]
+
+
+def test_sim_depends_on_the_specs_only():
+    bad = []
+    for path in sorted(SIM.rglob("*.py")):
+        name, is_pkg = module_name(path, SIM, "helixsim")
+        for line, mod in imports_of(path, name, is_pkg):
+            if not mod.startswith("helixhost"):
+                continue
+            ok = any(mod == a or mod.startswith(a + ".") for a in SIM_ALLOWED)
+            if not ok or any(mod == f or mod.startswith(f + ".") for f in SIM_FORBIDDEN):
+                bad.append(f"sim/{path.relative_to(SIM)}:{line}: imports {mod}; the simulator may use only "
+                           f"{', '.join(SIM_ALLOWED)}")
+    assert not bad, "\n".join(bad)
+
+
+def test_the_simulator_loads_no_host_code():
+    """What really gets imported (a fresh interpreter), not only what the source says."""
+    code = ("import sys, helixsim.__main__, helixsim.drive, helixsim.inkjet, helixsim.control;"
+            "print(sorted(m for m in sys.modules if m.startswith(('helixhost.host', 'helixhost.commands'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+@pytest.mark.parametrize("old", sorted(OLD))
+def test_old_import_paths_export_their_old_names(old):
+    mod = importlib.import_module(old)
+    missing = [n for n in OLD[old] if not hasattr(mod, n)]
+    assert not missing, f"{old} no longer exports {missing} (names it had at 387e46a)"
+
+
+def test_the_names_file_covers_the_contract():
+    """The recorded names are the base commit's (a spot check of the contract's names in it)."""
+    assert "Machine" in OLD["helixhost.machine"] and "HelixSlicer" in OLD["helixhost.slicer"]
+    assert {"FrameDecoder", "encode", "encode_line_blocks"} <= set(OLD["helixhost.protocol"])
+    assert {"firing", "FiringPlanner"} <= set(OLD["helixhost.datapath"])
+    assert {"PrintController", "PrintError"} <= set(OLD["helixhost.printer"])
+    assert {"Engine", "make_app"} <= set(OLD["helixhost.api"])
+
+
+@pytest.mark.parametrize("old", COMPAT)
+def test_old_paths_are_marked_thin_reexports(old):
+    path = PKG / "_compat" / f"{old}.py"
+    doc = ast.get_docstring(ast.parse(path.read_text())) or ""
+    assert "compatibility" in doc and "helixhost." in doc, f"{path}: say it is kept for compatibility and where"
+    body = [n for n in ast.parse(path.read_text()).body if not isinstance(n, (ast.Expr, ast.Import, ast.ImportFrom))]
+    assert len(body) <= 1, f"{path}: a re-export module holds no code of its own"
+    assert f"helixhost.{old}" in OLD, f"{path}: helixhost.{old} was not a module at the base commit"
+
+
+def test_public_names_keep_their_identity():
+    """Old and new paths give the same objects (not copies that could drift apart)."""
+    from helixhost.geometry.machine import Machine
+    from helixhost.host.printing import PrintController
+    from helixhost.wire.frames import FrameDecoder
+    import helixhost.machine
+    import helixhost.printer
+    import helixhost.protocol
+    assert helixhost.machine.Machine is Machine
+    assert helixhost.protocol.FrameDecoder is FrameDecoder
+    assert helixhost.printer.PrintController is PrintController
+
+
+def test_pyproject_installs_every_package_folder():
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    folders = {module_name(p, PKG, "helixhost")[0] for p in PKG.rglob("__init__.py")}
+    assert folders - listed == set(), f"pyproject.toml [tool.setuptools] packages misses {sorted(folders - listed)}"
+
+
+def test_no_module_is_too_long():
+    """The guide is about 600 lines a module; the exceptions are named here, with the reason."""
+    allowed = {
+        "helixhost/host/api.py": "the HTTP handlers, one per route, kept together with the route table",
+        "helixhost/geometry/model.py": "loading, repair and placement share the repair report; not split yet",
+        "helixhost/wire/link.py": "transport and reliability are one state machine (window, RTO, credits)",
+        "helixhost/motion/drive.py": "the CiA 402 client: state machine, poll and watchdog share one connection",
+        "helixhost/host/printing/controller.py": "split into its parts in the next commit",
+    }
+    long = {}
+    for path, name, _ in package_modules():
+        n = len(path.read_text().splitlines())
+        rel = str(path.relative_to(ROOT))
+        if n > 650 and rel not in allowed:
+            long[rel] = n
+    assert not long, f"modules over ~600 lines: {long}"
