@@ -205,7 +205,8 @@ def test_no_module_is_too_long():
         "helixhost/geometry/model.py": "loading, repair and placement share the repair report; not split yet",
         "helixhost/wire/link.py": "transport and reliability are one state machine (window, RTO, credits)",
         "helixhost/motion/drive.py": "the CiA 402 client: state machine, poll and watchdog share one connection",
-        "helixhost/host/printing/controller.py": "split into its parts in the next commit",
+        "helixhost/host/printing/controller.py": "the sequence of a print (commands, job task, segment, sender, "
+                                                 "monitor, pause) is one state machine over stop/pause/wake",
     }
     long = {}
     for path, name, _ in package_modules():

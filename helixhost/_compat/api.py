@@ -1,8 +1,4 @@
-"""Kept for compatibility: the code now lives in :mod:`helixhost.host.api`; import it from there.
-
-This module IS that module (same object in sys.modules), so every name, and monkeypatching, still work.
-"""
-import importlib as _importlib
-import sys as _sys
-
-_sys.modules[__name__] = _importlib.import_module("helixhost.host.api")
+"""Kept for compatibility: the HTTP API now lives in :mod:`helixhost.host.api`, and the print engine
+(``Engine``, the composition root's) in :mod:`helixhost.host.daemon`; import them from there."""
+from helixhost.host.api import *  # noqa: F401,F403
+from helixhost.host.daemon import Engine  # noqa: F401

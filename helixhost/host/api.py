@@ -1,6 +1,6 @@
 """HTTP + WebSocket API of the daemon (aiohttp), OctoPrint/Moonraker conventions.
 
-``make_app(settings, store, api_key, machine=None, engine=None, ring=None) -> aiohttp.web.Application``
+``make_app(settings, store, api_key, machine=None, engine=..., ring=None) -> aiohttp.web.Application``
 
 * JSON everywhere; errors ``{"error": {"code", "message"}}`` (401 missing key, 403 wrong key, 404,
   409 conflict, 413 too large, 422 unprintable model, 503 print engine unavailable).
@@ -8,9 +8,10 @@
   ``?api_key=``; the dashboard (``/``, ``/{file}``, ``/static/...`` from ``helixhost/web/``) is open.
 * Routes: see :mod:`helixhost.openapi` (kept in step by a test).
 
-The print engine (:class:`Engine`) wraps ``helixhost.printer.PrintController``, created lazily: if it
-cannot be imported or started, the API still serves files, jobs, history and logs, and
-``/api/printer`` says why the engine is unavailable.
+The API serves what it is given: the settings, the store and the print engine (``engine``, built by the
+composition root, :class:`helixhost.host.daemon.Engine`, which wraps the ``PrintController``, created
+lazily): if the engine cannot be imported or started, the API still serves files, jobs, history and logs,
+and ``/api/printer`` says why the engine is unavailable.
 """
 from __future__ import annotations
 
@@ -86,109 +87,6 @@ def _store_error(e: StoreError) -> ApiError:
 
 
 # ------------------------------------------------------------------------------------------------
-# the print engine, created lazily
-# ------------------------------------------------------------------------------------------------
-class Engine:
-    """Owns the ``PrintController``: ``await start()`` imports, builds and starts it (never raises);
-    ``await get(timeout)`` returns it or raises EngineUnavailable with the reason."""
-
-    def __init__(self, settings, store: JobStore, machine=None, factory=None):
-        self.settings, self.store, self.machine = settings, store, machine
-        self._factory = factory
-        self.state = "idle"             # idle, starting, ready, unavailable, closed
-        self.error: str | None = None   # why unavailable (or why connecting failed)
-        self.controller = None
-        self._ready: asyncio.Event | None = None
-
-    def _event(self) -> asyncio.Event:
-        if self._ready is None:
-            self._ready = asyncio.Event()
-        return self._ready
-
-    @property
-    def available(self) -> bool:
-        return self.controller is not None and self.state == "ready"
-
-    def info(self) -> dict:
-        return {"available": self.available, "state": self.state, "error": self.error}
-
-    async def start(self) -> None:
-        ev = self._event()
-        if self.state != "idle":
-            return
-        self.state = "starting"
-        try:
-            factory = self._factory
-            if factory is None:
-                try:
-                    from .printing import PrintController as factory
-                except Exception as e:       # ImportError, or a bug in the module
-                    self.error = (f"the print engine (helixhost.printer) cannot be loaded: {type(e).__name__}: {e}; "
-                                  f"files, jobs and history still work, printing does not")
-                    self.state = "unavailable"
-                    log.error("%s", self.error)
-                    return
-            if self.machine is None:
-                from ..geometry.machine import Machine
-                self.machine = Machine.load(self.settings.machine.profile)
-            try:
-                ctl = factory(self.settings, self.store, self.machine)
-            except Exception as e:
-                self.error = f"the print engine could not be created: {type(e).__name__}: {e}"
-                self.state = "unavailable"
-                log.exception("%s", self.error)
-                return
-            self.controller = ctl
-            try:
-                await ctl.start()
-                self.error = None
-            except Exception as e:
-                self.error = (f"the print engine could not connect to the machine: {type(e).__name__}: {e}; "
-                              f"check inkjet.url ({self.settings.inkjet.url}) and drive.url "
-                              f"({self.settings.drive.url}) and that the machine is powered")
-                log.error("%s", self.error)
-            self.state = "ready"
-        except asyncio.CancelledError:
-            self.state = "unavailable"
-            self.error = "the daemon is shutting down"
-            raise
-        except Exception as e:               # never let engine start kill the daemon
-            self.state = "unavailable"
-            self.error = f"the print engine failed to start: {type(e).__name__}: {e}"
-            log.exception("%s", self.error)
-        finally:
-            ev.set()
-
-    async def get(self, timeout: float = 30.0):
-        ev = self._event()
-        if not ev.is_set():
-            try:
-                await asyncio.wait_for(ev.wait(), timeout)
-            except asyncio.TimeoutError:
-                raise EngineUnavailable(f"the print engine is still starting after {timeout:g} s; try again "
-                                        f"shortly (GET /api/printer shows its state)") from None
-        if self.controller is None or self.state != "ready":
-            raise EngineUnavailable(self.error or f"the print engine is {self.state}")
-        return self.controller
-
-    def status(self) -> dict | None:
-        if self.controller is None:
-            return None
-        return self.controller.status()
-
-    async def close(self, timeout: float = 60.0) -> None:
-        ctl, self.controller = self.controller, None
-        self.state = "closed"
-        if ctl is not None:
-            try:
-                await asyncio.wait_for(ctl.close(), timeout)
-            except asyncio.TimeoutError:
-                log.error("the print engine did not close within %g s", timeout)
-            except Exception:
-                log.exception("closing the print engine failed")
-
-
-# ------------------------------------------------------------------------------------------------
 # WebSocket fan-out
 # ------------------------------------------------------------------------------------------------
 class Hub:
@@ -235,13 +133,16 @@ def _jsonable(x: Any):
 # the application
 # ------------------------------------------------------------------------------------------------
 class Api:
-    def __init__(self, settings, store: JobStore, api_key: str, machine=None, engine: Engine | None = None,
+    def __init__(self, settings, store: JobStore, api_key: str, machine=None, engine=None,
                  ring=None, web_dir: Path | None = None):
         self.settings = settings
         self.store = store
         self.api_key = api_key.encode("utf-8")
         self.machine = machine
-        self.engine = engine or Engine(settings, store, machine)
+        if engine is None:
+            raise TypeError("the API needs the print engine it serves: build one with "
+                            "helixhost.host.daemon.Engine(settings, store, machine) and pass engine=")
+        self.engine = engine
         self.ring = ring
         self.web_dir = Path(web_dir) if web_dir is not None else WEB_DIR
         self.hub = Hub()
@@ -1008,7 +909,7 @@ def _dumps(obj) -> str:
     return json.dumps(obj, default=str)
 
 
-def make_app(settings, store: JobStore, api_key: str, machine=None, engine: Engine | None = None,
+def make_app(settings, store: JobStore, api_key: str, machine=None, engine=None,
              ring=None, web_dir=None) -> web.Application:
     """The aiohttp application; ``app[API_KEY_APP]`` is the :class:`Api` (``.engine``, ``.hub``)."""
     return Api(settings, store, api_key, machine=machine, engine=engine, ring=ring, web_dir=web_dir).build()

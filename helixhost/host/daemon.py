@@ -1,5 +1,8 @@
 """``helixhost serve``: the asyncio daemon that wires settings, logging, store, engine and API.
 
+This is the composition root: :class:`Engine` (the print engine, which owns the ``PrintController``)
+is built here and handed to the API, which serves it and builds nothing itself.
+
 ``run(settings, verbose=0) -> int`` (async) runs until SIGTERM/SIGINT; ``serve(settings) -> int``
 is the blocking entry point.  Order: logging (stdout + rotating file + ring), API key (generated
 into ``data_dir/api_key``, mode 0600, on first start), machine profile, job store
@@ -20,13 +23,117 @@ import sys
 from aiohttp import web
 
 from .. import __version__
-from .api import Engine, make_app
+from .api import EngineUnavailable, make_app
 from ..config import ConfigError
 from .logs import setup_logging
 from .settings import API_KEY_FILE, Settings
 from .store import JobStore, StoreError
 
 log = logging.getLogger("helixhost.daemon")
+
+
+# ------------------------------------------------------------------------------------------------
+# the print engine, created lazily (the composition root: the API gets it, built)
+# ------------------------------------------------------------------------------------------------
+class Engine:
+    """Owns the ``PrintController``: ``await start()`` imports, builds and starts it (never raises);
+    ``await get(timeout)`` returns it or raises EngineUnavailable with the reason."""
+
+    def __init__(self, settings, store: JobStore, machine=None, factory=None):
+        self.settings, self.store, self.machine = settings, store, machine
+        self._factory = factory
+        self.state = "idle"             # idle, starting, ready, unavailable, closed
+        self.error: str | None = None   # why unavailable (or why connecting failed)
+        self.controller = None
+        self._ready: asyncio.Event | None = None
+
+    def _event(self) -> asyncio.Event:
+        if self._ready is None:
+            self._ready = asyncio.Event()
+        return self._ready
+
+    @property
+    def available(self) -> bool:
+        return self.controller is not None and self.state == "ready"
+
+    def info(self) -> dict:
+        return {"available": self.available, "state": self.state, "error": self.error}
+
+    async def start(self) -> None:
+        ev = self._event()
+        if self.state != "idle":
+            return
+        self.state = "starting"
+        try:
+            factory = self._factory
+            if factory is None:
+                try:
+                    from .printing import PrintController as factory
+                except Exception as e:       # ImportError, or a bug in the module
+                    self.error = (f"the print engine (helixhost.printer) cannot be loaded: {type(e).__name__}: {e}; "
+                                  f"files, jobs and history still work, printing does not")
+                    self.state = "unavailable"
+                    log.error("%s", self.error)
+                    return
+            if self.machine is None:
+                from ..geometry.machine import Machine
+                self.machine = Machine.load(self.settings.machine.profile)
+            try:
+                ctl = factory(self.settings, self.store, self.machine)
+            except Exception as e:
+                self.error = f"the print engine could not be created: {type(e).__name__}: {e}"
+                self.state = "unavailable"
+                log.exception("%s", self.error)
+                return
+            self.controller = ctl
+            try:
+                await ctl.start()
+                self.error = None
+            except Exception as e:
+                self.error = (f"the print engine could not connect to the machine: {type(e).__name__}: {e}; "
+                              f"check inkjet.url ({self.settings.inkjet.url}) and drive.url "
+                              f"({self.settings.drive.url}) and that the machine is powered")
+                log.error("%s", self.error)
+            self.state = "ready"
+        except asyncio.CancelledError:
+            self.state = "unavailable"
+            self.error = "the daemon is shutting down"
+            raise
+        except Exception as e:               # never let engine start kill the daemon
+            self.state = "unavailable"
+            self.error = f"the print engine failed to start: {type(e).__name__}: {e}"
+            log.exception("%s", self.error)
+        finally:
+            ev.set()
+
+    async def get(self, timeout: float = 30.0):
+        ev = self._event()
+        if not ev.is_set():
+            try:
+                await asyncio.wait_for(ev.wait(), timeout)
+            except asyncio.TimeoutError:
+                raise EngineUnavailable(f"the print engine is still starting after {timeout:g} s; try again "
+                                        f"shortly (GET /api/printer shows its state)") from None
+        if self.controller is None or self.state != "ready":
+            raise EngineUnavailable(self.error or f"the print engine is {self.state}")
+        return self.controller
+
+    def status(self) -> dict | None:
+        if self.controller is None:
+            return None
+        return self.controller.status()
+
+    async def close(self, timeout: float = 60.0) -> None:
+        ctl, self.controller = self.controller, None
+        self.state = "closed"
+        if ctl is not None:
+            try:
+                await asyncio.wait_for(ctl.close(), timeout)
+            except asyncio.TimeoutError:
+                log.error("the print engine did not close within %g s", timeout)
+            except Exception:
+                log.exception("closing the print engine failed")
+
 
 
 def sd_notify(state: str) -> bool:

@@ -35,155 +35,29 @@ from the driver's last fired line + 1, or stopped with the reason in the job's s
 from __future__ import annotations
 
 import asyncio
-import collections
-import io
 import logging
 import math
 import os
 import time
-import zlib
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from ...geometry.machine import Machine
-from ..pipeline import PipelineError, RevolutionData, RevolutionPipeline
+from ..pipeline import PipelineError, RevolutionPipeline
+from . import recovery
+from .base import (ACTIVE_JOB_STATES, LoopLag, PrintConfig, PrintError, StopPrint as _Stop, as_dict as _as_dict,
+                   block_range, read_settings, wire_job_id)
+from .governor import RateMeter, SpeedGovernor, production_rate
+from .pictures import LivePictures
+from .segment import Segment
+from .sync import SyncChecker
+from .status import report_of, status_of
+from .tiles import TileManager, choose_codec
+
+__all__ = ["PrintController", "PrintError", "PrintConfig", "read_settings", "wire_job_id", "block_range",
+           "LoopLag", "ACTIVE_JOB_STATES"]
 
 log = logging.getLogger("helixhost.printer")
-
-#: job states that mean "the machine was printing this job" (recovery looks for them)
-ACTIVE_JOB_STATES = ("printing", "paused")
-
-
-def _as_dict(st) -> dict:
-    """A link report (dict, dataclass or plain object; None = nothing yet) as a plain dict."""
-    if st is None:
-        return {}
-    if isinstance(st, dict):
-        return st
-    if hasattr(st, "as_dict"):
-        return st.as_dict()
-    if hasattr(st, "__dataclass_fields__"):
-        import dataclasses
-        return dataclasses.asdict(st)
-    return dict(vars(st))
-
-
-class PrintError(RuntimeError):
-    """A print command cannot be done now, or a print stopped; the message says why and what to do."""
-
-
-@dataclass
-class PrintConfig:
-    """Everything the controller reads from the daemon settings (one place: :func:`read_settings`).
-    The defaults live in :mod:`helixhost.settings`, which validates them; none are repeated here."""
-    inkjet_url: str
-    baudrate: int
-    drive_url: str
-    drive_map: str
-    device_id: int
-    poll_hz: float
-    lookahead_revs: int
-    workers: int
-    sync_tolerance_lines: int
-    prefill_lines: int
-    accel_rps2: float
-    speed_margin: float
-    record_dir: str | None
-    auto_resume: bool
-    codec: str | int                 # auto: 2 when the driver reports it, else 1
-
-
-def read_settings(settings) -> PrintConfig:
-    """The controller's view of validated daemon settings (:class:`helixhost.settings.Settings`)."""
-    ink, drv, pr = settings.inkjet, settings.drive, settings.print
-    return PrintConfig(inkjet_url=ink.url, baudrate=ink.baudrate, drive_url=drv.url, drive_map=drv.map,
-                       device_id=drv.device_id, poll_hz=drv.poll_hz, lookahead_revs=pr.lookahead_revs,
-                       workers=pr.workers, sync_tolerance_lines=pr.sync_tolerance_lines,
-                       prefill_lines=pr.prefill_lines, accel_rps2=pr.accel_rps2, speed_margin=pr.speed_margin,
-                       record_dir=os.fspath(pr.record_dir) if pr.record_dir else None,
-                       auto_resume=pr.auto_resume, codec=pr.codec)
-
-
-# ------------------------------------------------------------------------------------------ helpers
-def wire_job_id(job_id) -> int:
-    """The job id as the driver stores it (32-bit): integers as they are, other ids by CRC32."""
-    try:
-        v = int(job_id)
-        if 0 <= v < 2 ** 32:
-            return v
-    except (TypeError, ValueError):
-        pass
-    return zlib.crc32(str(job_id).encode()) & 0xFFFFFFFF
-
-
-def block_range(block) -> tuple[int, int]:
-    """(first absolute line, line count) of an encoded :class:`helixhost.protocol.LineBlock`."""
-    return int(block.first_line), int(block.count)
-
-
-class LoopLag:
-    """The event loop's own lag: a task that sleeps ``period_s`` and records how much it overslept.
-
-    ``snapshot()`` -> {p50, p99, max, samples} in milliseconds over the last ``window`` samples;
-    ``job_snapshot()`` over everything since ``reset_job()``."""
-
-    def __init__(self, period_s: float = 0.005, window: int = 4000):
-        self.period_s = period_s
-        self.recent: collections.deque = collections.deque(maxlen=window)
-        self.job: list[float] = []
-        self._task: asyncio.Task | None = None
-
-    def start(self) -> None:
-        if self._task is None or self._task.done():
-            self._task = asyncio.get_running_loop().create_task(self._run(), name="loop-lag")
-
-    async def _run(self) -> None:
-        loop = asyncio.get_running_loop()
-        while True:
-            t0 = loop.time()
-            await asyncio.sleep(self.period_s)
-            lag = max(0.0, loop.time() - t0 - self.period_s) * 1000.0
-            self.recent.append(lag)
-            if len(self.job) < 2_000_000:
-                self.job.append(lag)
-
-    @staticmethod
-    def _stats(vals) -> dict:
-        if not len(vals):
-            return {"p50": 0.0, "p99": 0.0, "max": 0.0, "samples": 0}
-        a = np.fromiter(vals, dtype=float)
-        return {"p50": round(float(np.percentile(a, 50)), 3), "p99": round(float(np.percentile(a, 99)), 3),
-                "max": round(float(a.max()), 3), "samples": int(a.size)}
-
-    def snapshot(self) -> dict:
-        return self._stats(self.recent)
-
-    def job_snapshot(self) -> dict:
-        return self._stats(self.job)
-
-    def reset_job(self) -> None:
-        self.job = []
-
-    async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except (asyncio.CancelledError, Exception):
-                pass
-            self._task = None
-
-
-class _Stop(Exception):
-    """Internal: the current segment must stop (reason in args[0], job state in .state)."""
-
-    def __init__(self, reason: str, state: str = "failed"):
-        super().__init__(reason)
-        self.state = state
-
 
 # ------------------------------------------------------------------------------------------ controller
 class PrintController:
@@ -193,11 +67,13 @@ class PrintController:
     :class:`helixhost.store.JobStore`; ``machine``: a :class:`Machine` or profile name.
     Keyword-only extras (tests, benchmarks, the demo): ``record_dir`` (overrides
     ``print.record_dir``), ``worker_delay_s`` (test-only: slow the workers), ``mp_context``.
+
+    It keeps the sequence of a print; the parts, each in its own module and testable alone: the
+    segment's state (:class:`.segment.Segment`), the speed governor (:mod:`.governor`), the sync
+    checker (:mod:`.sync`), the recovery decision (:mod:`.recovery`), the drop tile (:mod:`.tiles`)
+    and the live pictures (:mod:`.pictures`).
     """
 
-    #: lookahead marks in wall seconds of printing at the current speed (see _adapt_speed)
-    LOW_WATER_S = 0.6
-    HIGH_WATER_S = 1.5
     MONITOR_PERIOD_S = 0.05
     JOURNAL_PERIOD_S = 0.1
     DRIVER_QUIET_S = 0.5
@@ -222,10 +98,8 @@ class PrintController:
         self._subs: list[asyncio.Queue] = []
         self._lag = LoopLag()
         self._lock = asyncio.Lock()
-        self._seg = None                 # the running segment's counters (dict)
-        self._preview: dict[int, np.ndarray] = {}
-        self._png_cache: dict[str, tuple[float, bytes]] = {}
-        self._disk_map = None
+        self._seg: Segment | None = None     # the running segment
+        self.pictures = LivePictures(self.machine)
         self._pause_req: asyncio.Future | None = None
         self._resume_fut: asyncio.Future | None = None
         self._start_paused = False
@@ -234,12 +108,19 @@ class PrintController:
         self.speed_factor = 1.0
         self.last_report: dict | None = None
         self._totals = self._new_totals()
-        self._wall_rate = 0.0            # observed lines per wall second (EMA)
+        self.rate = RateMeter(self.machine.lines_per_rev)      # observed lines per wall second
+        self.governor = SpeedGovernor(self.machine.lines_per_rev, self._print_rps(), self.cfg.baudrate,
+                                      self.cfg.lookahead_revs, self.cfg.speed_margin)
+        self.sync = SyncChecker(self.machine.lines_per_rev, self.cfg.sync_tolerance_lines, self.cfg.poll_hz)
         self._last_journal = None
         self.codec: int | None = None    # codec of the job in hand (1 drop levels, 2 coverage runs on the tile)
-        self._tile_of: tuple | None = None   # (tile_id, tile uint8 (P, N)) of this machine, computed once
-        self.tile_status = {"state": "none", "tile_id": None, "bytes": 0, "sent_bytes": 0, "uploads": 0,
-                            "skipped": 0, "upload_s": 0.0, "message": ""}
+        self.tiles = TileManager(self.machine, self.cfg.baudrate, self._publish, self._set_state,
+                                 lambda: self.state, lambda: self._stop_reason)
+
+    @property
+    def tile_status(self) -> dict:
+        """The drop tile's state (codec 2): state, tile_id, bytes, sent_bytes, uploads, skipped, upload_s."""
+        return self.tiles.status
 
     # ------------------------------------------------------------------ events
     def subscribe(self) -> asyncio.Queue:
@@ -525,88 +406,15 @@ class PrintController:
         return min(1.0, max(0.0, (last + 1 - info.first_line) / max(1, info.total_lines)))
 
     def _resolve_codec(self) -> int:
-        """The line codec for a job from ``print.codec`` and the driver's hello: auto = 2 when the driver
-        decodes it, else 1; 2 on a driver without it is refused (PrintError saying what to do)."""
-        want = self.cfg.codec
-        info = (self.link.info if self.link is not None else None) or {}
-        codecs = set(info.get("codecs") or [1])
-        if want in ("auto", None):
-            return 2 if 2 in codecs else 1
-        want = int(want)
-        if want == 2 and 2 not in codecs:
-            raise PrintError(f"print.codec is 2, but the inkjet driver at {info.get('url', self.cfg.inkjet_url)} "
-                             f"({info.get('firmware') or 'firmware ?'}, protocol {info.get('version_major')}."
-                             f"{info.get('version_minor')}) decodes only codec {', '.join(map(str, sorted(codecs)))}: "
-                             f"update the driver firmware to protocol 1.1, or set print.codec to auto or 1")
-        if want not in (1, 2):
-            raise PrintError(f"print.codec {want!r} is not auto, 1 or 2: fix the settings file")
-        return want
-
-    def _machine_tile(self) -> tuple[int, np.ndarray]:
-        """(tile_id, tile) of this machine's drop schedule (FiringPlanner.tile; runs in a thread, once)."""
-        from ...datapath import FiringPlanner
-        from ...wire import tile_id_of
-        tile = FiringPlanner(self.machine).tile
-        return tile_id_of(tile, self.machine.bits_per_pixel), tile
+        """The line codec for a job (:func:`.tiles.choose_codec`); PrintError saying what to do if refused."""
+        return choose_codec(self.cfg.codec, self.link.info if self.link is not None else None, self.cfg.inkjet_url)
 
     async def _ensure_tile(self) -> int:
-        """Make the driver hold this machine's drop tile (uploads it unless the driver reports it already);
-        publishes state and ``tile`` events with progress; returns the tile id for CONFIGURE."""
-        from ...wire import line_bytes
-        loop = asyncio.get_running_loop()
-        if self._tile_of is None:
-            self._tile_of = await loop.run_in_executor(None, self._machine_tile)
-        tid, tile = self._tile_of
-        m, ts = self.machine, self.tile_status
-        total = tile.shape[0] * line_bytes(m.num_nozzles, m.bits_per_pixel)
-        ts.update(tile_id=tid, bytes=total)
-        held = self.link.tile or {}
-        if held.get("tile_state") == "READY" and held.get("tile_id") == tid:
-            await self.link.upload_tile(tid, tile, m.bits_per_pixel)       # returns at once: skipped
-            ts.update(state="held", sent_bytes=0, skipped=ts["skipped"] + 1,
-                      message=f"the driver holds drop tile {tid:#010x}")
-            return tid
-        if self._link_status().get("state") in ("ACTIVE", "STOPPED"):
-            await self.link.abort()          # the driver refuses a new tile under a codec-2 job
-        est = total / (self.cfg.baudrate / 10.0)
-        msg = f"uploading drop tile, {total / 1e6:.1f} MB, ~{est:.0f} s"
-        ts.update(state="uploading", sent_bytes=0, message=msg)
-        prev_state = self.state
-        self._set_state("starting", msg)
-        self._publish("tile", state="uploading", tile_id=tid, bytes=total, sent_bytes=0, progress=0.0,
-                      estimate_s=round(est, 1), message=msg)
-        tx0 = int(self._link_stats().get("bytes_tx", 0) or 0)
-        t0 = time.monotonic()
-        task = loop.create_task(self.link.upload_tile(tid, tile, m.bits_per_pixel), name="tile-upload")
-        try:
-            while not task.done():
-                await asyncio.wait({task}, timeout=0.5)
-                if self._stop_reason is not None:
-                    raise self._stop_reason
-                sent = min(total, int(self._link_stats().get("bytes_tx", 0) or 0) - tx0)
-                ts["sent_bytes"] = sent
-                if not task.done():
-                    self._publish("tile", state="uploading", tile_id=tid, bytes=total, sent_bytes=sent,
-                                  progress=round(sent / total, 4), elapsed_s=round(time.monotonic() - t0, 2),
-                                  message=msg)
-            res = task.result()
-        except BaseException as e:
-            if not task.done():
-                task.cancel()
-            ts.update(state="none", message=f"drop tile upload failed: {e}")
-            self._publish("tile", state="failed", tile_id=tid, bytes=total, message=ts["message"])
-            raise
-        dt = time.monotonic() - t0
-        ts.update(state="held", sent_bytes=total, uploads=ts["uploads"] + int(bool(res.get("uploaded"))),
-                  upload_s=round(ts["upload_s"] + dt, 3),
-                  message=f"drop tile {tid:#010x} uploaded: {total / 1e6:.1f} MB in {dt:.1f} s")
-        self._publish("tile", state="held", tile_id=tid, bytes=total, sent_bytes=total, progress=1.0,
-                      elapsed_s=round(dt, 2), message=ts["message"])
-        log.info("%s", ts["message"])
-        if res.get("uploaded"):
-            self._totals["tile_upload_s"] = round(self._totals["tile_upload_s"] + dt, 3)
+        """Make the driver hold this machine's drop tile (:class:`.tiles.TileManager`); returns its id."""
+        tid, upload_s = await self.tiles.ensure(self.link, self.job_id)
+        if upload_s is not None:
+            self._totals["tile_upload_s"] = round(self._totals["tile_upload_s"] + upload_s, 3)
             self._totals["tile_uploaded"] = True
-        self._set_state(prev_state, f"{ts['message']}; preparing job {self.job_id}")
         return tid
 
     def _job_options(self, job: dict) -> dict:
@@ -616,7 +424,7 @@ class PrintController:
         loop = asyncio.get_running_loop()
         self._totals = self._new_totals()
         self._lag.reset_job()
-        self._preview.clear()
+        self.pictures.clear()
         t_job = time.monotonic()
         try:
             try:
@@ -795,9 +603,7 @@ class PrintController:
         if self._totals["underruns_at_start"] is None:
             self._totals["underruns_at_start"] = int(ls.get("underruns", 0) or 0)
             self._totals["retransmits_at_start"] = int(self._link_stats().get("retransmits", 0) or 0)
-        seg = self._seg = {"start_line": start_line, "sent_to": start_line, "stop_line": None,
-                           "rev": None, "t0": time.monotonic(), "sender_blocked_since": None,
-                           "ramped": False, "rev_n": start_line // L}
+        seg = self._seg = Segment(start_line=start_line, rev_n=start_line // L)
         self._stop_reason = None
         sender = asyncio.get_running_loop().create_task(self._sender(seg), name="print-sender")
         try:
@@ -805,11 +611,11 @@ class PrintController:
             # sent) and the pipeline's lookahead is full, so the arm starts with the most cushion
             prefill = min(self.cfg.prefill_lines, info.last_line + 1 - start_line)
             t_end = time.monotonic() + 60
-            while seg["sent_to"] - start_line < prefill or not self._pipe.full_and_ready():
+            while seg.sent_to - start_line < prefill or not self._pipe.full_and_ready():
                 if sender.done():
                     sender.result()
                     break
-                if seg["sender_blocked_since"] and time.monotonic() - seg["sender_blocked_since"] > 0.2 \
+                if seg.sender_blocked_since and time.monotonic() - seg.sender_blocked_since > 0.2 \
                         and self._pipe.full_and_ready():
                     break     # the driver's buffer is full
                 if time.monotonic() > t_end:
@@ -822,8 +628,8 @@ class PrintController:
                             revolutions=len(info.revolutions))
             self._set_state("printing", f"printing job {self.job_id} from line {start_line}")
             await drive.set_velocity(rps * self.speed_factor, self.cfg.accel_rps2)
-            seg["ramped"] = True
-            seg["t_ramp"] = time.monotonic()
+            seg.ramped = True
+            seg.t_ramp = time.monotonic()
             if ready is not None and not ready.done():
                 ready.set_result(None)
             return await self._monitor(seg, sender)
@@ -836,8 +642,8 @@ class PrintController:
             where = f"after line {lf}" if lf is not None and lf >= start_line else f"before line {start_line}"
             raise _Stop(f"printing stopped {where}: {type(e).__name__}: {e}") from e
         finally:
-            if "t_ramp" in seg:
-                self._totals["streaming_s"] += time.monotonic() - seg["t_ramp"]
+            if seg.t_ramp is not None:
+                self._totals["streaming_s"] += time.monotonic() - seg.t_ramp
             if sender.done() and not sender.cancelled():
                 sender.exception()           # retrieved: reported through the monitor or not needed
             if not sender.done():
@@ -869,50 +675,41 @@ class PrintController:
                 raise _Stop(f"the arm did not reach turn {target_turns:.4f} in 120 s (at {st.turns:.4f})")
         st = await drive.stop(self.cfg.accel_rps2)
 
-    async def _sender(self, seg: dict) -> None:
+    async def _sender(self, seg: Segment) -> None:
         """Stream the pipeline's blocks to the driver, in order, as credit allows."""
         pipe, link = self._pipe, self.link
         while True:
             rev = await pipe.next()
             if rev is None:
                 return
-            self._preview[rev.n] = rev.preview
-            for n in [k for k in self._preview if k < rev.n - 2]:
-                del self._preview[n]
-            seg["rev"] = rev
+            self.pictures.keep(rev.n, rev.preview)
+            seg.rev = rev
             firsts = np.array([block_range(b)[0] for b in rev.blocks], dtype=np.int64)
             cum = np.cumsum([getattr(b, "nbytes", 0) + 16 for b in rev.blocks], dtype=np.int64)
-            seg["firsts"], seg["cum"] = firsts, cum
+            seg.firsts, seg.cum = firsts, cum
             for i, block in enumerate(rev.blocks):
-                seg["idx"] = i
+                seg.idx = i
                 first, count = block_range(block)
-                seg["sender_blocked_since"] = time.monotonic()
+                seg.sender_blocked_since = time.monotonic()
                 await link.send_block(block)
-                seg["sender_blocked_since"] = None
-                seg["sent_to"] = first + count
+                seg.sender_blocked_since = None
+                seg.sent_to = first + count
                 self._totals["lines_sent"] += count
                 self._totals["blocks_sent"] += 1
-            seg["sent_to"] = max(seg["sent_to"], rev.end_line)
+            seg.sent_to = max(seg.sent_to, rev.end_line)
             self._totals["bytes_sent"] += rev.encoded_bytes
-            stop = seg.get("stop_line")
-            if stop is not None and seg["sent_to"] > stop:
+            stop = seg.stop_line
+            if stop is not None and seg.sent_to > stop:
                 return
 
-    def _lookahead(self, seg: dict, last_fired: int) -> int:
-        """Lines ready to send ahead of the arm: buffered in the driver + encoded and waiting (the rest of
-        the revolution in the sender's hand, waiting for credit, and the finished ones queued behind it).
-        With codec 2 the driver's buffer fills in an instant and the sender holds most of what is ready:
-        not counting it made the arm slow down for a lookahead that was there."""
-        buffered = max(0, seg["sent_to"] - max(last_fired + 1, seg["start_line"]))
-        rev = seg.get("rev")
-        in_hand = max(0, rev.end_line - max(seg["sent_to"], rev.first_line)) if rev is not None else 0
-        return buffered + in_hand + (self._pipe.ready_lines() if self._pipe else 0)
+    def _lookahead(self, seg: Segment, last_fired: int) -> int:
+        """Lines ready ahead of the arm (:meth:`.segment.Segment.lookahead`)."""
+        return seg.lookahead(last_fired, self._pipe.ready_lines() if self._pipe else 0)
 
-    async def _monitor(self, seg: dict, sender: asyncio.Task):
-        info, L, drive = self.info, self.machine.lines_per_rev, self.drive
-        tol = self.cfg.sync_tolerance_lines
-        strikes = 0
-        prev = None          # (t, turns) for the observed wall rate
+    async def _monitor(self, seg: Segment, sender: asyncio.Task):
+        info, drive = self.info, self.drive
+        self.sync.restart()
+        self.rate.restart()
         t_speed = 0.0
         while True:
             self._wake.clear()
@@ -929,28 +726,19 @@ class PrintController:
             st = drive.state
             ls = self._link_status()
             # freshness of the driver's report (it counts uptime_ms in every report)
-            up = ls.get("uptime_ms")
-            if up != seg.get("uptime"):
-                seg["uptime"], seg["t_status"] = up, now
-            status_age = now - seg.get("t_status", now)
-            if status_age > self.DRIVER_QUIET_S and seg["stop_line"] is None:
+            status_age = seg.status_age(ls.get("uptime_ms"), now)
+            if status_age > self.DRIVER_QUIET_S and seg.stop_line is None:
                 raise _Stop(f"the inkjet driver has sent no report for {status_age:.2f} s (link down?)",
                             state="paused")
             last = ls.get("last_fired")
-            last = int(last) if isinstance(last, (int, np.integer)) and last >= seg["start_line"] - 1 else \
-                seg["start_line"] - 1
-            if self._totals["first_fired"] is None and last >= seg["start_line"]:
-                self._totals["first_fired"] = seg["start_line"]
+            last = int(last) if isinstance(last, (int, np.integer)) and last >= seg.start_line - 1 else \
+                seg.start_line - 1
+            if self._totals["first_fired"] is None and last >= seg.start_line:
+                self._totals["first_fired"] = seg.start_line
             # observed wall line rate (time scale independent)
-            if st is not None:
-                if prev is not None and st.t_host > prev[0] + 0.05:
-                    r = (st.turns - prev[1]) * L / (st.t_host - prev[0])
-                    self._wall_rate = r if self._wall_rate == 0 else 0.7 * self._wall_rate + 0.3 * r
-                    prev = (st.t_host, st.turns)
-                elif prev is None:
-                    prev = (st.t_host, st.turns)
+            self.rate.observe(st)
             # journal: the driver's confirmed line
-            if last >= seg["start_line"]:
+            if last >= seg.start_line:
                 self._journal(last)
             # finished?
             if last >= info.last_line:
@@ -961,134 +749,45 @@ class PrintController:
                     fut.set_result(last)
                 return "done", last
             # sync check: the driver's line against the drive's position (extrapolated to now)
-            if st is not None and seg["ramped"] and status_age < 0.15:
-                # the drive read at st.t_host, the driver's report up to one status period (50 ms) old:
-                # the fired line must lie in [drive line - slack, drive line + travel since + slack]
-                # rates: the highest seen in this segment bounds what the arm can have travelled
-                seg["peak_rate"] = max(seg.get("peak_rate", 0.0), self._wall_rate)
-                rate = 1.2 * seg["peak_rate"]
-                drive_line = math.floor(st.turns * L)
-                since = max(0.0, now - st.t_host)
-                slack = tol + rate * (0.1 + 2.0 / max(self.cfg.poll_hz, 1.0)) + 2
-                lo, hi = drive_line - slack, drive_line + rate * since + slack
-                in_job = seg["start_line"] + tol < drive_line < min(info.last_line, seg["stop_line"] or
-                                                                    info.last_line)
-                if in_job and not lo <= last <= hi:
-                    strikes += 1
-                    if strikes >= 3:
-                        raise _Stop(f"out of sync: the driver's last fired line {last} and the drive's position "
-                                    f"(line {drive_line}, turn {st.turns:.5f}) differ by {drive_line - last} "
-                                    f"lines, beyond the tolerance of {tol} lines (+{slack - tol:.0f} for the "
-                                    f"age of the readings); check the encoder wiring and the driver's line "
-                                    f"trigger")
-                else:
-                    strikes = 0
+            if st is not None and seg.ramped and status_age < 0.15:
+                why = self.sync.check(seg, st, last, now, self.rate.value, info.last_line)
+                if why is not None:
+                    raise _Stop(why)
             # pause request
-            if self._pause_req is not None and seg["stop_line"] is None:
+            if self._pause_req is not None and seg.stop_line is None:
                 await self._begin_pause(seg, st, last)
-            if seg["stop_line"] is not None:
+            if seg.stop_line is not None:
                 if st is not None and abs(st.velocity_rps) <= drive.map.standstill_rps and \
-                        seg.get("stopping_done"):
+                        seg.stopping_done:
                     return await self._finish_pause(seg)
                 continue
             # speed: slow BEFORE the lookahead runs out, raise again when recovered
-            if now - t_speed >= 0.1 and seg["ramped"]:
+            if now - t_speed >= 0.1 and seg.ramped:
                 t_speed = now
                 await self._adapt_speed(seg, last)
             self._progress(seg, last, st)
 
-    #: share of the nominal byte rate (baud / 10) left for line data after framing, acks and status
-    LINK_EFFICIENCY = 0.8
-
-    def _update_link_rate(self, seg: dict, now: float) -> float | None:
-        """Bytes per wall second the link can carry: LINK_EFFICIENCY x baudrate / 10, times the time
-        scale observed from the drive (wall turns per second over the drive's reported velocity: 1 on
-        a real machine, X on a simulator running X times faster)."""
-        st = self.drive.state if self.drive is not None else None
-        if st is not None and abs(st.velocity_rps) > 0.05 * self._print_rps() and self._wall_rate > 0:
-            ts = self._wall_rate / (abs(st.velocity_rps) * self.machine.lines_per_rev)
-            if 1e-3 < ts < 1e4:
-                old = seg.get("ts_est")
-                seg["ts_est"] = ts if old is None else 0.8 * old + 0.2 * ts
-        ts = seg.get("ts_est")
-        if ts is None:
-            return None
-        return self.LINK_EFFICIENCY * self.cfg.baudrate / 10.0 * ts
-
-    def _link_limit(self, seg: dict, full_rate: float, now: float) -> float | None:
-        """Feed-forward: the largest speed factor at which the link delivers every block not yet sent
-        (of the revolution in hand and the next one ready) before the arm reaches its first line."""
-        B = self._update_link_rate(seg, now)
-        st = self.drive.state if self.drive is not None else None
-        if B is None or st is None or "firsts" not in seg or full_rate <= 0:
-            return None
-        L = self.machine.lines_per_rev
-        i = seg.get("idx", 0)
-        firsts, cum = seg["firsts"][i:], seg["cum"][i:] - (seg["cum"][i - 1] if i > 0 else 0)
+    def _next_rev(self):
+        """The pipeline's next finished revolution, if it is ready (for the link budget), else None."""
         if self._pipe is not None and self._pipe.head_ready():
-            nxt = self._pipe._queue[0][2].result()
-            f2 = np.array([block_range(b)[0] for b in nxt.blocks[:400]], dtype=np.int64)
-            c2 = np.cumsum([getattr(b, "nbytes", 0) + 16 for b in nxt.blocks[:400]], dtype=np.int64)
-            firsts = np.concatenate([firsts, f2])
-            cum = np.concatenate([cum, c2 + (cum[-1] if len(cum) else 0)])
-        if not len(firsts):
-            return None
-        arm = st.turns * L + self._wall_rate * max(0.0, now - st.t_host)
-        ahead = firsts - arm
-        # only blocks still to send: seg["idx"] stays on the last block of a revolution once it is sent
-        # (the sender then waits for the next one), and a sent block needs no link time
-        ok = (ahead > 0) & (firsts >= seg["sent_to"])
-        if not ok.any():
-            return None
-        v = ahead[ok] / (cum[ok] / B + 0.15)
-        return float(v.min() / full_rate)
+            return self._pipe._queue[0][2].result()
+        return None
 
-    async def _adapt_speed(self, seg: dict, last: int) -> None:
-        info = self.info
-        rate = self._wall_rate
+    async def _adapt_speed(self, seg: Segment, last: int) -> None:
+        """Ask the governor for the speed factor (:class:`.governor.SpeedGovernor`) and apply a change."""
+        rate = self.rate.value
         if rate <= 1:
             return
         now = time.monotonic()
-        remaining = info.last_line - last
         ahead = self._lookahead(seg, last)
         full_rate0 = rate / max(self.speed_factor, 1e-3)
-        link_cap = self._link_limit(seg, full_rate0, now)
-        if ahead >= remaining:                       # everything to the end is ready
-            target = 1.0 if self.speed_factor < 1.0 and ahead >= remaining else self.speed_factor
-        else:
-            secs = ahead / rate
-            full_rate = rate / max(self.speed_factor, 1e-3)      # wall lines/s at factor 1
-            ls = self._link_status()
-            buf_cap = int(ls.get("buffered", 0) or 0) + int(ls.get("free", 0) or 0)
-            cap_s = (buf_cap + self.cfg.lookahead_revs * self.machine.lines_per_rev) / full_rate
-            low = min(self.LOW_WATER_S, 0.4 * cap_s)
-            high = min(self.HIGH_WATER_S, 0.75 * cap_s)
-            prod = self._production_rate()
-            sustain = self.cfg.speed_margin * prod / full_rate if prod > 0 else None
-            # the driver's own buffer: if it drains while data is ready, the link/sender is the
-            # bottleneck (a busy CPU): slow down as well
-            buffered = int(ls.get("buffered", 0) or 0)
-            buf_low = min(0.3, 0.35 * buf_cap / full_rate) if buf_cap else 0.0
-            starving = buffered / rate < buf_low
-            target = self.speed_factor
-            if starving and secs >= low:
-                target = max(0.05, self.speed_factor * 0.75)
-            elif secs < low:
-                want = sustain if sustain is not None else self.speed_factor * 0.7
-                target = max(0.05, min(self.speed_factor * 0.8, want))
-            elif self.speed_factor < 1.0:
-                up = min(1.0, self.speed_factor * 1.15)
-                if sustain is not None:
-                    up = min(up, max(self.speed_factor, sustain))
-                # raise only if the lookahead and the driver's buffer last at the raised speed too
-                if ahead / (full_rate * up) > high and buffered / (full_rate * up) > 2 * buf_low:
-                    target = up
-        if link_cap is not None:
-            cap = max(0.05, min(1.0, 0.85 * link_cap))
-            if cap < target:
-                target = cap if cap < self.speed_factor * 0.97 or target <= self.speed_factor else \
-                    self.speed_factor
-        if abs(target - self.speed_factor) > 0.02 or (target == 1.0 and self.speed_factor != 1.0):
+        st = self.drive.state if self.drive is not None else None
+        link_cap = self.governor.link_limit(seg, st, rate, full_rate0, now, self._next_rev())
+        ls = self._link_status()
+        target = self.governor.target(self.speed_factor, rate, self.info.last_line - last, ahead,
+                                      int(ls.get("buffered", 0) or 0), int(ls.get("free", 0) or 0),
+                                      self._production_rate(), link_cap)
+        if self.governor.changes(target, self.speed_factor):
             old = self.speed_factor
             self.speed_factor = target
             self._totals["speed_changes"] += 1
@@ -1099,30 +798,26 @@ class PrintController:
             ls = self._link_status()
             log.info("speed factor %.3f -> %.3f (lookahead %d lines: %d buffered in the driver, %d encoded; "
                      "%.0f lines/s)", old, target, self._lookahead(seg, last), int(ls.get("buffered", 0) or 0),
-                     self._pipe.ready_lines() if self._pipe else 0, self._wall_rate)
+                     self._pipe.ready_lines() if self._pipe else 0, self.rate.value)
 
     def _production_rate(self) -> float:
         """Lines per wall second the workers produce (from their wall time per revolution)."""
-        p = self._pipe
-        if p is None or p.revs_done == 0 or p.worker_wall_s <= 0:
-            return 0.0
-        per_rev = p.worker_wall_s / p.revs_done
-        return self.cfg.workers * self.machine.lines_per_rev / per_rev
+        return production_rate(self._pipe, self.cfg.workers, self.machine.lines_per_rev)
 
-    async def _begin_pause(self, seg: dict, st, last: int) -> None:
+    async def _begin_pause(self, seg: Segment, st, last: int) -> None:
         L = self.machine.lines_per_rev
         v = abs(st.velocity_rps) if st is not None else self._print_rps()
         decel_lines = v * v / (2 * self.cfg.accel_rps2) * L
-        react = self._wall_rate * 0.25                     # lines during a quarter second of reaction
+        react = self.rate.value * 0.25                     # lines during a quarter second of reaction
         here = max(last, math.floor(st.turns * L) if st is not None else last)
         stop = int(min(self.info.last_line, here + decel_lines * 1.05 + react + 16))
-        seg["stop_line"] = stop
+        seg.stop_line = stop
         self._set_state("pausing", f"pausing at line {stop}")
         await self.link.stop_at(stop)
         await self.drive.stop(self.cfg.accel_rps2)
-        seg["stopping_done"] = True
+        seg.stopping_done = True
 
-    async def _interrupted(self, seg: dict, stop: _Stop):
+    async def _interrupted(self, seg: Segment, stop: _Stop):
         """A recoverable interruption (underrun, the driver quiet or lost): stop the arm at once and
         pause the job at the driver's last fired line; resume() continues from the line after it."""
         self._stop_reason = None
@@ -1135,10 +830,10 @@ class PrintController:
         except Exception as e:
             log.warning("driver abort after %s failed: %s", stop, e)
         self._pause_req = self._pause_req or asyncio.get_running_loop().create_future()
-        seg["pause_reason"] = str(stop)
+        seg.pause_reason = str(stop)
         return await self._finish_pause(seg)
 
-    async def _finish_pause(self, seg: dict):
+    async def _finish_pause(self, seg: Segment):
         # the driver's final word on what it fired: wait for two equal reports
         prev = None
         t_end = time.monotonic() + 2.0
@@ -1149,10 +844,10 @@ class PrintController:
             prev = v
             await asyncio.sleep(0.1)
         last = self._read_last_fired()
-        if last is None or last < seg["start_line"] - 1:
-            last = seg["start_line"] - 1
+        if last is None or last < seg.start_line - 1:
+            last = seg.start_line - 1
         self._journal(last, force=True)
-        why = seg.get("pause_reason")
+        why = seg.pause_reason
         msg = f"paused after line {last}" + (f": {why}; resume when the cause is fixed" if why else "")
         self._job_state("paused", msg, last_line=last, progress=self._progress_of(last))
         fut, self._pause_req = self._pause_req, None
@@ -1161,75 +856,46 @@ class PrintController:
             fut.set_result(last)
         return "paused", last
 
-    def _progress(self, seg: dict, last: int, st) -> None:
+    def _progress(self, seg: Segment, last: int, st) -> None:
         now = time.monotonic()
-        if now - seg.get("t_progress", 0) < 0.25:
+        if now - seg.t_progress < 0.25:
             return
-        seg["t_progress"] = now
+        seg.t_progress = now
         s = self.status()
         self._publish("progress", progress=s["progress"], line=s["line"], revolution=s["revolution"],
                       speed_rps=s["speed_rps"], buffer_fill=s["buffer_fill"])
 
     # ------------------------------------------------------------------ recovery
     async def _recover(self, job: dict) -> None:
-        """A job was printing/paused when the daemon died: resume it if that is safe, else say why."""
+        """A job was printing/paused when the daemon died: resume it if that is safe, else say why
+        (the decision: :func:`.recovery.decide`)."""
         self.job_id = job["id"]
-        L = self.machine.lines_per_rev
-        tol = self.cfg.sync_tolerance_lines
         journal = self.store.journal_read(self.job_id)
         # what the driver says
         await asyncio.sleep(0.2)                     # a fresh status report after the handshake
         ls = self._link_status()
-        drv_job = ls.get("job_id")
-        drv_last = ls.get("last_fired")
         st = self.drive.state or await self.drive.next_sample()
-
-        def refuse(why: str) -> None:
-            self._publish("recovery", resumed=False, message=why)
-            self._job_state("interrupted", f"not resumed after the restart: {why}")
-            self._set_state("idle", f"job {self.job_id} interrupted: {why}")
-            self.job_id = None
-
         # stop the machine first, whatever happens next
         await self._hard_stop()
-        if not self.cfg.auto_resume:
-            return refuse("auto_resume is off in the settings; start the job again by hand")
-        if drv_job is not None and int(drv_job) != wire_job_id(self.job_id):
-            return refuse(f"the inkjet driver holds job {drv_job}, not this job ({wire_job_id(self.job_id)}): "
-                          f"it was reconfigured or restarted, so what was fired is unknown")
-        if drv_last is None or int(drv_last) < 0:
-            if journal is None:
-                drv_last = None
-            else:
-                return refuse(f"the inkjet driver reports no fired line, but the journal says line {journal} "
-                              f"fired: the driver lost its state (power cycle?)")
-        else:
-            drv_last = int(drv_last)
-            if journal is not None and drv_last < journal:
-                return refuse(f"the driver's last fired line {drv_last} is before the journal's {journal}: "
-                              f"the driver lost lines it had fired (restarted?)")
-            arm = math.floor(st.turns * L)
-            if drv_last > arm + tol:
-                return refuse(f"the driver's last fired line {drv_last} is ahead of the arm (line {arm}, turn "
-                              f"{st.turns:.4f}) by {drv_last - arm} lines (tolerance {tol}): driver and drive "
-                              f"disagree on where the print is (encoder or zero lost)")
+        d = recovery.decide(job_id=self.job_id, wire_id=wire_job_id(self.job_id), auto_resume=self.cfg.auto_resume,
+                            journal=journal, driver_job=ls.get("job_id"), driver_last=ls.get("last_fired"),
+                            turns=st.turns, drive_fault=bool(st.fault), lines_per_rev=self.machine.lines_per_rev,
+                            tolerance_lines=self.cfg.sync_tolerance_lines)
+        if not d.resume:
+            self._publish("recovery", resumed=False, message=d.message)
+            self._job_state("interrupted", f"not resumed after the restart: {d.message}")
+            self._set_state("idle", f"job {self.job_id} interrupted: {d.message}")
+            self.job_id = None
+            return
         try:
-            pipe_job = dict(job)
-            last = drv_last if drv_last is not None else None
-            arm_line = math.floor(st.turns * L)
-            if last is not None and arm_line < last - tol:
-                return refuse(f"the arm is at line {arm_line} (turn {st.turns:.4f}), behind the last fired line "
-                              f"{last}: the drive lost its position (re-zeroed or power cycled); home the "
-                              f"machine and start the job again")
-            msg = (f"recovering job {self.job_id} after a restart: driver job {drv_job}, last fired {last}, "
-                   f"journal {journal}, arm at turn {st.turns:.4f}{' (drive in fault)' if st.fault else ''}")
-            log.warning(msg)
-            self._publish("recovery", resumed=True, message=msg, last_fired=last, journal=journal)
-            self.store.add_event(self.job_id, "recovery", msg)
+            last = d.last
+            log.warning(d.message)
+            self._publish("recovery", resumed=True, message=d.message, last_fired=last, journal=journal)
+            self.store.add_event(self.job_id, "recovery", d.message)
             if last is not None:
                 self._journal(last, force=True)
             self._start_paused = job.get("state") == "paused" and last is not None
-            await self._begin(pipe_job, resume_from=None if last is None else last + 1)
+            await self._begin(dict(job), resume_from=None if last is None else last + 1)
         except PrintError as e:
             self.job_id = job["id"]
             self._job_state("interrupted", f"not resumed after the restart: {e}")
@@ -1238,135 +904,16 @@ class PrintController:
 
     # ------------------------------------------------------------------ status & report
     def status(self) -> dict:
-        m, L = self.machine, self.machine.lines_per_rev
-        st = self.drive.state if self.drive is not None else None
-        ls = self._link_status()
-        stats = self._link_stats()
-        turns = st.turns if st is not None else 0.0
-        n, k, ang, z = m.turns_to_position(turns)
-        seg, info = self._seg, self.info
-        last = ls.get("last_fired")
-        last = int(last) if isinstance(last, (int, np.integer)) else None
-        progress = 0.0
-        time_left = None
-        rev_total = len(info.revolutions) if info is not None else 0
-        if info is not None and last is not None and self.job_id is not None:
-            progress = min(1.0, max(0.0, (last + 1 - info.first_line) / info.total_lines))
-            rate = self._wall_rate if self.state == "printing" and self._wall_rate > 1 else \
-                m.line_rate_hz * self.speed_factor
-            time_left = round((info.last_line - last) / rate, 2)
-        buffered = int(ls.get("buffered", 0) or 0)
-        free = ls.get("free")
-        cap = buffered + int(free) if isinstance(free, (int, np.integer)) else None
-        return {
-            "state": self.state, "job_id": self.job_id,
-            "revolution": n - (info.revolutions.start if info is not None else 0), "revolution_abs": n,
-            "revolutions_total": rev_total, "line": k, "abs_line": math.floor(turns * L),
-            "last_fired": last, "z_mm": round(z, 4), "angle_deg": round(math.degrees(ang), 3),
-            "speed_rps": round(st.velocity_rps, 5) if st is not None else 0.0,
-            "speed_factor": round(self.speed_factor, 3),
-            "buffer_fill": round(buffered / cap, 4) if cap else 0.0, "buffer_lines": buffered,
-            "lookahead_lines": self._lookahead(seg, last if last is not None else -1) if seg else 0,
-            "link": {"retransmits": int(stats.get("retransmits", 0) or 0),
-                     "crc_errors": int(stats.get("crc_errors", 0) or 0),
-                     "bytes_tx": int(stats.get("bytes_tx", 0) or 0), "bytes_rx": int(stats.get("bytes_rx", 0) or 0),
-                     "connected": bool(self.link is not None and getattr(self.link, "connected", True)),
-                     "underruns": int(ls.get("underruns", 0) or 0), "driver_state": ls.get("state")},
-            "drive": {"state": st.state if st is not None else None, "fault": bool(st.fault) if st else False,
-                      "connected": bool(self.drive is not None and self.drive.connected),
-                      "turns": round(turns, 6)},
-            "progress": round(progress, 5), "time_left_s": time_left,
-            "loop_lag_ms": self._lag.snapshot(), "message": self.message,
-            "codec": self.codec, "tile": dict(self.tile_status),
-        }
+        """The printer's status (docs/CONTRACTS.md): :func:`.status.status_of`."""
+        return status_of(self)
 
     def _report(self) -> dict:
-        info, t = self.info, self._totals
-        ls, stats = self._link_status(), self._link_stats()
-        last = self._read_last_fired()
-        first = info.first_line if info is not None else 0
-        fired = 0 if last is None or info is None else max(0, min(last, info.last_line) + 1 - first)
-        under = int(ls.get("underruns", 0) or 0) - int(t["underruns_at_start"] or 0)
-        retx = int(stats.get("retransmits", 0) or 0) - int(t["retransmits_at_start"] or 0)
-        pipe = self._pipe
-        return {"job_id": self.job_id, "revolutions": len(info.revolutions) if info else 0,
-                "first_line": first, "last_line": info.last_line if info else None,
-                "lines_total": info.total_lines if info else 0, "lines_sent": t["lines_sent"],
-                "lines_fired": fired, "last_fired": last, "underruns": max(0, under),
-                "retransmits": max(0, retx), "crc_errors": int(stats.get("crc_errors", 0) or 0),
-                "blocks_sent": t["blocks_sent"], "bytes_sent": t["bytes_sent"], "segments": t["segments"],
-                "speed_changes": t["speed_changes"], "min_speed_factor": round(t["min_speed_factor"], 3),
-                "duration_s": round(t["duration_s"], 3), "streaming_s": round(t["streaming_s"], 3),
-                "loop_lag_ms": self._lag.job_snapshot(), "codec": self.codec,
-                "tile_upload_s": t["tile_upload_s"], "tile_uploaded": t["tile_uploaded"],
-                "worker_cpu_s": round(pipe.worker_cpu_s, 3) if pipe else None}
+        """What the job made so far: :func:`.status.report_of`."""
+        return report_of(self)
 
     # ------------------------------------------------------------------ live pictures
-    LIVE_MIN_PERIOD_S = 0.3
-
     def live_png(self, kind: str, marker: bool = True) -> bytes:
-        """PNG of the revolution being printed: ``"disk"`` (projection disk with the arm at its angle)
-        or ``"strip"`` (flattened, current line marked). Downscaled, cached, at most ~3 renders/s.
-        ``marker=False`` leaves the arm / line marker out (a client that draws its own, smoothly)."""
-        if kind not in ("disk", "strip"):
-            raise ValueError(f"live picture kind must be 'disk' or 'strip', got {kind!r}")
-        now = time.monotonic()
-        key = (kind, bool(marker))
-        hit = self._png_cache.get(key)
-        if hit is not None and now - hit[0] < self.LIVE_MIN_PERIOD_S:
-            return hit[1]
-        from PIL import Image
-        L = self.machine.lines_per_rev
+        """PNG of the revolution being printed (:class:`.pictures.LivePictures`): ``"disk"`` or ``"strip"``;
+        ``marker=False`` leaves the arm / line marker out."""
         st = self.drive.state if self.drive is not None else None
-        turns = st.turns if st is not None else 0.0
-        n = math.floor(turns)
-        pv = self._preview.get(n)
-        if pv is None:
-            pv = np.zeros((min(128, self.machine.num_nozzles), min(720, L)), dtype=np.uint8)
-        top = max(1, self.machine.levels - 1)
-        grey = 255 - (pv.astype(np.uint16) * 255 // top).astype(np.uint8)       # (rows, cols)
-        frac = turns - n
-        if kind == "strip":
-            rgb = np.repeat(grey[:, :, None], 3, axis=2)
-            col = min(rgb.shape[1] - 1, int(frac * rgb.shape[1]))
-            if marker:
-                rgb[:, max(0, col - 1):col + 1] = (220, 30, 30)
-            img = Image.fromarray(rgb, "RGB")
-        else:
-            img = Image.fromarray(self._render_disk(grey, frac if marker else None), "RGB")
-        buf = io.BytesIO()
-        img.save(buf, format="PNG")
-        data = buf.getvalue()
-        self._png_cache[key] = (now, data)
-        return data
-
-    def _render_disk(self, grey: np.ndarray, frac: float | None, size: int = 256) -> np.ndarray:
-        """Projection disk uint8 (size, size, 3) from a preview (rows: outermost first, cols: lines),
-        with the arm drawn at revolution fraction ``frac`` (None: no arm)."""
-        m = self.machine
-        rows, cols = grey.shape
-        key = (rows, cols, size)
-        if self._disk_map is None or self._disk_map[0] != key:
-            R = m.r_max_mm * 1.02
-            c = (np.arange(size) + 0.5) / size * 2 * R - R
-            x, y = np.meshgrid(c, -c)
-            r = np.hypot(x, y)
-            th = (np.arctan2(y, x) - m.phi0_rad) % (2 * np.pi)
-            col = np.minimum((th / (2 * np.pi) * cols).astype(np.int64), cols - 1)
-            edges = np.sort(m.nozzle_radius_mm)
-            j = np.clip(np.searchsorted(edges, r) - 1, 0, m.num_nozzles - 1)
-            row = rows - 1 - np.minimum(j * rows // m.num_nozzles, rows - 1)
-            inside = (r >= m.r_min_mm) & (r <= m.r_max_mm)
-            self._disk_map = (key, row, col, inside, R)
-        _, row, col, inside, R = self._disk_map
-        g = np.where(inside, grey[row, col], 235).astype(np.uint8)
-        rgb = np.repeat(g[:, :, None], 3, axis=2)
-        if frac is None:
-            return rgb
-        a = m.phi0_rad + 2 * np.pi * frac
-        t = np.linspace(m.r_min_mm, m.r_max_mm, size)
-        px = ((t * np.cos(a) + R) / (2 * R) * size).astype(int)
-        py = ((R - t * np.sin(a)) / (2 * R) * size).astype(int)
-        ok = (px >= 0) & (px < size) & (py >= 0) & (py < size)
-        rgb[py[ok], px[ok]] = (220, 30, 30)
-        return rgb
+        return self.pictures.png(kind, st.turns if st is not None else 0.0, marker)
