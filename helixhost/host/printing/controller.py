@@ -1,7 +1,7 @@
 """One print, start to finish: synchronised streaming, pause/resume/abort, journal, recovery.
 
-:class:`PrintController` ties the inkjet driver link (:mod:`helixhost.link`), the lead-screw
-drive (:mod:`helixhost.motion`), the revolution pipeline (:mod:`helixhost.pipeline`, worker
+:class:`PrintController` ties the inkjet driver link (:mod:`helixhost.wire.link`), the lead-screw
+drive (:mod:`helixhost.motion`), the revolution pipeline (:mod:`helixhost.host.pipeline`, worker
 processes that slice, fire and encode revolutions ahead) and the job store together.
 
 A segment of printing (a new job, or a resume from the line after the last one fired):
