@@ -81,8 +81,13 @@ def imports_of(path: Path, name: str, is_pkg: bool) -> list[tuple[int, str]]:
 
 
 def stage_of(mod: str) -> int | None:
+    """Stage of a module; None for a module no stage holds (``helixhost`` itself holds only ``__init__``)."""
+    if mod == "helixhost":
+        return 0
     best = None
     for prefix, stage in STAGES.items():
+        if prefix == "helixhost":
+            continue
         if (mod == prefix or mod.startswith(prefix + ".")) and (best is None or len(prefix) > len(best[0])):
             best = (prefix, stage)
     return None if best is None else best[1]
@@ -98,13 +103,17 @@ def package_modules():
 def test_the_layout_is_what_this_test_knows():
     """Every package folder has a stage; a new folder must be placed in the flow here first."""
     for path, name, is_pkg in package_modules():
-        assert stage_of(name) is not None, f"{path}: {name} has no stage in STAGES; add it where it sits in the flow"
+        assert stage_of(name) is not None, (f"{path.relative_to(ROOT)}: {name} is in no stage of the flow; put it "
+                                            f"in the package of its stage (geometry, datapath, wire, motion, host) "
+                                            f"or, for a new package, add it to STAGES in this test")
 
 
 def test_imports_run_down_the_flow():
     bad = []
     for path, name, is_pkg in package_modules():
         mine = stage_of(name)
+        if mine is None:
+            continue                         # reported by test_the_layout_is_what_this_test_knows
         for line, mod in imports_of(path, name, is_pkg):
             if not mod.startswith("helixhost"):
                 continue
@@ -128,6 +137,8 @@ def test_the_checker_sees_a_wrong_way_import(tmp_path):
     assert got == [(1, "helixhost.host.store"), (2, "helixhost.wire"), (3, "helixhost.geometry.machine"),
                    (4, "helixhost.host"), (5, "helixhost")]
     assert [stage_of(m) for _, m in got] == [5, 3, 1, 5, 0]
+    assert stage_of("helixhost.calibration") is None          # a new top-level module: placed nowhere yet
+    assert stage_of("helixhost.config") == 0 and stage_of("helixhost.host.printing.sync") == 5
 
 
 def test_sim_depends_on_the_specs_only():
