@@ -260,18 +260,54 @@ def volume_iou(fired, mesh, machine: Machine, voxel_mm: float = 0.5, voxel_z_mm:
                                         arc_hi=cell["arc_max"] or 0),
             "voxel_mm": vx, "voxel_z_mm": vz, "subsamples": sub ** 3,
             "printed_voxels": int(printed.sum()), "model_voxels": int(model.sum()), "intersection": inter,
-            "union": union, "drop_cell_mm": cell,
+            "union": union, "drop_cell_mm": cell, "inside_backend": ray_backend(),
             "iou_any_drop_vs_centre": round(a_int / a_uni, 4) if a_uni else 0.0,
             "any_drop_vs_centre": {"printed_voxels": int(any_drop.sum()), "model_voxels": int(centre.sum()),
                                    "intersection": a_int}}
 
 
-def inside_voxels(mesh, lo: np.ndarray, shape, voxel_mm: float, voxel_z_mm: float | None = None) -> np.ndarray:
+def ray_backend() -> str:
+    """The ray backend :func:`inside_voxels` uses here: ``"embree"`` (``embreex``, a declared dependency where
+    it has wheels: x86-64) or ``"rtree"`` (trimesh's ``ray_triangle``, candidate triangles from an ``rtree``
+    index; declared everywhere).  Both gave the same answer at every point of ``bench/bench_inside.py``;
+    embree is ~20x faster on the demo's grid.  Raises :class:`ReportError` when neither imports."""
+    try:
+        from trimesh.ray import ray_pyembree  # noqa: F401
+        import embreex  # noqa: F401
+        return "embree"
+    except ImportError:
+        pass
+    try:
+        import rtree  # noqa: F401
+        return "rtree"
+    except ImportError as e:
+        raise ReportError(f"the report's inside-the-model test (trimesh ray queries) has no backend: neither "
+                          f"embreex nor rtree imports here ({e}); helixhost declares them as dependencies, so "
+                          f"reinstall it (python3 -m pip install -e .) or install rtree "
+                          f"(python3 -m pip install rtree)") from e
+
+
+def ray_intersector(mesh, backend: str | None = None):
+    """A trimesh ray intersector for ``mesh`` on ``backend`` ("embree" or "rtree"; default
+    :func:`ray_backend`), chosen explicitly (not whatever the mesh happened to be built with), so that a
+    missing backend is a clear :class:`ReportError`."""
+    backend = backend or ray_backend()
+    if backend not in ("embree", "rtree"):
+        raise ReportError(f"ray backend {backend!r} is not one of 'embree', 'rtree'")
+    if backend == "embree":
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+    else:
+        from trimesh.ray.ray_triangle import RayMeshIntersector
+    return RayMeshIntersector(mesh)
+
+
+def inside_voxels(mesh, lo: np.ndarray, shape, voxel_mm: float, voxel_z_mm: float | None = None,
+                  backend: str | None = None) -> np.ndarray:
     """bool (shape) grid: voxel (i, j, k) (centre ``(lo + (i, j, k) + 0.5) * (voxel_mm, voxel_mm, voxel_z_mm)``,
     ``voxel_z_mm`` defaults to ``voxel_mm``) inside ``mesh``.
 
     What ``mesh.contains`` answers for every centre, computed with one ray per (x, y) column along +z
-    (trimesh's ray intersector) and the parity of the crossings below each centre: ~shape[2] times
+    (trimesh's ray intersector on ``backend``, see :func:`ray_intersector`) and the parity of the crossings below each centre: ~shape[2] times
     fewer rays than asking ``contains`` point by point."""
     nx, ny, nz = (int(v) for v in shape)
     out = np.zeros((nx, ny, nz), dtype=bool)
@@ -287,7 +323,7 @@ def inside_voxels(mesh, lo: np.ndarray, shape, voxel_mm: float, voxel_z_mm: floa
     z0 = float(mesh.bounds[0][2]) - 1.0
     origins = np.column_stack([cx[cols], cy[cols], np.full(len(cols), z0)])
     dirs = np.tile([0.0, 0.0, 1.0], (len(cols), 1))
-    locs, ray_idx, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=True)
+    locs, ray_idx, _ = ray_intersector(mesh, backend).intersects_location(origins, dirs, multiple_hits=True)
     if not len(locs):
         return out
     # each crossing toggles inside/outside for every centre above it
