@@ -90,3 +90,30 @@ def procs():
 
 
 PYTHON = sys.executable
+
+
+# ------------------------------------------------------------------ tools a test needs (mbpoll, chromium)
+def skip_or_fail(reason: str) -> None:
+    """Skip a test that needs something this machine lacks (``reason``: what, and how to install it); under
+    CI (environment CI=true) fail instead, because .ci/run installs it and a skip there would hide a lost check."""
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"CI=true and {reason}: .ci/run installs it, so here its absence fails the test instead "
+                    f"of skipping it", pytrace=False)
+    pytest.skip(reason)
+
+
+def needs(reason: str | None):
+    """Mark for a test (or ``pytestmark``) that needs an outside tool: ``reason`` says what is missing and how
+    to install it, None when it is there.  Handled by :func:`skip_or_fail` as each test sets up."""
+    return pytest.mark.needs(reason=reason)
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "needs(reason): the test needs an outside tool; skips where it is "
+                                       "missing, fails under CI=true (conftest.skip_or_fail)")
+
+
+def pytest_runtest_setup(item):
+    for mark in item.iter_markers("needs"):
+        if mark.kwargs.get("reason"):
+            skip_or_fail(mark.kwargs["reason"])

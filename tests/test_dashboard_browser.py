@@ -26,13 +26,13 @@ import pytest
 
 from browser_util import (chromium, console_errors, horizontal_overflow, missing_reason, screenshot, text,
                           visible, wait_for)
-from conftest import ProcessGroup, free_port, wait_port
+from conftest import ProcessGroup, free_port, needs, wait_port
 
 ROOT = Path(__file__).resolve().parents[1]
 WEB = ROOT / "helixhost" / "web"
 
 pytestmark = [pytest.mark.browser,
-              pytest.mark.skipif(missing_reason() is not None, reason=missing_reason() or "")]
+              needs(missing_reason())]
 
 PHONE = (390, 844)
 

@@ -10,13 +10,13 @@ import shutil
 
 import pytest
 
+from conftest import needs
 from helixhost.motion import cia402_state
 from helixsim.clock import SimClock
 from helixsim.drive import DriveSim
 
 pytestmark = [pytest.mark.timeout(60),
-              pytest.mark.skipif(shutil.which("mbpoll") is None,
-                                 reason="mbpoll is not installed (Debian: apt-get install mbpoll)")]
+              needs(None if shutil.which("mbpoll") else "mbpoll is not installed (Debian: apt-get install mbpoll)")]
 
 
 async def mbpoll(port, ref, table, *extra):
