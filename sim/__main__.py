@@ -2,7 +2,7 @@
 
     helixhost-sim --modbus-port P [--drive-map NAME] [--time-scale X]
                   [--inkjet-port P | --inkjet-pty] [--record DIR] [--control-port P]
-                  [--buffer-lines N] [--comm-timeout S]
+                  [--buffer-lines N] [--comm-timeout S] [--protocol-version 1.0|1.1]
 
 The DriveSim is the Encoder of the inkjet driver (``helixsim.inkjet.InkjetSim``, when present).
 When everything listens, one JSON line goes to stdout:
@@ -58,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--buffer-lines", type=int, default=None, help="inkjet driver line buffer size")
     p.add_argument("--comm-timeout", type=float, default=1.0,
                    help="drive's Modbus comm watchdog in wall seconds (0 = off); default 1.0")
+    p.add_argument("--protocol-version", choices=["1.0", "1.1"], default=None,
+                   help="the inkjet driver's firmware protocol; 1.0 = no drop tile, codec 1 only (default 1.1)")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -105,6 +107,8 @@ async def run(args) -> int:
                 kw = {"record_dir": args.record}
                 if args.buffer_lines is not None:
                     kw["buffer_lines"] = args.buffer_lines
+                if args.protocol_version is not None:
+                    kw["version"] = tuple(int(x) for x in args.protocol_version.split("."))
                 inkjet = cls(clock, drive, **kw)
                 if args.inkjet_pty:
                     inkjet_url = inkjet.open_pty()

@@ -24,6 +24,10 @@
   kept); a new job id (or the same id with another geometry) starts a fresh record. A line fired a second time
   in the same job is a fault the record makes visible: ``status()["lines_fired_twice"]`` counts such lines
   (the PNG holds the levels of the last firing); a correct host keeps it 0.
+  ``status()["record"]`` is the current job's record, as a test judges a print by it: ``job_id``, ``lines``
+  (distinct lines fired), ``firings`` (line firings, a line fired twice counts twice), ``fired_twice`` (of
+  this job), ``ranges`` (the fired lines as sorted, merged [first, last] ranges; the first 64) and
+  ``ranges_count``. With ``record_dir``, ``close()`` writes ``status()`` to ``record_dir/driver.json``.
 * Protocol 1.1 (``version=(1, 1)``, the default): holds one drop tile (TILE_BEGIN/DATA/END, checked by size and
   CRC-32, up to ``tile_capacity`` packed bytes), reports it in TILE_STATUS after HELLO_REPLY and TILE_END, and
   decodes codec-2 blocks into ``tile[A mod P]`` on the covered nozzles, exactly as ``FiringPlanner`` does.
@@ -216,6 +220,8 @@ class InkjetSim:
         self._revs_on_disk: set[int] = set()     # revolutions of this job with a PNG written (merge into it)
         self._rev_last_write: dict[int, tuple] = {}  # rev -> (threading.Event, [ok]) of its latest PNG write
         self.lines_fired_twice = 0         # lines fired again in the same job (a host fault; must stay 0)
+        self._rec_firings = 0              # line firings in this job's record (repeats counted)
+        self._rec_twice = 0                # of them, lines fired again in this job
         self.pngs_written = []
         self._png_tasks = set()
 
@@ -288,6 +294,7 @@ class InkjetSim:
         self._finish_record()
         if self._png_tasks:
             await asyncio.gather(*self._png_tasks, return_exceptions=True)
+        self._write_status_file()
         if self._conn is not None:
             self._conn.close()
             if isinstance(self._conn, _PtyConn):
@@ -508,6 +515,7 @@ class InkjetSim:
             self._rec_key = key
             self._rec_ranges = []
             self._revs_on_disk = set()
+            self._rec_firings = self._rec_twice = 0
         self.job = c
         self._segs.clear()
         self._buf_lines = self._buf_bytes = 0
@@ -712,8 +720,10 @@ class InkjetSim:
     def _record(self, a: int, lv: np.ndarray):
         last = a + lv.shape[0] - 1
         again = self._mark_fired(a, last)
+        self._rec_firings += lv.shape[0]
         if again:
             self.lines_fired_twice += again
+            self._rec_twice += again
             log.error("job %s: %d of lines %d..%d had fired before in this job (fired twice; the host resumed "
                       "before last_fired + 1)", self.job.job_id if self.job else None, again, a, last)
         if self._fired and self._fired[-1][1] == a - 1:
@@ -812,9 +822,30 @@ class InkjetSim:
                   decoder=dict(self._dec.stats), connected=self._conn is not None,
                   connections=self.connections, errors=[list(e) for e in self.errors_sent[-10:]],
                   expected_seq=self._expected, pngs_written=len(self.pngs_written),
-                  lines_fired_twice=self.lines_fired_twice,
+                  lines_fired_twice=self.lines_fired_twice, record=self.record_summary(),
                   tile=self._tile_status().as_dict(), version=f"{self.version[0]}.{self.version[1]}")
         return st
+
+    def record_summary(self, max_ranges: int = 64) -> dict:
+        """The current job's record (see the module docstring): what this driver fired, each line once or not."""
+        R = self._rec_ranges
+        return {"job_id": self._rec_key[0] if self._rec_key else None,
+                "lines": int(sum(b - a + 1 for a, b in R)), "firings": int(self._rec_firings),
+                "fired_twice": int(self._rec_twice), "ranges": [[int(a), int(b)] for a, b in R[:max_ranges]],
+                "ranges_count": len(R)}
+
+    def _write_status_file(self) -> None:
+        if self.record_dir is None:
+            return
+        import json
+        path = self.record_dir / "driver.json"
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(self.status(), indent=1, default=str))
+            os.replace(tmp, path)
+        except OSError as e:
+            log.error("cannot write %s: %s", path, e)
 
     def fired_ranges(self) -> list[tuple[int, int]]:
         """Fired absolute lines as merged [first, last] ranges, in firing order."""

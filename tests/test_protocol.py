@@ -69,8 +69,13 @@ def test_every_single_bit_error_is_caught_and_decoder_resyncs(frame, data):
     out += dec.feed(good * 700)     # enough bytes to complete any frame a corrupted len asked for
     assert all(m == P.Heartbeat(host_ms=4242) for m in out), out[:3]
     assert len(out) >= 700 + 2      # at most the frame(s) swallowed as a corrupt frame's tail are lost
+    assert dec.stats["bad_messages"] == 0
     if bit >= 16:                    # the sync itself was intact: the bad frame was seen and rejected
-        assert dec.errors >= 1 or dec.stats["bad_messages"] == 0
+        # by the check covering the flipped bit: the header's CRC-16 (sync excluded) or the frame's CRC-32
+        kind = "header_errors" if bit < P.HEADER_LEN * 8 else "crc_errors"
+        assert dec.stats[kind] >= 1, (bit, dec.stats)
+    else:                            # sync broken: its bytes are skipped while hunting for the next sync
+        assert dec.stats["skipped"] >= 1, (bit, dec.stats)
 
 
 @settings(max_examples=200, deadline=None)
@@ -93,10 +98,12 @@ def test_decoder_never_raises_on_garbage_and_split_feeds(junk, step):
     dec = P.FrameDecoder()
     out = []
     for i in range(0, len(stream), step):
-        out += dec.feed(stream[i:i + step])
-    assert [m for m in out if not isinstance(m, P.StopAt)] == [] or all(
-        isinstance(m, (P.Message, P.BadMessage)) for m in out)
-    assert sum(1 for m in out if m == P.StopAt(line=5, seq=1)) >= 400
+        # the parser itself (feed() would swallow its exceptions into a dropped buffer: a bug would hide)
+        dec._feed(stream[i:i + step], out)
+    # random junk cannot pass a CRC-16 header and a CRC-32: nothing but the good frames comes out
+    assert all(m == P.StopAt(line=5, seq=1) for m in out), out[:3]
+    # the frame right after the junk may be eaten as the tail of a junk "frame", none of the 400 after it
+    assert 400 <= len(out) <= 401, len(out)
 
 
 def test_bad_message_for_intact_frame_of_wrong_length():

@@ -113,9 +113,21 @@ def test_api_key_file_and_literal(tmp_path):
 
 
 def test_settings_are_frozen():
+    import dataclasses
     s = Settings.load()
-    with pytest.raises(Exception):
+    port = s.server.port
+    with pytest.raises(dataclasses.FrozenInstanceError, match="cannot assign to field 'port'"):
         s.server.port = 1
+    assert s.server.port == port
+    # every section, and the whole, refuses assignment the same way (frozen dataclasses, not a convention)
+    for f in dataclasses.fields(s):
+        sec = getattr(s, f.name)
+        with pytest.raises(dataclasses.FrozenInstanceError, match=f"cannot assign to field '{f.name}'"):
+            setattr(s, f.name, sec)
+        if dataclasses.is_dataclass(sec):
+            name = dataclasses.fields(sec)[0].name
+            with pytest.raises(dataclasses.FrozenInstanceError, match=f"cannot assign to field '{name}'"):
+                setattr(sec, name, getattr(sec, name))
 
 
 def test_systemd_unit():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import zlib
 
 import numpy as np
 import pytest
@@ -43,7 +44,7 @@ def test_corpus_mesh_agrees_with_trimesh_contains(shared_models, mini, name):
     zmin, zmax = mesh.bounds[:, 2]
     assert revs.start <= math.floor((zmin - mini.z0_mm) / mini.layer_mm) + 1
     assert revs.stop >= math.floor((zmax - mini.z0_mm) / mini.layer_mm)
-    rng = np.random.default_rng(abs(hash(name)) % 2 ** 32)
+    rng = np.random.default_rng(zlib.crc32(name.encode()))      # the same samples in every process
     L, N = mini.lines_per_rev, mini.num_nozzles
     picks = sorted(set(np.linspace(revs.start, revs.stop - 1, 3).astype(int)))
     checked = inside = 0
