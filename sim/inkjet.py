@@ -24,10 +24,12 @@
   kept); a new job id (or the same id with another geometry) starts a fresh record. A line fired a second time
   in the same job is a fault the record makes visible: ``status()["lines_fired_twice"]`` counts such lines
   (the PNG holds the levels of the last firing); a correct host keeps it 0.
-  ``status()["record"]`` is the current job's record, as a test judges a print by it: ``job_id``, ``lines``
+  ``status()["record"]`` is the current job's record, as a test judges a print by it: ``job_id``, ``codec``
+  (of its CONFIGURE), ``lines``
   (distinct lines fired), ``firings`` (line firings, a line fired twice counts twice), ``fired_twice`` (of
   this job), ``ranges`` (the fired lines as sorted, merged [first, last] ranges; the first 64) and
-  ``ranges_count``. With ``record_dir``, ``close()`` writes ``status()`` to ``record_dir/driver.json``.
+  ``ranges_count``. With ``record_dir``, ``close()`` writes ``status()`` to ``record_dir/driver.json``;
+  ``status()["pngs_pending"]`` counts revolution PNGs not yet on disk (written in a thread; 0 = all there).
 * Protocol 1.1 (``version=(1, 1)``, the default): holds one drop tile (TILE_BEGIN/DATA/END, checked by size and
   CRC-32, up to ``tile_capacity`` packed bytes), reports it in TILE_STATUS after HELLO_REPLY and TILE_END, and
   decodes codec-2 blocks into ``tile[A mod P]`` on the covered nozzles, exactly as ``FiringPlanner`` does.
@@ -822,6 +824,7 @@ class InkjetSim:
                   decoder=dict(self._dec.stats), connected=self._conn is not None,
                   connections=self.connections, errors=[list(e) for e in self.errors_sent[-10:]],
                   expected_seq=self._expected, pngs_written=len(self.pngs_written),
+                  pngs_pending=len(self._png_tasks) + len(self._rev_parts),
                   lines_fired_twice=self.lines_fired_twice, record=self.record_summary(),
                   tile=self._tile_status().as_dict(), version=f"{self.version[0]}.{self.version[1]}")
         return st
@@ -829,7 +832,9 @@ class InkjetSim:
     def record_summary(self, max_ranges: int = 64) -> dict:
         """The current job's record (see the module docstring): what this driver fired, each line once or not."""
         R = self._rec_ranges
+        job = self.job if self.job is not None and self._rec_key and self.job.job_id == self._rec_key[0] else None
         return {"job_id": self._rec_key[0] if self._rec_key else None,
+                "codec": int(job.codec) if job is not None else None,
                 "lines": int(sum(b - a + 1 for a, b in R)), "firings": int(self._rec_firings),
                 "fired_twice": int(self._rec_twice), "ranges": [[int(a), int(b)] for a, b in R[:max_ranges]],
                 "ranges_count": len(R)}

@@ -94,11 +94,18 @@ def screenshot(driver, name: str) -> Path:
 
 
 def console_errors(driver) -> list[str]:
-    """SEVERE entries of the page's console log (JS exceptions, failed loads) since the last call."""
+    """SEVERE entries of the page's console log (JS exceptions, failed loads) since the last call.
+
+    Raises RuntimeError when the log cannot be read: an empty list must mean "no errors", never "could
+    not look" (a test asserting ``not console_errors(d)`` would then pass on any page)."""
     try:
-        return [e["message"] for e in driver.get_log("browser") if e.get("level") == "SEVERE"]
-    except Exception:
-        return []
+        entries = driver.get_log("browser")
+    except Exception as e:
+        raise RuntimeError(f"cannot read the browser's console log ({type(e).__name__}: {e}); the driver needs "
+                           f"the capability goog:loggingPrefs = {{'browser': 'ALL'}}") from e
+    if not isinstance(entries, list):
+        raise RuntimeError(f"the browser's console log is a {type(entries).__name__}, not a list of entries")
+    return [e["message"] for e in entries if e.get("level") == "SEVERE"]
 
 
 def text(driver, element_id: str) -> str:

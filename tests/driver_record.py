@@ -65,3 +65,26 @@ def assert_fired_exactly(sim, first_line: int, last_line: int, job_id=None) -> d
         problems.append(f"{rec['lines']} distinct lines in {rec['firings']} firings, expected {want} of each")
     assert not problems, "the driver's own record: " + "; ".join(problems)
     return st
+
+
+def assert_fired_prefix(sim, first_line: int, job_id=None) -> int:
+    """A print stopped part way (pause, abort, e-stop, fault): the current job fired ``first_line`` up to
+    the driver's own ``last_fired``, each line once, nothing after it. Returns that last line."""
+    st = driver_status(sim)
+    last = st["last_fired"]
+    assert last is not None and last >= first_line, f"the driver fired nothing of the job from line {first_line}: {st}"
+    assert_fired_exactly(st, first_line, last, job_id=job_id)
+    return int(last)
+
+
+def wait_record_written(sim, timeout: float = 20.0) -> dict:
+    """Wait until the simulated driver has every revolution PNG it fired on disk (it writes them in a
+    thread, so they may lag the DONE the host saw); returns its status. Call before comparing PNGs."""
+    import time
+    t_end = time.monotonic() + timeout
+    while True:
+        st = driver_status(sim)
+        if st.get("pngs_pending", 0) == 0:
+            return st
+        assert time.monotonic() < t_end, f"the driver still writes {st['pngs_pending']} record PNG(s) after {timeout} s"
+        time.sleep(0.02)

@@ -10,6 +10,7 @@ import trimesh
 from PIL import Image
 
 from conftest import PYTHON
+from driver_record import assert_fired_exactly
 from helixhost import report as R
 from helixhost.machine import Machine
 
@@ -28,10 +29,18 @@ def test_demo_prints_the_propeller_bit_identical(tmp_path):
     mini = Machine.load("helix-mini")
     assert rep["printed_identical"] is True and rep["underruns"] == 0
     assert rep["lines_fired"] == rep["lines_sent"] == rep["revolutions"] * mini.lines_per_rev
-    assert rep["iou"] > 0.75
+    # the figure BENCHMARKS.md states (0.981; the any-drop rule 0.845): the demo is deterministic, so a
+    # change beyond this band is a change of the product (or of the measure) and BENCHMARKS must follow
+    assert rep["iou"] == pytest.approx(0.981, abs=0.005), rep["iou_detail"]
+    assert rep["iou_detail"]["iou_any_drop_vs_centre"] == pytest.approx(0.845, abs=0.01), rep["iou_detail"]
     sliced = sorted((out / "sliced").glob("rev_*.png"))
     printed = sorted((out / "printed").glob("rev_*.png"))
     assert len(sliced) == len(printed) == rep["revolutions"]
+    # the simulated driver's own count (driver.json, written by it as the demo stops it): every line of the
+    # job's revolutions fired exactly once, none twice
+    n0 = int(sliced[0].stem.split("_")[1])
+    L = mini.lines_per_rev
+    assert_fired_exactly(out / "driver.json", n0 * L, (n0 + rep["revolutions"]) * L - 1, job_id=rep["job_id"])
     assert Image.open(out / "printed.png").size[0] >= 400
     m = trimesh.load(out / "model.stl", force="mesh")
     assert m.is_watertight and m.bounds[0][2] >= mini.z0_mm - 1e-6

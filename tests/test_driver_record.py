@@ -65,7 +65,7 @@ async def test_a_clean_print_passes_and_the_record_says_so(rig, tmp_path):
     await _fire(sim, link, enc, clock, 7, 0, 299, stop_at=149)
     await _fire(sim, link, enc, clock, 7, 150, 299)       # resumed exactly at last_fired + 1
     st = assert_fired_exactly(sim, 0, 299, job_id=7)
-    assert st["record"] == {"job_id": 7, "lines": 300, "firings": 300, "fired_twice": 0, "ranges": [[0, 299]],
+    assert st["record"] == {"job_id": 7, "codec": 1, "lines": 300, "firings": 300, "fired_twice": 0, "ranges": [[0, 299]],
                             "ranges_count": 1}
     # the whole-print check refuses a shorter or a longer claim, and another job's id
     with pytest.raises(AssertionError, match=r"fired lines \[\[0, 299\]\].*expected \[\[0, 300\]\]"):
@@ -91,7 +91,7 @@ async def test_a_line_fired_twice_is_counted_and_fails_the_check(rig):
     await _fire(sim, link, enc, clock, 9, 149, 299, lv=lv[149:])     # line 149 again: fired twice
     st = driver_status(sim)
     assert st["lines_fired_twice"] == 1
-    assert st["record"] == {"job_id": 9, "lines": 300, "firings": 301, "fired_twice": 1, "ranges": [[0, 299]],
+    assert st["record"] == {"job_id": 9, "codec": 1, "lines": 300, "firings": 301, "fired_twice": 1, "ranges": [[0, 299]],
                             "ranges_count": 1}
     with pytest.raises(AssertionError, match=r"1 line\(s\) fired twice \(1 in this job\).*301 firings"):
         assert_fired_exactly(sim, 0, 299, job_id=9)

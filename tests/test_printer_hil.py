@@ -15,6 +15,7 @@ import pytest
 from PIL import Image
 
 from conftest import PYTHON, free_port
+from driver_record import assert_fired_exactly, assert_fired_prefix, wait_record_written
 from helixhost.builtin import propeller
 from helixhost.machine import Machine
 from helixhost.printer import PrintController, PrintError
@@ -183,6 +184,8 @@ async def test_whole_print_bit_identical(procs, tmp_path, mini, codec):
         assert store.get_job(job["id"])["state"] == "completed"
         assert rep["underruns"] == 0 and rep["lines_fired"] == rep["lines_total"] > 0
         assert rep["lines_sent"] == rep["lines_total"]
+        assert_fired_exactly(sim, pc.info.first_line, pc.info.last_line, job_id=job["id"])
+        wait_record_written(sim)
         eq = compare_records(tmp_path / "rec", range(pc.info.revolutions.start, pc.info.revolutions.stop))
         assert all(eq.values()), f"printed != sliced for revolutions {[n for n, v in eq.items() if not v]}"
         assert store.journal_read(job["id"]) == pc.info.last_line
@@ -242,6 +245,7 @@ class Rig:
         self.store.close()
 
     def identical(self) -> dict:
+        wait_record_written(self.sim)           # the driver writes its last PNGs in a thread, after DONE
         info = self.pc.info
         return compare_records(self.tmp / "rec", range(info.revolutions.start, info.revolutions.stop),
                                self.watcher.stop())
@@ -268,6 +272,7 @@ async def test_pause_resume_nothing_twice_nothing_skipped(procs, tmp_path, mini,
         # standing still: nothing more fires while paused
         await asyncio.sleep(0.3)
         assert r.pc.status()["last_fired"] == last
+        assert assert_fired_prefix(r.sim, r.pc.info.first_line, job_id=job["id"]) == last
         assert last < r.pc.info.last_line
         with pytest.raises(PrintError, match="nothing to pause"):
             await r.pc.pause()
@@ -278,6 +283,7 @@ async def test_pause_resume_nothing_twice_nothing_skipped(procs, tmp_path, mini,
         assert rep["segments"] == 2 and rep["underruns"] == 0
         assert rep["lines_fired"] == rep["lines_total"]
         assert rep["codec"] == (2 if codec == "auto" else 1)
+        assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
         if codec == "auto":      # the resumed segment found the tile held by the driver: not sent again
             t = r.pc.status()["tile"]
             assert t["uploads"] == 1 and t["skipped"] >= 1, t
@@ -297,11 +303,13 @@ async def test_abort_stops_at_once(procs, tmp_path, mini):
         await asyncio.sleep(0.3)
         s = r.pc.status()
         assert abs(s["speed_rps"]) < 1e-3 and s["last_fired"] == fired < r.pc.info.last_line
+        assert assert_fired_prefix(r.sim, r.pc.info.first_line, job_id=job["id"]) == fired
         # the printer takes the next job after an abort
         job2 = small_job(r.store, tmp_path, mini, height_mm=1.0)
         await r.pc.start_job(job2["id"])
         await wait_state(r.pc, ("idle", "error"), 60)
         assert r.store.get_job(job2["id"])["state"] == "completed", r.pc.message
+        assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job2["id"])
 
 
 async def test_emergency_stop_needs_reset(procs, tmp_path, mini):
@@ -311,6 +319,8 @@ async def test_emergency_stop_needs_reset(procs, tmp_path, mini):
         await wait_line(r.pc, r.pc.info.first_line + 1000)
         await r.pc.emergency_stop()
         assert r.pc.state == "estop"
+        await asyncio.sleep(0.3)
+        assert assert_fired_prefix(r.sim, r.pc.info.first_line, job_id=job["id"]) < r.pc.info.last_line
         job2 = small_job(r.store, tmp_path, mini, height_mm=1.0)
         with pytest.raises(PrintError, match="reset"):
             await r.pc.start_job(job2["id"])
@@ -328,6 +338,7 @@ async def test_drive_fault_stops_the_print_and_says_so(procs, tmp_path, mini):
         j = r.store.get_job(job["id"])
         assert j["state"] == "failed" and "drive" in j["message"].lower() and "fault" in j["message"].lower()
         assert "drive" in r.pc.message
+        assert assert_fired_prefix(r.sim, r.pc.info.first_line, job_id=job["id"]) < r.pc.info.last_line
 
 
 async def test_link_dropped_and_back_resumes_without_loss(procs, tmp_path, mini):
@@ -348,6 +359,7 @@ async def test_link_dropped_and_back_resumes_without_loss(procs, tmp_path, mini)
             await r.pc.resume()
             await wait_state(r.pc, ("idle", "error"), 60)
         assert r.pc.state == "idle", r.pc.message
+        assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
         eq = r.identical()
         assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
 
@@ -364,6 +376,7 @@ async def test_starved_host_slows_the_arm_instead_of_underrunning(procs, tmp_pat
         rep = r.pc.last_report
         assert rep["underruns"] == 0 and rep["segments"] == 1
         assert rep["speed_changes"] >= 1 and rep["min_speed_factor"] < 0.9
+        assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
         eq = r.identical()
         assert all(eq.values())
 
@@ -385,39 +398,47 @@ async def test_abort_while_paused_and_commands_in_wrong_states(procs, tmp_path, 
         await r.pc.abort()
         assert r.store.get_job(job["id"])["state"] == "aborted" and r.pc.state == "idle"
         assert r.pc.status()["last_fired"] == last
+        assert assert_fired_prefix(r.sim, r.pc.info.first_line, job_id=job["id"]) == last
         with pytest.raises(PrintError, match="queued or interrupted"):
             await r.pc.start_job(job["id"])
 
 
-async def test_codec2_refused_on_a_protocol_1_0_driver_and_auto_falls_back(procs, tmp_path, mini):
-    """A 1.0 driver (no codec 2): print.codec 2 refuses the job with what to do, the job stays queued;
-    auto picks codec 1 there."""
-    from helixsim.clock import SimClock
-    from helixsim.inkjet import InkjetSim
-
-    class Still:
-        def turns_at(self, t):
-            return -1.0
-
-    old = InkjetSim(SimClock(1.0), Still(), version=(1, 0))
-    port = await old.serve_tcp("127.0.0.1", 0)
-    sim = Sim(procs, tmp_path / "rec", time_scale=5.0)          # its drive; the old driver above
-    d = sim.settings_dict(tmp_path, codec=2)
-    d["inkjet"]["url"] = f"socket://127.0.0.1:{port}"
+async def test_codec2_refused_on_a_protocol_1_0_driver_and_auto_prints_with_codec_1(procs, tmp_path, mini):
+    """A 1.0 driver (``helixhost-sim --protocol-version 1.0``: no drop tile, no codec 2): print.codec 2
+    refuses the job with what to do and the job stays queued; auto prints it for real with codec 1,
+    exactly, as the driver's own record says."""
+    sim = Sim(procs, tmp_path / "rec", time_scale=10.0, extra=("--protocol-version", "1.0"))
+    st = sim.control(op="status")["inkjet"]
+    assert st["version"] == "1.0" and st["tile"]["tile_state"] == "NONE", st
     store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
-    pc = PrintController(Settings.from_dict(d, source="<test>", base_dir=tmp_path), store, mini)
+    job = small_job(store, tmp_path, mini, height_mm=1.0)
+    pc = PrintController(sim.settings(tmp_path, codec=2), store, mini)
     await pc.start()
     try:
         assert pc.link.info["codecs"] == [1]
-        job = small_job(store, tmp_path, mini, height_mm=1.0)
         with pytest.raises(PrintError, match=r"print\.codec is 2.*update the driver firmware.*auto or 1"):
             await pc.start_job(job["id"])
         assert store.get_job(job["id"])["state"] == "queued" and pc.state == "idle"
-        pc.cfg.codec = "auto"
-        assert pc._resolve_codec() == 1
-        pc.cfg.codec = 1
-        assert pc._resolve_codec() == 1
+    finally:
+        await pc.close()
+    pc = PrintController(sim.settings(tmp_path, codec="auto"), store, mini, record_dir=tmp_path / "rec")
+    q = pc.subscribe()
+    await pc.start()
+    try:
+        await pc.start_job(job["id"])
+        await wait_state(pc, ("idle", "error"), 60)
+        assert pc.state == "idle", pc.message
+        assert store.get_job(job["id"])["state"] == "completed"
+        rep = pc.last_report
+        assert rep["codec"] == 1 and pc.status()["codec"] == 1 and not rep["tile_uploaded"]
+        assert not tile_events(drain(q)) and pc.status()["tile"]["uploads"] == 0
+        st = assert_fired_exactly(sim, pc.info.first_line, pc.info.last_line, job_id=job["id"])
+        # the driver's side: the job was configured with codec 1, no tile was ever offered, nothing refused
+        assert st["record"]["codec"] == 1 and st["tile"]["tile_state"] == "NONE" and st["errors"] == [], st
+        assert rep["underruns"] == 0 and st["underruns"] == 0
+        wait_record_written(sim)
+        eq = compare_records(tmp_path / "rec", range(pc.info.revolutions.start, pc.info.revolutions.stop))
+        assert eq and all(eq.values()), f"printed != sliced for revolutions {[n for n, v in eq.items() if not v]}"
     finally:
         await pc.close()
         store.close()
-        await old.close()

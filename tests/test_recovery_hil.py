@@ -14,6 +14,7 @@ import pytest
 import yaml
 
 from conftest import PYTHON, free_port, wait_port
+from driver_record import assert_fired_exactly, assert_fired_prefix, wait_record_written
 from test_printer_hil import RecordWatcher, Sim, compare_records, small_job, wait_state
 from helixhost.machine import Machine
 from helixhost.printer import PrintController
@@ -108,12 +109,20 @@ def test_kill9_mid_print_and_restart_resumes_exactly(procs, tmp_path):
     # the driver kept its drop tile across the host's death: the new daemon did not upload it again
     pr = api.call("GET", "/api/printer")
     assert pr["codec"] == 2 and pr["tile"]["uploads"] == 0 and pr["tile"]["skipped"] >= 1, pr["tile"]
+    wait_record_written(sim)
     printed = watcher.stop()
     store = JobStore(tmp_path / "data" / "helixhost.db", files_dir=tmp_path / "data" / "files")
     revs = sorted(int(p.stem.split("_")[1]) for p in (rec / "sliced").glob("rev_*.png"))
     assert revs, "nothing recorded as sliced"
     eq = compare_records(rec, revs, printed)
     assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
+    # the driver's own count: up to the kill each line fired once; the restarted daemon resumed at
+    # last_fired + 1 and, in the end, every line of the job fired exactly once
+    rep = next(json.loads(e["message"]) for e in store.events(jid, limit=1000) if e["kind"] == "report")
+    killed_at = s["inkjet"]["last_fired"]
+    assert rep["first_line"] + 2 * L < killed_at < rep["last_line"], (rep, killed_at)
+    assert_fired_exactly(s["inkjet"], rep["first_line"], killed_at, job_id=jid)
+    assert_fired_exactly(sim, rep["first_line"], rep["last_line"], job_id=jid)
     assert s["inkjet"]["state"] in ("HOST_LOST", "UNDERRUN") or s["inkjet"].get("faults"), s
     try:
         rec_events = [e for e in store.events(jid, limit=500) if e["kind"] == "recovery"]
@@ -143,6 +152,8 @@ async def test_unsafe_recovery_stops_and_says_why(procs, tmp_path):
         await wait_state(pc, ("idle", "error"), 60)
         assert store.get_job(job["id"])["state"] == "completed", pc.message
         assert pc.last_report["first_line"] == 0 and pc.last_report["segments"] == 1
+        # this driver fired the rest, from the journal's line + 1, each line once (0..5000 were printed before)
+        assert_fired_exactly(sim, 5001, pc.info.last_line, job_id=job["id"])
     finally:
         await pc.close()
         store.close()
@@ -166,9 +177,11 @@ async def test_restart_while_paused_stays_paused_then_resumes_exactly(procs, tmp
             assert time.monotonic() < t_end and pc.state in ("printing", "starting"), pc.message
             await asyncio.sleep(0.01)
         last = await pc.pause()
+        first = pc.info.first_line
     finally:
         await pc.close()
     assert store.get_job(job["id"])["state"] == "paused"
+    assert assert_fired_prefix(sim, first, job_id=job["id"]) == last
     pc2 = PrintController(sim.settings(tmp_path), store, mini, record_dir=rec)
     await pc2.start()
     try:
@@ -179,6 +192,8 @@ async def test_restart_while_paused_stays_paused_then_resumes_exactly(procs, tmp
         await wait_state(pc2, ("idle", "error"), 60)
         assert store.get_job(job["id"])["state"] == "completed", pc2.message
         info = pc2.info
+        assert_fired_exactly(sim, first, info.last_line, job_id=job["id"])
+        wait_record_written(sim)
         eq = compare_records(rec, range(info.revolutions.start, info.revolutions.stop), watcher.stop())
         assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
     finally:

@@ -172,7 +172,7 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     for sub in ("sliced", "printed"):
         shutil.rmtree(out / sub, ignore_errors=True)
-    for f in ("model.stl", "printed.png", "report.json"):
+    for f in ("model.stl", "printed.png", "report.json", "driver.json"):
         (out / f).unlink(missing_ok=True)
     (out / "machine.yaml").write_text(machine.to_yaml())
     model = propeller(machine)
