@@ -27,6 +27,7 @@ import pytest
 from browser_util import (chromium, console_errors, horizontal_overflow, missing_reason, screenshot, text,
                           visible, wait_for)
 from conftest import ProcessGroup, free_port, wait_port
+from driver_record import assert_fired_prefix
 
 ROOT = Path(__file__).resolve().parents[1]
 WEB = ROOT / "helixhost" / "web"
@@ -160,6 +161,7 @@ class Stack:
                                stdout=subprocess.PIPE, stderr=sim_log, text=True)
         ready_line = self._read_ready(sim)
         ready = json.loads(ready_line)
+        self.control_port = ready.get("control_port") or control
         inkjet_url = ready.get("inkjet_url") or f"socket://127.0.0.1:{inkjet}"
         data = self.tmp / "data"
         data.mkdir()
@@ -211,6 +213,19 @@ class Stack:
                                      headers={"X-Api-Key": key, "Content-Type": "application/json"})
         with urllib.request.urlopen(req, timeout=10) as r:
             return json.loads(r.read() or b"null")
+
+    def control(self, **op) -> dict:
+        """One request on the simulator's control port (the driver's own status: tests/driver_record.py)."""
+        import socket
+        with socket.create_connection(("127.0.0.1", self.control_port), timeout=5) as c:
+            c.sendall((json.dumps(op) + "\n").encode())
+            buf = b""
+            while not buf.endswith(b"\n"):
+                chunk = c.recv(65536)
+                if not chunk:
+                    break
+                buf += chunk
+        return json.loads(buf)
 
     def stop(self):
         self.procs.stop_all()
@@ -367,6 +382,12 @@ def _print_from_the_browser(d, stack, stl, tmp_path):
         screenshot(d, "e2e_aborted")
         errs = console_errors(d)
         assert not [e for e in errs if "Uncaught" in e], errs
+        # the driver's own record: paused, resumed and aborted, every line up to the last fired fired once
+        reports = [json.loads(e["message"]) for e in stack.api("GET", "/api/history?limit=500")["events"]
+                   if e["kind"] == "report" and str(e.get("job_id")) == str(job_id)]
+        assert reports, f"no report of job {job_id} in /api/history"
+        last = assert_fired_prefix(stack, reports[0]["first_line"], job_id=int(job_id))
+        assert last == reports[0]["last_fired"] < reports[0]["last_line"], (last, reports[0])
 
         # log out: back to the login, key forgotten
         d.find_element("id", "btn-logout").click()

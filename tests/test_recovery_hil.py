@@ -123,7 +123,9 @@ def test_kill9_mid_print_and_restart_resumes_exactly(procs, tmp_path):
     assert rep["first_line"] + 2 * L < killed_at < rep["last_line"], (rep, killed_at)
     assert_fired_exactly(s["inkjet"], rep["first_line"], killed_at, job_id=jid)
     assert_fired_exactly(sim, rep["first_line"], rep["last_line"], job_id=jid)
-    assert s["inkjet"]["state"] in ("HOST_LOST", "UNDERRUN") or s["inkjet"].get("faults"), s
+    # with its host gone the driver stopped firing: host-quiet watchdog, or its buffer ran dry first;
+    # either way latched as that fault
+    assert s["inkjet"]["state"] in ("HOST_LOST", "UNDERRUN") and s["inkjet"]["state"] in s["inkjet"]["faults"], s
     try:
         rec_events = [e for e in store.events(jid, limit=500) if e["kind"] == "recovery"]
         assert rec_events and "after a restart" in rec_events[0]["message"]

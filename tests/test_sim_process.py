@@ -125,6 +125,9 @@ def test_sim_rejects_bad_arguments():
     assert r.returncode == 2 and "no-such-drive" in r.stderr and "generic-cia402" in r.stderr
     r = subprocess.run(sim_cmd("--modbus-port", "99999"), capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "0..65535" in r.stderr
+    r = subprocess.run(sim_cmd("--modbus-port", "0", "--protocol-version", "2.0"), capture_output=True, text=True,
+                       timeout=30)
+    assert r.returncode == 2 and "--protocol-version" in r.stderr and "'1.0', '1.1'" in r.stderr
 
 
 async def test_sim_process_with_inkjet(procs):
@@ -133,6 +136,7 @@ async def test_sim_process_with_inkjet(procs):
     assert ready["inkjet_url"].startswith("socket://127.0.0.1:")
     st = await control(ready["control_port"], {"op": "status"})
     assert st["ok"] and st["inkjet"] is not None and st["drive"]["state"] == "switch on disabled"
+    assert st["inkjet"]["version"] == "1.1" and st["inkjet"]["record"]["job_id"] is None
     ans = await control(ready["control_port"], {"op": "inject", "target": "inkjet", "fault": "nonsense"})
     assert ans["ok"] is False and "nonsense" in ans["error"]
     assert (await control(ready["control_port"], {"op": "clear"}))["ok"]
