@@ -174,6 +174,8 @@ async def test_dashboard_open_without_key(h):
         async with s.get("/") as r:
             assert r.status == 200 and "text/html" in r.headers["Content-Type"]
             assert "helixhost" in await r.text()
+        # (aiohttp's client removes '..' before sending: the real attacks go out as raw bytes in
+        # tests/test_api_traversal.py)
         async with s.get("/static/../../../etc/passwd") as r:
             assert r.status == 404
         async with s.get("/static/%2e%2e/%2e%2e/settings.py") as r:

@@ -130,6 +130,7 @@ async def test_no_traversal_leaks_a_byte(site):
             if method == "DELETE" and not target.startswith("/api/"):
                 allowed = allowed | {405}         # the dashboard's files have no DELETE
             assert st in allowed, (method, target, st, body[:400])
+    print(f"\n{n} traversal requests, answers by status: {dict(sorted(statuses.items()))}")
     assert n > 2000 and statuses.get(404, 0) > n // 2, statuses
     # and nothing outside was touched (DELETE /api/files/<traversal> must not reach the file system)
     for p in (site.tmp / "secret.txt", site.tmp / "outside" / "secret.txt"):
