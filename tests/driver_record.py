@@ -67,11 +67,17 @@ def assert_fired_exactly(sim, first_line: int, last_line: int, job_id=None) -> d
     return st
 
 
-def assert_fired_prefix(sim, first_line: int, job_id=None) -> int:
+def assert_fired_prefix(sim, first_line: int, job_id=None, may_be_empty: bool = False) -> int:
     """A print stopped part way (pause, abort, e-stop, fault): the current job fired ``first_line`` up to
-    the driver's own ``last_fired``, each line once, nothing after it. Returns that last line."""
+    the driver's own ``last_fired``, each line once, nothing after it. Returns that last line.
+    ``may_be_empty``: stopped so early that nothing may have fired yet (then ``first_line - 1``)."""
     st = driver_status(sim)
     last = st["last_fired"]
+    rec = st["record"]
+    if may_be_empty and rec["ranges_count"] == 0 and last is not None and last < first_line:
+        assert st["lines_fired_twice"] == 0 and rec["firings"] == 0, st
+        assert job_id is None or rec["job_id"] == wire_job_id(job_id), (rec, job_id)
+        return int(first_line) - 1
     assert last is not None and last >= first_line, f"the driver fired nothing of the job from line {first_line}: {st}"
     assert_fired_exactly(st, first_line, last, job_id=job_id)
     return int(last)

@@ -422,6 +422,14 @@ def test_emergency_stop_and_reset(stack):
         wait_for(lambda: not visible(d, "btn-reset"), what="reset button hidden")
         job_after = stack.api("GET", f"/api/jobs/{job['id']}")["job"]
         assert job_after["state"] in ("aborted", "failed", "interrupted"), job_after
+        # the driver's own record: stopped part way (perhaps before the first line), each line up to its
+        # last fired fired once
+        reports = [json.loads(e["message"]) for e in stack.api("GET", "/api/history?limit=500")["events"]
+                   if e["kind"] == "report" and str(e.get("job_id")) == str(job["id"])]
+        assert reports, f"no report of job {job['id']} in /api/history"
+        last = assert_fired_prefix(stack, reports[0]["first_line"], job_id=job["id"], may_be_empty=True)
+        assert last < reports[0]["last_line"] and last == (reports[0]["last_fired"] if reports[0]["last_fired"]
+                                                            is not None else reports[0]["first_line"] - 1), reports[0]
 
 
 def test_reconnects_after_the_daemon_restarts(stack):

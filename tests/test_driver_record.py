@@ -110,3 +110,19 @@ async def test_a_skipped_line_fails_the_check(rig):
     assert st["lines_fired_twice"] == 0 and st["record"]["ranges"] == [[0, 149], [151, 299]]
     with pytest.raises(AssertionError, match=r"\[\[0, 149\], \[151, 299\]\] \(2 ranges\).*299 distinct lines"):
         assert_fired_exactly(sim, 0, 299, job_id=11)
+
+
+async def test_a_stopped_print_is_a_prefix_or_nothing(rig):
+    sim, link, enc, clock = rig
+    from driver_record import assert_fired_prefix
+    await link.configure(12, N, 2, L, 0, 299)                  # configured, nothing fired yet
+    await link.wait_status(lambda s: s.state == P.State.ACTIVE, 5)
+    with pytest.raises(AssertionError, match="fired nothing of the job from line 0"):
+        assert_fired_prefix(sim, 0, job_id=12)
+    assert assert_fired_prefix(sim, 0, job_id=12, may_be_empty=True) == -1
+    with pytest.raises(AssertionError):
+        assert_fired_prefix(sim, 0, job_id=13, may_be_empty=True)
+    await _fire(sim, link, enc, clock, 12, 0, 299, stop_at=119)
+    assert assert_fired_prefix(sim, 0, job_id=12) == 119
+    with pytest.raises(AssertionError, match=r"expected \[\[1, 119\]\]"):
+        assert_fired_prefix(sim, 1, job_id=12)
