@@ -360,7 +360,12 @@ class Api:
     async def index(self, request):
         f = self.web_dir / "index.html"
         if f.is_file():
-            return web.FileResponse(f, headers={"Cache-Control": "no-cache"})
+            try:
+                f = self._web_file("index.html")    # the same containment rule as every other file
+            except ApiError:
+                log.warning("%s leads out of the dashboard folder %s (symlink?): not served", f, self.web_dir)
+            else:
+                return web.FileResponse(f, headers={"Cache-Control": "no-cache"})
         return web.Response(text=PLACEHOLDER, content_type="text/html")
 
     def _web_file(self, rel: str) -> Path:

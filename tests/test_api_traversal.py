@@ -155,3 +155,14 @@ async def test_an_upload_named_with_a_traversal_stays_in_the_files_folder(site):
     for p in (site.tmp / "secret.txt", site.tmp / "outside" / "secret.txt"):
         assert p.read_bytes() == site.secret + b"\n"
     assert not list(site.tmp.glob("*.stl")) and not list((site.tmp / "outside").glob("*.stl"))
+
+
+async def test_an_index_html_symlinked_out_of_the_folder_is_not_served(site):
+    (site.web / "index.html").unlink()
+    (site.web / "index.html").symlink_to(site.tmp / "outside" / "secret.txt")
+    for target in ("/", "/index.html", "/static/index.html"):
+        st, body = await raw(site.port, target, key=None)
+        assert site.secret not in body, (target, st)
+        assert st in (200, 404), (target, st)
+        if st == 200:                            # "/": the placeholder page, not the file
+            assert target == "/" and b"are not installed" in body, body[-400:]
