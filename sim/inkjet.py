@@ -25,10 +25,9 @@
   in the same job is a fault the record makes visible: ``status()["lines_fired_twice"]`` counts such lines
   (the PNG holds the levels of the last firing); a correct host keeps it 0.
   ``status()["record"]`` is the current job's record, as a test judges a print by it: ``job_id``, ``codec``
-  (of its CONFIGURE), ``lines``
-  (distinct lines fired), ``firings`` (line firings, a line fired twice counts twice), ``fired_twice`` (of
-  this job), ``ranges`` (the fired lines as sorted, merged [first, last] ranges; the first 64) and
-  ``ranges_count``. With ``record_dir``, ``close()`` writes ``status()`` to ``record_dir/driver.json``;
+  (of its CONFIGURE), ``lines`` (distinct lines fired), ``firings`` (line firings, a line fired twice counts
+  twice), ``fired_twice`` (of this job), ``ranges`` (the fired lines as sorted, merged [first, last] ranges;
+  the first 64) and ``ranges_count``. With ``record_dir``, ``close()`` writes ``status()`` to ``record_dir/driver.json``;
   ``status()["pngs_pending"]`` counts revolution PNGs not yet on disk (written in a thread; 0 = all there).
 * Protocol 1.1 (``version=(1, 1)``, the default): holds one drop tile (TILE_BEGIN/DATA/END, checked by size and
   CRC-32, up to ``tile_capacity`` packed bytes), reports it in TILE_STATUS after HELLO_REPLY and TILE_END, and

@@ -10,7 +10,7 @@ error), and writes into DIR:
 - ``sliced/rev_NNNNN.png``: the drop levels the host sent; ``printed/rev_NNNNN.png``: what the
   simulated driver fired (same format);
 - ``printed.png``: an oblique 3-D picture of the fired drops;
-- ``driver.json``: the simulated driver's own status as it stopped (its ``record``: lines fired, each once?);
+- ``driver.json``: the simulated driver's own status as it stopped (its ``record``: which lines it fired, how often);
 - ``report.json``: revolutions, lines_sent, lines_fired, underruns, retransmits, printed_identical,
   iou (0.5 mm voxels, printed and model by the same sub-sample rule: ``report.volume_iou``; the
   method and the earlier any-drop figure in ``iou_detail``), duration_s, time_scale, ...
