@@ -57,6 +57,13 @@ def start_daemon(procs, cfg: Path, port: int, log: Path):
     return p
 
 
+def _killpg(pgid: int) -> None:
+    try:
+        os.killpg(pgid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+
+
 def wait_job(api: Api, jid, states, timeout=60.0, proc=None) -> dict:
     t_end = time.monotonic() + timeout
     while True:
@@ -70,7 +77,7 @@ def wait_job(api: Api, jid, states, timeout=60.0, proc=None) -> dict:
 
 
 @pytest.mark.slow
-def test_kill9_mid_print_and_restart_resumes_exactly(procs, tmp_path):
+def test_kill9_mid_print_and_restart_resumes_exactly(procs, tmp_path, request):
     mini = Machine.load("helix-mini")
     rec = tmp_path / "rec"
     sim = Sim(procs, rec, time_scale=4.0)
@@ -101,6 +108,9 @@ def test_kill9_mid_print_and_restart_resumes_exactly(procs, tmp_path):
         time.sleep(0.02)
     os.kill(daemon.pid, signal.SIGKILL)
     daemon.wait(10)
+    # its pipeline workers (in its process group) outlive a kill -9 of the daemon alone, as they would
+    # outside systemd: stop them when the test ends (procs only signals groups whose leader still runs)
+    request.addfinalizer(lambda: _killpg(daemon.pid))
     time.sleep(2.0)             # the driver notices the host is gone, the drive's watchdog quick-stops
     s = sim.control(op="status")
     daemon2 = start_daemon(procs, cfg, port, tmp_path / "daemon2.log")
