@@ -10,6 +10,7 @@ error), and writes into DIR:
 - ``sliced/rev_NNNNN.png``: the drop levels the host sent; ``printed/rev_NNNNN.png``: what the
   simulated driver fired (same format);
 - ``printed.png``: an oblique 3-D picture of the fired drops;
+- ``driver.json``: the simulated driver's own status as it stopped (its ``record``: which lines it fired, how often);
 - ``report.json``: revolutions, lines_sent, lines_fired, underruns, retransmits, printed_identical,
   iou (0.5 mm voxels, printed and model by the same sub-sample rule: ``report.volume_iou``; the
   method and the earlier any-drop figure in ``iou_detail``), duration_s, time_scale, ...
@@ -172,7 +173,7 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     for sub in ("sliced", "printed"):
         shutil.rmtree(out / sub, ignore_errors=True)
-    for f in ("model.stl", "printed.png", "report.json"):
+    for f in ("model.stl", "printed.png", "report.json", "driver.json"):
         (out / f).unlink(missing_ok=True)
     (out / "machine.yaml").write_text(machine.to_yaml())
     model = propeller(machine)
