@@ -21,13 +21,16 @@ frame:
   - name: flags
     type: u8
     offset: 3
-    doc: bit0 SEQUENCED; others 0
+    doc: bit0 SEQUENCED (1 for Configure, LineBlock, StopAt, TileBegin, TileData, TileEnd); bits 1-7 zero (else a bad
+      message)
   - name: seq
     type: u16
     offset: 4
+    doc: sequenced frames only; 0 on the others (ignored by the receiver, not an error); the driver expects 0 at power-up
   - name: ack
     type: u16
     offset: 6
+    doc: driver->host next expected seq; host->driver 0 (ignored)
   - name: len
     type: u16
     offset: 8
@@ -37,6 +40,11 @@ frame:
     offset: 10
     doc: crc32(frame[2:10]) & 0xFFFF
   payload_offset: 12
+  receiver: 'candidate at A5 5A: hcrc wrong -> header_errors; else len > max -> too_long; else crc wrong -> crc_errors;
+    a rejected candidate drops its A5 (skipped += 1) and the search restarts at the next byte; bytes before a candidate
+    count as skipped'
+  reserved: host->driver reserved fields and bits must be 0 (else Error BAD_MESSAGE, not executed); the host ignores
+    reserved fields of driver frames
   trailer:
     name: crc
     type: u32
@@ -100,7 +108,8 @@ messages:
   - name: nonce
     type: u32
     offset: 4
-  doc: start/restart a session; driver answers HelloReply (never resets the sequence)
+  doc: start/restart a session; driver answers HelloReply (never resets the sequence); max_payload >= 64 = the largest
+    payload the driver may send to this host (Error text and firmware name are cut to fit); less is a bad message
 - id: '0x02'
   name: Configure
   direction: host->driver
@@ -197,7 +206,9 @@ messages:
   - name: reserved
     type: u16
     offset: 6
-  doc: 'act at once: stop firing, flush, state ABORTED; discard sequenced frames with seq before through_seq'
+  doc: 'act at once: stop firing, flush, state ABORTED; sequenced frames with expected <= seq < through_seq (exclusive:
+    the host''s next unused seq) are acked in order but not executed, expected does not jump; job_id 0 = any job, another
+    job_id than the configured job: Error NO_JOB, nothing changes'
 - id: '0x06'
   name: Heartbeat
   direction: host->driver

@@ -128,6 +128,8 @@ class Message:
         if len(payload) < n:
             raise ProtocolError(f"{cls.__name__}: payload is {len(payload)} bytes, must be at least {n}")
         vals = dict(zip(cls.FIELDS, cls.FMT.unpack_from(payload, 0)))
+        if cls.TYPE < 0x80 and vals.get("reserved"):     # PROTOCOL.md 4: the driver refuses non-zero reserved
+            raise ProtocolError(f"{cls.__name__}: reserved field is {vals['reserved']:#x}, must be 0")
         if cls.TEXT is not None:
             tail = bytes(payload[n:])
             vals[cls.TEXT] = tail.decode("utf-8", "replace") if cls._text_is_str() else tail
@@ -196,6 +198,8 @@ class Configure(Message):
         if len(payload) not in (n, n + e):
             raise ProtocolError(f"Configure: payload is {len(payload)} bytes, must be {n} (1.0) or {n + e} (1.1)")
         vals = dict(zip(cls.FIELDS, cls.FMT.unpack_from(payload, 0)))
+        if vals["reserved"]:                              # PROTOCOL.md 4: reserved byte 19 must be zero
+            raise ProtocolError(f"Configure: reserved byte 19 is {vals['reserved']:#x}, must be 0")
         if len(payload) == n + e:
             if any(payload[n + 1:n + 4]):
                 raise ProtocolError("Configure: extension bytes 21..23 must be zero")
@@ -966,6 +970,8 @@ def decode_line_block(block_payload, nozzles: int, bits_per_pixel: int) -> np.nd
                             f"{nozzles} nozzles at {bpp} bpp")
     if codec != CODEC_DRLE:
         raise ProtocolError(f"line block at line {first}: unknown codec {codec} (this decoder knows {CODEC_DRLE})")
+    if count == 0:
+        raise ProtocolError(f"line block at line {first}: count is 0 (a block holds at least one line)")
     W = line_bytes(nozzles, bpp)
     out = np.zeros((count, W), np.uint8)
     cur = bytearray(W)
@@ -1300,6 +1306,8 @@ def decode_run_block(block_payload, nozzles: int, bits_per_pixel: int):
                             f"{nozzles} nozzles at {bpp} bpp")
     if codec != CODEC_TILE:
         raise ProtocolError(f"line block at line {first}: codec {codec}, this decoder takes codec {CODEC_TILE}")
+    if count == 0:
+        raise ProtocolError(f"line block at line {first}: count is 0 (a block holds at least one line)")
     what = f"line block at line {first}"
     pos, end = BLOCK_HEADER_LEN, len(data)
     offs = [0]

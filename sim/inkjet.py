@@ -54,6 +54,15 @@ log = logging.getLogger("helixsim.inkjet")
 FAULTS = ("drop_link", "corrupt", "stall", "mute")
 FIRMWARE = "helixsim-inkjet 1.1"
 SEQ_MOD = 1 << 16
+MIN_HOST_PAYLOAD = 64              # PROTOCOL.md 4: a host must take at least a STATUS (52 bytes)
+
+
+def _cut_utf8(text: str, nbytes: int) -> str:
+    """``text`` cut to at most ``nbytes`` UTF-8 bytes at a character boundary."""
+    b = text.encode("utf-8", "replace")
+    if len(b) <= nbytes:
+        return text
+    return b[:max(0, nbytes)].decode("utf-8", "ignore")
 
 
 class _TcpConn(asyncio.Protocol):
@@ -178,7 +187,8 @@ class InkjetSim:
         self._tx_pending_status = False
         self._last_status_wall = 0.0
         self._last_host_wall = None
-        self._expected = 0
+        self._expected = 0                 # PROTOCOL.md 3: 0 at power-up, never reset
+        self._host_max_payload = P.MAX_PAYLOAD   # the last HELLO's max_payload: no frame we send is longer
         self._discard_before = None
         self._nak = False
         # faults
@@ -391,7 +401,8 @@ class InkjetSim:
         typ = getattr(msg, "TYPE", getattr(msg, "type_id", 0))
         self.errors_sent.append((P.ErrorCode.NAMES.get(code, code), text))
         log.info("error %s: %s", P.ErrorCode.NAMES.get(code, code), text)
-        self._send(P.Error(code=code, ref_seq=seq & 0xFFFF, ref_type=typ & 0xFF, text=text[:200]))
+        room = max(0, min(200, self._host_max_payload - P.Error.FMT.size))
+        self._send(P.Error(code=code, ref_seq=seq & 0xFFFF, ref_type=typ & 0xFF, text=_cut_utf8(text, room)))
 
     def _handle(self, msg, now_w: float) -> bool:
         """One decoded frame; returns True when it was sequenced (an ack is due now)."""
@@ -417,12 +428,18 @@ class InkjetSim:
             self._error(P.ErrorCode.BAD_MESSAGE, msg, msg.reason)
             return bool(sequenced)
         if isinstance(msg, P.Hello):
+            if msg.max_payload < MIN_HOST_PAYLOAD:
+                self._error(P.ErrorCode.BAD_MESSAGE, msg, f"Hello: max_payload {msg.max_payload} is less than "
+                                                          f"{MIN_HOST_PAYLOAD} (a STATUS must fit)")
+                return False
+            self._host_max_payload = msg.max_payload
             v11 = self.version >= (1, 1)
             self._send(P.HelloReply(version_major=self.version[0], version_minor=self.version[1],
                                     max_payload=self.max_payload, buffer_lines=self.buffer_lines,
                                     buffer_bytes=self.buffer_bytes, max_nozzles=self.max_nozzles,
                                     codec_mask=0b110 if v11 else 0, nonce=msg.nonce, next_seq=self._expected,
-                                    firmware=FIRMWARE if v11 else "helixsim-inkjet 1.0"))
+                                    firmware=_cut_utf8(FIRMWARE if v11 else "helixsim-inkjet 1.0",
+                                                       msg.max_payload - P.HelloReply.FMT.size)))
             if v11 and msg.version_minor >= 1 and msg.version_major == self.version[0]:
                 self._send(self._tile_status())
             if msg.version_major != P.VERSION[0]:
@@ -459,6 +476,11 @@ class InkjetSim:
         return bool(sequenced)
 
     def _abort(self, msg):
+        if msg.job_id and (self.job is None or msg.job_id != self.job.job_id):
+            # PROTOCOL.md 4: an ABORT naming another job (a late copy) changes nothing
+            self._error(P.ErrorCode.NO_JOB, msg, f"ABORT of job {msg.job_id}, but the configured job is "
+                                                 f"{self.job.job_id if self.job else 'none'}: nothing aborted")
+            return
         self._finish_record()
         self._flush()
         if self.job is not None:

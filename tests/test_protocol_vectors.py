@@ -72,8 +72,9 @@ def test_vector_decode_encode(v):
 @pytest.mark.parametrize("c", LINES, ids=lambda c: c["name"])
 def test_line_vectors(c):
     lv = np.array(c["levels"], np.uint8)
-    blocks = P.encode_line_blocks(c["first_line"], lv, c["bits_per_pixel"])
-    assert len(blocks) == 1 and blocks[0].payload.hex() == c["payload_hex"]
+    if c.get("encoded_by_host", True):
+        blocks = P.encode_line_blocks(c["first_line"], lv, c["bits_per_pixel"])
+        assert len(blocks) == 1 and blocks[0].payload.hex() == c["payload_hex"]
     dec = P.decode_line_block(bytes.fromhex(c["payload_hex"]), c["nozzles"], c["bits_per_pixel"])
     assert (dec == lv).all()
 
@@ -86,8 +87,7 @@ def test_bad_frame_vectors(s):
     for m, e in zip(out, s["expect"]):
         for k, val in e["fields"].items():
             assert getattr(m, k) == val
-    for k, n in s["stats"].items():
-        assert dec.stats[k] == n, k
+    assert dec.stats == s["stats"]           # every counter, as PROTOCOL.md section 2 defines them
 
 
 async def test_simulated_driver_answers_the_vectors(tmp_path):
