@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--buffer-lines", type=int, default=None, help="inkjet driver line buffer size")
     p.add_argument("--comm-timeout", type=float, default=1.0,
                    help="drive's Modbus comm watchdog in wall seconds (0 = off); default 1.0")
+    p.add_argument("--break", dest="breaks", action="append", default=[], metavar="NAME",
+                   help="test switch: break ONE behaviour of the inkjet driver (repeatable); names: "
+                        "see helixsim.inkjet.BREAKS (e.g. nak, host_lost, credits)")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -103,9 +106,15 @@ async def run(args) -> int:
                       file=sys.stderr)
             else:
                 kw = {"record_dir": args.record}
+                if args.breaks:
+                    kw["breaks"] = tuple(args.breaks)
                 if args.buffer_lines is not None:
                     kw["buffer_lines"] = args.buffer_lines
-                inkjet = cls(clock, drive, **kw)
+                try:
+                    inkjet = cls(clock, drive, **kw)
+                except ValueError as e:
+                    print(f"helixhost-sim: {e}", file=sys.stderr)
+                    return 2
                 if args.inkjet_pty:
                     inkjet_url = inkjet.open_pty()
                     if inspect.isawaitable(inkjet_url):
@@ -123,7 +132,7 @@ async def run(args) -> int:
             closers.append(ctl.close)
         print(json.dumps({"ready": True, "modbus_port": modbus_port, "inkjet_url": inkjet_url,
                           "control_port": control_port, "pid": os.getpid(), "drive_map": drive.map.name,
-                          "time_scale": clock.time_scale}), flush=True)
+                          "time_scale": clock.time_scale, "breaks": sorted(args.breaks)}), flush=True)
         await stop.wait()
     finally:
         for c in reversed(closers):

@@ -54,6 +54,26 @@ log = logging.getLogger("helixsim.inkjet")
 FAULTS = ("drop_link", "corrupt", "stall", "mute")
 FIRMWARE = "helixsim-inkjet 1.1"
 SEQ_MOD = 1 << 16
+#: test switches (``--break NAME``): each breaks ONE behaviour of the spec, so that the conformance suite
+#: (``helixhost check-driver``) can be shown to catch it and to name the right section
+BREAKS = {
+    "hello_nonce": "HELLO_REPLY echoes a wrong nonce (section 4)",
+    "version": "no ERROR VERSION for another major version (section 9)",
+    "status_period": "STATUS every 200 ms instead of 50 ms (section 3, Ack)",
+    "bad_crc_count": "frames with a bad CRC are not counted in STATUS crc_errors (section 2)",
+    "oversize": "a header with len > max_payload is not rejected: the receiver waits for the frame (section 2)",
+    "bad_block": "undecodable LINES are dropped silently: no ERROR BAD_BLOCK, no fault (section 6)",
+    "bad_config": "CONFIGURE with lines_per_rev 0 is taken (section 5)",
+    "tile_crc": "TILE_END does not check the CRC-32 (section 4)",
+    "credits": "a block with dropped leading lines is charged only its kept share of bytes (section 3, Credits)",
+    "nak": "a frame after a gap gives no NAK flag (section 3)",
+    "abort_discard": "ABORT ignores through_seq: frames sent before it are executed (section 4)",
+    "stop_at": "STOP_AT is not clamped to last_line (section 5)",
+    "heartbeat": "HEARTBEAT does not count as host activity (section 3)",
+    "host_lost": "no host-quiet watchdog: never HOST_LOST (section 3)",
+    "firing": "the last line of a job never fires, so the job never gets DONE (section 5)",
+    "codec2": "every codec-2 block is refused with BAD_BLOCK (section 6b)",
+}
 MIN_HOST_PAYLOAD = 64              # PROTOCOL.md 4: a host must take at least a STATUS (52 bytes)
 
 
@@ -152,12 +172,19 @@ class InkjetSim:
                  buffer_bytes: int = 8 << 20, baudrate: int = 3_000_000, max_nozzles: int = 65535,
                  host_timeout_s: float = 1.0, status_interval_s: float = 0.05, poll_s: float = 0.001,
                  keep_levels: bool | None = None, max_payload: int = P.MAX_PAYLOAD,
-                 version: tuple[int, int] = P.VERSION, tile_capacity: int = 32 << 20):
+                 version: tuple[int, int] = P.VERSION, tile_capacity: int = 32 << 20, breaks=()):
         if buffer_lines < 1 or buffer_bytes < P.MAX_PAYLOAD:
             raise ValueError(f"buffer_lines must be >= 1 and buffer_bytes >= {P.MAX_PAYLOAD} (one frame), "
                              f"got {buffer_lines}, {buffer_bytes}")
         if baudrate <= 0:
             raise ValueError(f"baudrate must be > 0, got {baudrate}")
+        unknown = set(breaks) - set(BREAKS)
+        if unknown:
+            raise ValueError(f"unknown --break {', '.join(sorted(unknown))}; known: {', '.join(BREAKS)}")
+        self.breaks = frozenset(breaks)
+        if "status_period" in self.breaks:
+            status_interval_s = 0.2
+        self._dec_max = 0xFFFF if "oversize" in self.breaks else int(max_payload)   # broken: never too_long
         self.clock, self.encoder = clock, encoder
         self.record_dir = Path(record_dir) if record_dir else None
         self.buffer_lines, self.buffer_bytes = int(buffer_lines), int(buffer_bytes)
@@ -176,7 +203,7 @@ class InkjetSim:
         self.tiles_loaded = 0
         self.keep_levels = (self.record_dir is not None) if keep_levels is None else bool(keep_levels)
         self._t_boot = time.monotonic()
-        self._dec = P.FrameDecoder(max_payload=self.max_payload)
+        self._dec = P.FrameDecoder(max_payload=self._dec_max)
         self._conn = None
         self._server = None
         self._task = None
@@ -257,7 +284,7 @@ class InkjetSim:
         self._conn = conn
         self.connections += 1
         self._rx.clear()
-        self._dec = P.FrameDecoder(max_payload=self.max_payload)
+        self._dec = P.FrameDecoder(max_payload=self._dec_max)
         if old is not None and old is not conn:
             old.close()
 
@@ -381,7 +408,8 @@ class InkjetSim:
             if self._conn is not None and self._conn.paused and len(self._rx) < 64 * 1024:
                 self._conn.resume()
         self._fire(now_s)
-        if (self._last_host_wall is not None and now_w - self._last_host_wall > self.host_timeout_s
+        if ("host_lost" not in self.breaks and self._last_host_wall is not None
+                and now_w - self._last_host_wall > self.host_timeout_s
                 and self.state in (P.State.ACTIVE, P.State.STOPPED)):
             self.state = P.State.HOST_LOST
             self.faults |= P.Fault.HOST_LOST
@@ -406,7 +434,8 @@ class InkjetSim:
 
     def _handle(self, msg, now_w: float) -> bool:
         """One decoded frame; returns True when it was sequenced (an ack is due now)."""
-        self._last_host_wall = now_w
+        if not (isinstance(msg, P.Heartbeat) and "heartbeat" in self.breaks):
+            self._last_host_wall = now_w
         self.frames_rx += 1
         sequenced = (isinstance(msg, P.BadMessage) and msg.flags & P.FLAG_SEQUENCED) or \
                     (isinstance(msg, P.Message) and msg.SEQUENCED)
@@ -415,7 +444,7 @@ class InkjetSim:
             if d != 0:
                 if d > SEQ_MOD // 2:
                     return True                     # duplicate of a frame already taken: ack again
-                self._nak = True                    # a gap: something was lost; NAK = this duplicate ack
+                self._nak = "nak" not in self.breaks   # a gap: something was lost; NAK = this duplicate ack
                 return True
             self._expected = (self._expected + 1) % SEQ_MOD
             if self._discard_before is not None:
@@ -437,12 +466,13 @@ class InkjetSim:
             self._send(P.HelloReply(version_major=self.version[0], version_minor=self.version[1],
                                     max_payload=self.max_payload, buffer_lines=self.buffer_lines,
                                     buffer_bytes=self.buffer_bytes, max_nozzles=self.max_nozzles,
-                                    codec_mask=0b110 if v11 else 0, nonce=msg.nonce, next_seq=self._expected,
+                                    codec_mask=0b110 if v11 else 0,
+                                    nonce=msg.nonce ^ ("hello_nonce" in self.breaks), next_seq=self._expected,
                                     firmware=_cut_utf8(FIRMWARE if v11 else "helixsim-inkjet 1.0",
                                                        msg.max_payload - P.HelloReply.FMT.size)))
             if v11 and msg.version_minor >= 1 and msg.version_major == self.version[0]:
                 self._send(self._tile_status())
-            if msg.version_major != P.VERSION[0]:
+            if msg.version_major != P.VERSION[0] and "version" not in self.breaks:
                 self._error(P.ErrorCode.VERSION, msg, f"protocol {msg.version_major}.{msg.version_minor} not "
                                                       f"supported; this driver speaks {P.VERSION[0]}.x")
             self._tx_pending_status = True
@@ -468,7 +498,7 @@ class InkjetSim:
             if self.job is None or self.state == P.State.ABORTED:
                 self._error(P.ErrorCode.NO_JOB, msg, "STOP_AT with no job configured")
             else:
-                self.stop_line = min(int(msg.line), self.job.last_line)
+                self.stop_line = int(msg.line) if "stop_at" in self.breaks else min(int(msg.line), self.job.last_line)
                 if self.next_line > self.stop_line and self.state == P.State.ACTIVE:
                     self.state = P.State.STOPPED
         elif isinstance(msg, P.Message):
@@ -488,6 +518,8 @@ class InkjetSim:
         # frames sent before the abort and not yet taken (seq in [expected, through_seq)) are acked, not run
         pending = (msg.through_seq - self._expected) % SEQ_MOD
         self._discard_before = msg.through_seq if 0 < pending < SEQ_MOD // 2 else None
+        if "abort_discard" in self.breaks:
+            self._discard_before = None
         self._tx_pending_status = True
 
     def _flush(self):
@@ -502,7 +534,7 @@ class InkjetSim:
             why = f"nozzles {c.nozzles} out of range 1..{self.max_nozzles}"
         elif c.bits_per_pixel not in (1, 2, 4):
             why = f"bits_per_pixel {c.bits_per_pixel} not 1, 2 or 4"
-        elif c.lines_per_rev < 1:
+        elif c.lines_per_rev < 1 and "bad_config" not in self.breaks:
             why = "lines_per_rev must be >= 1"
         elif c.last_line < c.first_line:
             why = f"last_line {c.last_line} < first_line {c.first_line}"
@@ -550,9 +582,13 @@ class InkjetSim:
             if b.codec == P.CODEC_TILE and job.codec != P.CODEC_TILE:
                 raise P.ProtocolError(f"line block at line {b.first_line} is codec 2, the job was configured for "
                                       f"codec {job.codec} (CONFIGURE with codec 2 and the tile id)")
+            if b.codec == P.CODEC_TILE and "codec2" in self.breaks:
+                raise P.ProtocolError("codec 2 broken by --break codec2")
             lv = P.decode_block(b.payload, job.nozzles, job.bits_per_pixel,
                                 self.tile if job.codec == P.CODEC_TILE else None)
         except P.ProtocolError as e:
+            if "bad_block" in self.breaks:
+                return
             self.faults |= P.Fault.BAD_DATA
             self._error(P.ErrorCode.BAD_BLOCK, b, str(e))
             return
@@ -576,9 +612,12 @@ class InkjetSim:
                                                 f"the free {self.buffer_lines - self._buf_lines} lines / "
                                                 f"{self.buffer_bytes - self._buf_bytes} bytes")
             return
-        self._segs.append([self.buffered_end, lv, b.nbytes])
+        charge = b.nbytes
+        if skip > 0 and "credits" in self.breaks:
+            charge = b.nbytes * lv.shape[0] // b.count
+        self._segs.append([self.buffered_end, lv, charge])
         self._buf_lines += lv.shape[0]
-        self._buf_bytes += b.nbytes
+        self._buf_bytes += charge
         self.buffered_end += lv.shape[0]
 
     # ------------------------------------------------------------------ drop tile (1.1)
@@ -641,7 +680,7 @@ class InkjetSim:
         why = None
         if ld["received"] != b.total_bytes:
             why = f"{ld['received']} of {b.total_bytes} bytes received"
-        elif zlib.crc32(ld["buf"]) != b.crc:
+        elif zlib.crc32(ld["buf"]) != b.crc and "tile_crc" not in self.breaks:
             why = f"CRC-32 {zlib.crc32(ld['buf']):#010x} does not match TILE_BEGIN's {b.crc:#010x}"
         else:
             try:
@@ -670,7 +709,7 @@ class InkjetSim:
         nl = self.next_line
         if not (lo <= nl <= hi):
             return                                  # the head line was not crossed (behind us, or ahead)
-        limit = min(hi, self.stop_line, job.last_line)
+        limit = min(hi, self.stop_line, job.last_line - ("firing" in self.breaks))
         upto = min(limit, self.buffered_end - 1)
         if upto >= nl:
             self._emit(nl, upto)
@@ -823,8 +862,13 @@ class InkjetSim:
                         encoder_line=max(min(self.enc_line, 2 ** 31 - 1), -2 ** 31),
                         free_lines=self.buffer_lines - self._buf_lines,
                         free_bytes=self.buffer_bytes - self._buf_bytes, underruns=self.underruns & 0xFFFFFFFF,
-                        lines_fired=self.lines_fired & 0xFFFFFFFF, crc_errors=self._dec.errors & 0xFFFFFFFF,
+                        lines_fired=self.lines_fired & 0xFFFFFFFF, crc_errors=self._crc_errors() & 0xFFFFFFFF,
                         uptime_ms=int((time.monotonic() - self._t_boot) * 1000) & 0xFFFFFFFF)
+
+    def _crc_errors(self) -> int:
+        if "bad_crc_count" in self.breaks:
+            return self._dec.stats["header_errors"] + self._dec.stats["too_long"]
+        return self._dec.errors
 
     def status(self) -> dict:
         """JSON-able snapshot of the board."""

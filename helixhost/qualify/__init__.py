@@ -1,0 +1,2 @@
+"""Hardware qualification: ``helixhost check-driver URL`` (an inkjet driver board against
+``firmware_protocol/PROTOCOL.md``, :mod:`helixhost.qualify.driver`)."""
