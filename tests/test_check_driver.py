@@ -43,8 +43,8 @@ def sim_cmd(*args):
     return ([exe] if exe else [sys.executable, "-m", "helixsim"]) + list(args)
 
 
-def start_sim(procs, *args):
-    p = procs.start(sim_cmd("--modbus-port", "0", "--inkjet-port", "0", "--control-port", "0", *args),
+def start_sim(procs, *args, inkjet=("--inkjet-port", "0")):
+    p = procs.start(sim_cmd("--modbus-port", "0", *inkjet, "--control-port", "0", *args),
                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     line = p.stdout.readline()
     assert line, "helixhost-sim printed no ready line"
@@ -82,6 +82,15 @@ async def test_healthy_sim_passes_everything(procs):
     fired = after["lines_fired"] - before["lines_fired"]
     assert fired >= 600 + 600 + 200 + 300, fired
     assert after["state"] in ("ABORTED", "IDLE")            # the suite leaves the driver aborted
+
+
+async def test_healthy_sim_over_a_pty_passes_everything(procs):
+    """The same suite over a pseudo-terminal (pyserial opens /dev/pts/N as a serial device)."""
+    p, ready = start_sim(procs, inkjet=("--inkjet-pty",))
+    assert ready["inkjet_url"].startswith("/dev/")
+    suite = DriverSuite(ready["inkjet_url"], drive_url=f"tcp://127.0.0.1:{ready['modbus_port']}")
+    results = await suite.run()
+    assert [r.name for r in results if r.status != "PASS"] == [], table(results)
 
 
 @pytest.mark.parametrize("name", sorted(EXPECT))

@@ -401,11 +401,14 @@ class DriverSuite:
         await asyncio.sleep(1.0)
         sts = self.link.since(m, P.Status)
         dt = time.monotonic() - t0
-        ensure(len(sts) >= 10, f"{len(sts)} STATUS in {dt:.2f} s; the driver sends one every 50 ms (>= 10 expected "
-                               f"even on a loaded link)")
+        ensure(len(sts) >= 3, f"{len(sts)} STATUS in {dt:.2f} s; the driver sends one every 50 ms")
+        t = [a for a, x in self.link.inbox[m:] if isinstance(x, P.Status)]
+        gap = float(np.median(np.diff(t)))
+        ensure(gap <= 0.1, f"STATUS every {gap * 1000:.0f} ms (median of {len(t) - 1} gaps); the driver sends one "
+                           f"every 50 ms when nothing else happens")
         bad = [s.ack for s in sts if s.ack != self.seq]
         ensure(not bad, f"STATUS ack {bad[0] if bad else ''} while the driver expects {self.seq}")
-        return f"{len(sts)} STATUS in {dt:.2f} s, ack = {self.seq}"
+        return f"{len(sts)} STATUS in {dt:.2f} s (median gap {gap * 1000:.0f} ms), ack = {self.seq}"
 
     async def c_configure(self):
         job = self.next_job()
