@@ -37,7 +37,11 @@ class CheckFailed(Exception):
 
 
 class CheckSkipped(Exception):
-    pass
+    """The check does not apply to this driver (reported N/A)."""
+
+
+class CheckIncomplete(Exception):
+    """The check could not run here (reported SKIP: the run is incomplete)."""
 
 
 def ensure(cond, msg: str) -> None:
@@ -256,6 +260,8 @@ class DriverSuite:
                     r.status, r.detail = "PASS", detail or ""
                 except CheckSkipped as e:
                     r.status, r.detail = "N/A", str(e)
+                except CheckIncomplete as e:
+                    r.status, r.detail = "SKIP", str(e)
                 except CheckFailed as e:
                     r.status, r.detail = "FAIL", str(e)
                 except (OSError, P.ProtocolError, RuntimeError) as e:
@@ -545,7 +551,11 @@ class DriverSuite:
         return f"{len(msgs) - 2} TILE_DATA chunks, READY 0x{tid:08x}; bad CRC, period 0, id 0 refused"
 
     async def _bad_blocks(self, codec: int):
-        cases = [b for b in json.loads((VECTORS / "bad_blocks.json").read_text())["blocks"] if b["codec"] == codec]
+        src = VECTORS / "bad_blocks.json"
+        if not src.is_file():
+            raise CheckIncomplete(f"{src} not found (the golden vectors ship with the source tree): run check-driver "
+                               f"from a checkout of helixhost")
+        cases = [b for b in json.loads(src.read_text())["blocks"] if b["codec"] == codec]
         n = 0
         for b in cases:
             job = self.next_job()
