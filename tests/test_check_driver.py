@@ -141,3 +141,22 @@ def test_cli_table_and_exit_codes(procs, tmp_path):
     assert r.returncode == 3 and "cannot open the inkjet driver port" in r.stderr
     r = subprocess.run(base + ["--only", "nosuch"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "unknown check" in r.stderr
+
+
+async def test_a_protocol_1_0_board_passes_what_applies():
+    """A 1.0 board (the simulated driver with version=(1, 0), in this process, on a loopback socket): codec-2 and
+    tile checks do not apply (N/A), everything else passes."""
+    from helixsim.clock import ConstantVelocityEncoder, SimClock
+    from helixsim.inkjet import InkjetSim
+    sim = InkjetSim(SimClock(1.0), ConstantVelocityEncoder(0.0), version=(1, 0))
+    port = await sim.serve_tcp("127.0.0.1", 0)
+    try:
+        results = await DriverSuite(f"socket://127.0.0.1:{port}").run(
+            only=["hello", "version", "configure", "bad_config", "tile", "bad_block_c1", "bad_block_c2", "abort"])
+    finally:
+        await sim.close()
+    st = {r.name: r.status for r in results}
+    assert st["tile"] == st["bad_block_c2"] == "N/A", table(results)
+    assert all(st[n] == "PASS" for n in ("hello", "version", "configure", "bad_config", "bad_block_c1", "abort")), \
+        table(results)
+    assert exit_code(results) == 0

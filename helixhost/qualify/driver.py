@@ -431,8 +431,9 @@ class DriverSuite:
         base = dict(job_id=job + 1, first_line=0, last_line=99, lines_per_rev=self.L, nozzles=NOZZLES,
                     bits_per_pixel=BPP)
         bad = [("nozzles 0", dict(nozzles=0)), ("bpp 3", dict(bits_per_pixel=3)),
-               ("lines_per_rev 0", dict(lines_per_rev=0)), ("last_line < first_line", dict(first_line=10, last_line=9)),
-               ("codec 3", dict(codec=3)), ("codec 2 with a tile it does not hold", dict(codec=2, tile_id=0x7E57AB1E))]
+               ("lines_per_rev 0", dict(lines_per_rev=0)), ("last_line < first_line", dict(first_line=10, last_line=9))]
+        if self.codec2:        # the 28-byte CONFIGURE is a 1.1 message (a 1.0 board: BAD_MESSAGE, section 9)
+            bad += [("codec 3", dict(codec=3)), ("codec 2 with a tile it does not hold", dict(codec=2, tile_id=0x7E57AB1E))]
         if self.info.max_nozzles < 65535:
             bad.append(("nozzles > max_nozzles", dict(nozzles=self.info.max_nozzles + 1)))
         W = (self.info.max_payload - 64) * 8 // BPP + 16    # nozzles whose 2-bpp line is > max_payload - 64 bytes
