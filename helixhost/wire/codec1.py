@@ -351,6 +351,8 @@ def decode_line_block(block_payload, nozzles: int, bits_per_pixel: int) -> np.nd
                             f"{nozzles} nozzles at {bpp} bpp")
     if codec != CODEC_DRLE:
         raise ProtocolError(f"line block at line {first}: unknown codec {codec} (this decoder knows {CODEC_DRLE})")
+    if count == 0:
+        raise ProtocolError(f"line block at line {first}: count is 0 (a block holds at least one line)")
     W = line_bytes(nozzles, bpp)
     out = np.zeros((count, W), np.uint8)
     cur = bytearray(W)

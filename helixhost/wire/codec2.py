@@ -215,6 +215,8 @@ def decode_run_block(block_payload, nozzles: int, bits_per_pixel: int):
                             f"{nozzles} nozzles at {bpp} bpp")
     if codec != CODEC_TILE:
         raise ProtocolError(f"line block at line {first}: codec {codec}, this decoder takes codec {CODEC_TILE}")
+    if count == 0:
+        raise ProtocolError(f"line block at line {first}: count is 0 (a block holds at least one line)")
     what = f"line block at line {first}"
     pos, end = BLOCK_HEADER_LEN, len(data)
     offs = [0]

@@ -107,6 +107,8 @@ class Message:
         if len(payload) < n:
             raise ProtocolError(f"{cls.__name__}: payload is {len(payload)} bytes, must be at least {n}")
         vals = dict(zip(cls.FIELDS, cls.FMT.unpack_from(payload, 0)))
+        if cls.TYPE < 0x80 and vals.get("reserved"):     # PROTOCOL.md 4: the driver refuses non-zero reserved
+            raise ProtocolError(f"{cls.__name__}: reserved field is {vals['reserved']:#x}, must be 0")
         if cls.TEXT is not None:
             tail = bytes(payload[n:])
             vals[cls.TEXT] = tail.decode("utf-8", "replace") if cls._text_is_str() else tail
@@ -175,6 +177,8 @@ class Configure(Message):
         if len(payload) not in (n, n + e):
             raise ProtocolError(f"Configure: payload is {len(payload)} bytes, must be {n} (1.0) or {n + e} (1.1)")
         vals = dict(zip(cls.FIELDS, cls.FMT.unpack_from(payload, 0)))
+        if vals["reserved"]:                              # PROTOCOL.md 4: reserved byte 19 must be zero
+            raise ProtocolError(f"Configure: reserved byte 19 is {vals['reserved']:#x}, must be 0")
         if len(payload) == n + e:
             if any(payload[n + 1:n + 4]):
                 raise ProtocolError("Configure: extension bytes 21..23 must be zero")
