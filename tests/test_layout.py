@@ -29,6 +29,7 @@ STAGES = {
     "helixhost.wire": 3,
     "helixhost.motion": 4,
     "helixhost.host": 5,
+    "helixhost.qualify": 5,          # hardware qualification: talks to the devices beside the host, not through it
     "helixhost.commands": 6, "helixhost.cli": 6,
 }
 # what the simulator may use of the host package: the specs of the two devices it plays, and the config reader
@@ -216,6 +217,8 @@ def test_no_module_is_too_long():
         "helixhost/geometry/model.py": "loading, repair and placement share the repair report; not split yet",
         "helixhost/wire/link.py": "transport and reliability are one state machine (window, RTO, credits)",
         "helixhost/motion/drive.py": "the CiA 402 client: state machine, poll and watchdog share one connection",
+        "helixhost/qualify/driver.py": "the driver conformance suite: 22 checks, one short method each, sharing "
+                                       "one session with the board (sequence numbers, credits, job ids)",
         "helixhost/host/printing/controller.py": "the sequence of a print (commands, job task, segment, sender, "
                                                  "monitor, pause) is one state machine over stop/pause/wake",
     }

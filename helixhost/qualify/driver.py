@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import protocol as P
+from .. import wire as P
 from .rawlink import RawDriverLink
 
 VECTORS = Path(__file__).resolve().parents[2] / "firmware_protocol" / "vectors"

@@ -13,7 +13,7 @@ import asyncio
 import threading
 import time
 
-from .. import protocol as P
+from .. import wire as P
 
 
 class RawLinkError(RuntimeError):
