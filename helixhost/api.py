@@ -5,7 +5,8 @@
 * JSON everywhere; errors ``{"error": {"code", "message"}}`` (401 missing key, 403 wrong key, 404,
   409 conflict, 413 too large, 422 unprintable model, 503 print engine unavailable).
 * ``X-Api-Key`` required for ``/api/*`` except ``GET /api/version``; ``/websocket`` also takes
-  ``?api_key=``; the dashboard (``/``, ``/{file}``, ``/static/...`` from ``helixhost/web/``) is open.
+  ``?token=`` (one-shot, ``POST /api/access/oneshot``); the dashboard (``/``, ``/{file}``, ``/static/...``
+  from ``helixhost/web/``) is open.  Roles, tokens, backoff and the audit trail: :mod:`helixhost.access`.
 * Routes: see :mod:`helixhost.openapi` (kept in step by a test).
 
 The print engine (:class:`Engine`) wraps ``helixhost.printer.PrintController``, created lazily: if it
@@ -31,6 +32,7 @@ from typing import Any
 from aiohttp import WSMsgType, web
 
 from . import __version__
+from .access import Access
 from .config import ConfigError
 from .openapi import spec as openapi_spec
 from .store import (ACTIVE_STATES, Conflict, IllegalTransition, InvalidName, JobStore, NotFound, StoreError,
@@ -253,6 +255,7 @@ class Api:
         self._tasks: list[asyncio.Task] = []
         self._sockets: set[web.WebSocketResponse] = set()
         self._start_tasks: set[asyncio.Task] = set()
+        self.access = Access(self, api_key)         # roles, one-shot tokens, backoff, audit (issue 15)
 
     # -- helpers ---------------------------------------------------------------------------------
     def _machine(self):
@@ -341,19 +344,7 @@ class Api:
 
     @web.middleware
     async def mw_auth(self, request, handler):
-        path = request.path
-        needs_key = (path.startswith("/api/") and path != "/api/version") or path == "/websocket"
-        if needs_key and request.method != "OPTIONS":
-            given = request.headers.get("X-Api-Key")
-            if given is None and path == "/websocket":
-                given = request.query.get("api_key")
-            if given is None or given == "":
-                raise ApiError(401, "unauthorized", "this request needs an API key: send it in the X-Api-Key header "
-                                                    "(the key is in data_dir/api_key or the daemon's settings)")
-            if not hmac.compare_digest(given.encode("utf-8", "replace"), self.api_key):
-                log.warning("wrong API key from %s for %s %s", request.remote, request.method, path)
-                raise ApiError(403, "forbidden", "the API key is wrong; use the key from data_dir/api_key "
-                                                 "(or server.api_key / server.api_key_file)")
+        await self.access.authenticate(request)     # raises 401/403/429; sets request["principal"]
         return await handler(request)
 
     # -- dashboard ---------------------------------------------------------------------------------
@@ -966,7 +957,7 @@ class Api:
     # -- routes ----------------------------------------------------------------------------------
     def build(self) -> web.Application:
         # the body limit is enforced by upload() itself (413 with the limit); this only bounds JSON bodies
-        app = web.Application(middlewares=[self.mw_errors, self.mw_cors, self.mw_auth],
+        app = web.Application(middlewares=[self.access.mw_audit, self.mw_errors, self.mw_cors, self.mw_auth],
                               client_max_size=max(self.settings.server.upload_limit_bytes, 1024 * 1024) + 1024 * 1024)
         r = app.router
         r.add_get("/", self.index)
@@ -992,6 +983,9 @@ class Api:
         r.add_post("/api/jobs/{id}/abort", self.job_abort)
         r.add_get("/api/history", self.history)
         r.add_get("/websocket", self.websocket)
+        self.access.add_routes(r)
+        from .metrics import add_routes as add_metrics_routes
+        add_metrics_routes(app, self)
         r.add_get("/static/{path:.+}", self.static)
         r.add_get("/{filename:" + STATIC_RE + "}", self.web_file)
         app.on_startup.append(self.on_startup)

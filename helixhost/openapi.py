@@ -204,5 +204,6 @@ SPEC: dict = {
 
 
 def spec() -> dict:
-    """A fresh copy of the OpenAPI document."""
-    return copy.deepcopy(SPEC)
+    """A fresh copy of the OpenAPI document (with the access routes and every operation's role)."""
+    from .access import annotate_spec
+    return annotate_spec(copy.deepcopy(SPEC))

@@ -53,6 +53,13 @@ class ServerSettings:
     cors_origins: tuple = ()
     status_hz: float = 4.0              # WebSocket status rate
     control_timeout_s: float = 30.0     # longest an API control call waits for the print engine
+    # access control (issue 15, helixhost.access)
+    allow_key_in_url: bool = False      # accept the old /websocket?api_key= (keys end up in access logs)
+    metrics_token: str | None = None    # bearer token a Prometheus scraper may use for GET /metrics only
+    tls_cert: Path | None = None        # PEM certificate (chain): serve HTTPS and WSS
+    tls_key: Path | None = None         # PEM private key of tls_cert
+    auth_max_failures: int = 5          # failed authentications per client address before backoff
+    auth_backoff_max_s: float = 300.0   # longest backoff after repeated failures
 
     @property
     def upload_limit_bytes(self) -> int:
@@ -66,7 +73,7 @@ class ServerSettings:
             host = "127.0.0.1"
         if ":" in host:
             host = f"[{host}]"
-        return f"http://{host}:{self.port}"
+        return f"{'https' if self.tls_cert else 'http'}://{host}:{self.port}"
 
 
 @dataclass(frozen=True)
@@ -176,7 +183,8 @@ class Settings:
                                 data_dir=data_dir, upload_limit_mb=upload_limit_mb, log_file=log_file,
                                 log_max_bytes=log_max_bytes, log_backups=log_backups, log_level=log_level,
                                 log_ring_lines=log_ring_lines, cors_origins=tuple(cors),
-                                status_hz=status_hz, control_timeout_s=control_timeout_s)
+                                status_hz=status_hz, control_timeout_s=control_timeout_s,
+                                **_access_settings(s, base))
 
         # machine ----------------------------------------------------------------------------
         m = top.getsection("machine", {})
@@ -293,3 +301,24 @@ def _url(sec: Section, key: str, default: str, schemes: tuple) -> str:
     if not v.startswith(schemes):
         raise sec.error(key, f"{v!r} is not a supported URL; it must start with one of: {', '.join(schemes)}")
     return v
+
+
+def _access_settings(s: Section, base: Path) -> dict:
+    """server keys of issue 15: key in URL, scrape token, TLS files, brute-force backoff."""
+    out = {"allow_key_in_url": s.getbool("allow_key_in_url", False),
+           "metrics_token": s.getstr("metrics_token", None),
+           "auth_max_failures": s.getint("auth_max_failures", 5, minval=1, maxval=1000),
+           "auth_backoff_max_s": s.getfloat("auth_backoff_max_s", 300.0, minval=1.0, maxval=86_400.0)}
+    if out["metrics_token"] is not None and len(out["metrics_token"].strip()) < 16:
+        raise s.error("metrics_token", "must be at least 16 characters (it opens GET /metrics); generate one "
+                                       "with: python -c 'import secrets; print(secrets.token_urlsafe(24))'")
+    for k in ("tls_cert", "tls_key"):
+        v = s.getstr(k, None)
+        out[k] = None if not v else (lambda q: q if q.is_absolute() else base / q)(Path(v).expanduser())
+    if (out["tls_cert"] is None) != (out["tls_key"] is None):
+        raise s.error("tls_cert" if out["tls_cert"] is None else "tls_key",
+                      "set both server.tls_cert and server.tls_key (PEM files), or neither")
+    for k in ("tls_cert", "tls_key"):
+        if out[k] is not None and not out[k].is_file():
+            raise s.error(k, f"{out[k]} is not a readable file; give the PEM file's path")
+    return out

@@ -58,7 +58,7 @@ JOB_FIELDS = frozenset({"progress", "last_line", "started", "finished", "message
 MODEL_EXTENSIONS = (".stl", ".obj", ".ply", ".3mf", ".off", ".glb", ".gltf", ".yaml", ".yml")
 MAX_NAME = 120
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 _MIGRATIONS = {
     1: """
     CREATE TABLE files (
@@ -100,6 +100,31 @@ _MIGRATIONS = {
     2: """
     ALTER TABLE jobs ADD COLUMN owner TEXT;
     ALTER TABLE jobs ADD COLUMN revolutions INTEGER;
+    """,
+    # issue 15: API keys with roles (hashed; helixhost.access) and the audit trail of state-changing requests
+    3: """
+    CREATE TABLE api_keys (
+        id TEXT PRIMARY KEY,
+        name TEXT NOT NULL UNIQUE,
+        role TEXT NOT NULL,
+        hash TEXT NOT NULL,
+        created REAL NOT NULL,
+        last_used REAL,
+        revoked REAL,
+        legacy INTEGER NOT NULL DEFAULT 0
+    );
+    CREATE TABLE audit (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        time REAL NOT NULL,
+        who TEXT,
+        role TEXT,
+        remote TEXT,
+        method TEXT NOT NULL,
+        path TEXT NOT NULL,
+        status INTEGER NOT NULL,
+        detail TEXT
+    );
+    CREATE INDEX audit_time ON audit(time);
     """,
 }
 
@@ -537,6 +562,63 @@ class JobStore:
         rows = self._db.execute("SELECT * FROM jobs WHERE state IN ('completed','aborted','failed') "
                                 "ORDER BY finished DESC, id DESC LIMIT ?", (limit,))
         return [self._job(r) for r in rows]
+
+    # -- API keys and audit trail (issue 15; hashing and roles live in helixhost.access) -----------
+    def key_insert(self, key_id: str, name: str, role: str, hash_: str, legacy: bool = False) -> dict:
+        try:
+            with self._tx() as c:
+                c.execute("INSERT INTO api_keys (id, name, role, hash, created, legacy) VALUES (?,?,?,?,?,?)",
+                          (key_id, name, role, hash_, _now(), int(bool(legacy))))
+        except sqlite3.IntegrityError:
+            raise Conflict(f"a key named {name!r} exists already (revoked keys keep their name); "
+                           f"choose another name (helixhost keys list shows them)") from None
+        return self.key_get(key_id)
+
+    def key_get(self, key_id: str) -> dict | None:
+        r = self._db.execute("SELECT * FROM api_keys WHERE id=?", (str(key_id),)).fetchone()
+        return dict(r) if r else None
+
+    def key_by_name(self, name: str) -> dict | None:
+        r = self._db.execute("SELECT * FROM api_keys WHERE name=?", (str(name),)).fetchone()
+        return dict(r) if r else None
+
+    def key_list(self) -> list[dict]:
+        return [dict(r) for r in self._db.execute("SELECT * FROM api_keys ORDER BY created, name")]
+
+    def key_update_hash(self, key_id: str, hash_: str) -> None:
+        with self._tx() as c:
+            c.execute("UPDATE api_keys SET hash=? WHERE id=?", (hash_, str(key_id)))
+
+    def key_revoke(self, name: str) -> dict:
+        with self._tx() as c:
+            n = c.execute("UPDATE api_keys SET revoked=? WHERE name=? AND revoked IS NULL",
+                          (_now(), str(name))).rowcount
+        row = self.key_by_name(name)
+        if row is None:
+            raise NotFound(f"no key named {name!r}; helixhost keys list shows the keys")
+        if not n:
+            raise Conflict(f"the key {name!r} was revoked already")
+        return row
+
+    def key_touch(self, key_id: str) -> None:
+        with self._tx() as c:
+            c.execute("UPDATE api_keys SET last_used=? WHERE id=?", (_now(), str(key_id)))
+
+    def audit_add(self, who, role, remote, method: str, path: str, status: int, detail=None) -> int:
+        with self._tx() as c:
+            return c.execute("INSERT INTO audit (time, who, role, remote, method, path, status, detail) "
+                             "VALUES (?,?,?,?,?,?,?,?)", (_now(), who, role, remote, str(method), str(path),
+                                                          int(status), detail)).lastrowid
+
+    def audit_list(self, limit: int = 100, since: float | None = None) -> list[dict]:
+        """Audit records, newest first."""
+        limit = max(1, min(int(limit), 100_000))
+        if since is None:
+            rows = self._db.execute("SELECT * FROM audit ORDER BY id DESC LIMIT ?", (limit,))
+        else:
+            rows = self._db.execute("SELECT * FROM audit WHERE time>=? ORDER BY id DESC LIMIT ?",
+                                    (float(since), limit))
+        return [dict(r) for r in rows]
 
     # -- journal ---------------------------------------------------------------------------------
     def journal_write(self, job_id, abs_line: int) -> None:

@@ -188,7 +188,9 @@ async def test_websocket_key_in_query_and_status_stream(h):
         with pytest.raises(aiohttp.WSServerHandshakeError) as ei:
             await s.ws_connect(h.url + "/websocket?api_key=nope-nope-nope")
         assert ei.value.status == 403
-        async with s.ws_connect(h.url + f"/websocket?api_key={KEY}") as ws:
+        async with s.post(h.url + "/api/access/oneshot", headers={"X-Api-Key": KEY}) as r:
+            token = (await r.json())["token"]
+        async with s.ws_connect(h.url + f"/websocket?token={token}") as ws:
             hello = await ws.receive_json(timeout=5)
             assert hello["type"] == "hello"
             first = await ws.receive_json(timeout=5)
@@ -470,7 +472,9 @@ def test_real_daemon(procs, tmp_path):
             async with s.post(base + f"/api/jobs/{jid}/start", headers=hdr) as r:
                 body = await r.json()
                 assert r.status in (503, 409) and body["error"]["message"]
-            async with s.ws_connect(base + f"/websocket?api_key={key}") as ws:
+            async with s.post(base + "/api/access/oneshot", headers=hdr) as r:
+                token = (await r.json())["token"]
+            async with s.ws_connect(base + f"/websocket?token={token}") as ws:
                 assert (await ws.receive_json(timeout=5))["type"] == "hello"
     asyncio.run(go())
     p.send_signal(signal.SIGTERM)
