@@ -35,6 +35,7 @@ import hashlib
 import hmac
 import json
 import logging
+import math
 import re
 import secrets
 import time
@@ -460,12 +461,13 @@ class Access:
     # -- middlewares ----------------------------------------------------------------------------
     @web.middleware
     async def mw_audit(self, request, handler):
-        """Outermost: records state-changing requests made with a credential, with the final status."""
+        """Outermost: records state-changing requests made with a credential, with the final status;
+        puts Retry-After on the 429 of the brute-force backoff."""
         if request.method not in AUDITED_METHODS:
-            return await handler(request)
+            return self._retry_after(await handler(request))
         status, resp = 499, None                 # 499: the client went away before the answer
         try:
-            resp = await handler(request)
+            resp = self._retry_after(await handler(request))
             status = resp.status
             return resp
         except web.HTTPException as e:
@@ -473,6 +475,15 @@ class Access:
             raise
         finally:
             self._record(request, status, resp)
+
+    @staticmethod
+    def _retry_after(resp):
+        if resp.status == 429 and "Retry-After" not in resp.headers and getattr(resp, "body", None):
+            try:
+                resp.headers["Retry-After"] = str(max(1, math.ceil(json.loads(resp.body)["retry_after_s"])))
+            except (ValueError, KeyError, TypeError):
+                pass
+        return resp
 
     def _record(self, request, status: int, resp) -> None:
         p: Principal | None = request.get(PRINCIPAL)
@@ -582,3 +593,37 @@ def annotate_spec(doc: dict) -> dict:
                             {"name": "api_key", "in": "query", "schema": {"type": "string"},
                              "description": "refused unless server.allow_key_in_url is true (use token)"}]
     return doc
+
+
+# ------------------------------------------------------------------------------------------------
+# TLS
+# ------------------------------------------------------------------------------------------------
+def server_ssl_context(settings):
+    """An ``ssl.SSLContext`` for server.tls_cert/tls_key (TLS 1.2 or newer), or None without them.
+    Raises ConfigError naming the file when the certificate or key cannot be used."""
+    srv = settings.server
+    cert, key = getattr(srv, "tls_cert", None), getattr(srv, "tls_key", None)
+    if cert is None:
+        return None
+    import ssl
+    from .config import ConfigError
+    ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+    ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+    try:
+        ctx.load_cert_chain(str(cert), str(key))
+    except (ssl.SSLError, OSError) as e:
+        raise ConfigError(f"{settings.source}: server.tls_cert {cert} / server.tls_key {key}: cannot use them: "
+                          f"{e}; give a PEM certificate and its matching unencrypted PEM private key") from None
+    return ctx
+
+
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+def plaintext_warning(host: str, tls: bool) -> str | None:
+    """The start-up warning for listening beyond loopback without TLS (None when there is nothing to say)."""
+    if tls or host in LOOPBACK:
+        return None
+    return (f"NO TLS: listening on {host} without encryption: API keys, one-shot tokens and everything on the "
+            f"WebSocket cross the network in clear text; set server.tls_cert and server.tls_key (PEM files) to "
+            f"serve HTTPS/WSS, or bind server.host to 127.0.0.1 behind a TLS reverse proxy")

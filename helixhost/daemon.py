@@ -20,6 +20,7 @@ import sys
 from aiohttp import web
 
 from . import __version__
+from .access import plaintext_warning, server_ssl_context
 from .api import Engine, make_app
 from .config import ConfigError
 from .logs import setup_logging
@@ -83,7 +84,15 @@ async def run(settings: Settings, verbose: int = 0, engine_factory=None) -> int:
     runner = web.AppRunner(app, access_log=logging.getLogger("aiohttp.access"), handle_signals=False,
                            shutdown_timeout=5.0)
     await runner.setup()
-    site = web.TCPSite(runner, settings.server.host, settings.server.port, reuse_address=True)
+    try:
+        ssl_ctx = server_ssl_context(settings)          # server.tls_cert/tls_key: HTTPS and WSS
+    except ConfigError as e:
+        print(f"helixhost: configuration error: {e}", file=sys.stderr, flush=True)
+        await runner.cleanup()
+        store.close()
+        return 2
+    scheme = "https" if ssl_ctx is not None else "http"
+    site = web.TCPSite(runner, settings.server.host, settings.server.port, reuse_address=True, ssl_context=ssl_ctx)
     try:
         await site.start()
     except OSError as e:
@@ -99,10 +108,12 @@ async def run(settings: Settings, verbose: int = 0, engine_factory=None) -> int:
         pass
     host = settings.server.host
     shown = f"[{host}]" if ":" in host else host
-    print(f"helixhost: listening on http://{shown}:{port}", flush=True)
-    log.info("listening on http://%s:%d (dashboard at /, API at /api, WebSocket at /websocket)", shown, port)
+    print(f"helixhost: listening on {scheme}://{shown}:{port}", flush=True)
+    log.info("listening on %s://%s:%d (dashboard at /, API at /api, WebSocket at /websocket)", scheme, shown, port)
     if host not in ("127.0.0.1", "localhost", "::1"):
         log.warning("listening on %s: other computers can reach the API (the API key is still required)", host)
+        if plaintext_warning(host, ssl_ctx is not None):
+            log.warning("%s", plaintext_warning(host, ssl_ctx is not None))
 
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
