@@ -440,7 +440,7 @@ def start_daemon(procs, tmp_path, cfg: dict | None = None, extra=()):
             if not line:
                 break
             out.append(line)
-            m = re.match(r"helixhost: listening on http://127\.0\.0\.1:(\d+)", line)
+            m = re.match(r"helixhost: listening on https?://127\.0\.0\.1:(\d+)", line)
             if m:
                 return p, int(m.group(1)), data, out
         elif p.poll() is not None:
