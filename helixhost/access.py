@@ -414,7 +414,7 @@ class Access:
             need_ok = RANK[p.role] >= RANK[role]
         if not need_ok:
             what = f"{request.method} {path or request.path}"
-            raise _err(403, "forbidden", f"{what} needs the {role_label(role, request.method, path)} role; the key "
+            raise _err(403, "role_required", f"{what} needs the {role_label(role, request.method, path)} role; the key "
                                          f"{p.name!r} has the {p.role} role; ask an admin for a key with that "
                                          f"role (helixhost keys add NAME --role {role})",
                        required_role=role, role=p.role)

@@ -307,7 +307,7 @@ async def test_audit_trail(ha):
         (None, None, "DELETE", f"/api/jobs/{jid}", 403),
         ("k-viewer", "viewer", "POST", "/api/printer/emergency_stop", 200)]
     assert all(r["remote"] == "127.0.0.1" for r in rows)
-    assert json.loads(rows[1]["detail"]) == {"id": str(jid), "error": "forbidden"}
+    assert json.loads(rows[1]["detail"]) == {"id": str(jid), "error": "role_required"}
     assert [r["path"] for r in api_rows] == [r["path"] for r in reversed(rows)]      # newest first
     r = subprocess.run([PYTHON, "-m", "helixhost.cli", "audit", "--data-dir", str(db.parent), "--json"],
                        capture_output=True, text=True, timeout=60)

@@ -115,7 +115,7 @@ def test_static_phone_layout_has_no_horizontal_overflow(static_url):
         assert d.execute_script("return document.documentElement.clientWidth") == PHONE[0]
         assert horizontal_overflow(d) == []
         # the grid collapses to one column: the cards are stacked, each about as wide as the screen
-        widths = d.execute_script("return [...document.querySelectorAll('#app > .card')].map(c => c.getBoundingClientRect().width)")
+        widths = d.execute_script("return [...document.querySelectorAll('#app > .card:not([hidden])')].map(c => c.getBoundingClientRect().width)")
         assert widths and all(w <= PHONE[0] and w > PHONE[0] * 0.8 for w in widths), widths
         screenshot(d, "static_phone_skeleton")
 
@@ -418,3 +418,35 @@ def test_reconnects_after_the_daemon_restarts(stack):
         wait_for(lambda: not visible(d, "ws-banner"), what="banner gone")
         assert text(d, "conn") == "live"
         assert visible(d, "app"), "still logged in after the reconnect"
+
+
+def test_roles_audit_view_and_no_key_in_any_url(stack):
+    """A viewer key: role shown, no upload form, no audit; the WebSocket URL carries a one-shot token, never
+    the key (and the daemon's log never shows the viewer key); an admin key sees the audit trail."""
+    r = subprocess.run([sys.executable, "-m", "helixhost.cli", "keys", "--config", str(stack.cfg), "add",
+                        "floor-screen", "--role", "viewer", "--json"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    viewer = json.loads(r.stdout)["key"]
+    with chromium() as d:
+        _login(d, stack.url, key=viewer)
+        wait_for(lambda: d.execute_script("return window.helixDashboard.wsOpen"), timeout=15, what="WebSocket open")
+        wait_for(lambda: visible(d, "whoami"), what="role shown")
+        assert text(d, "whoami") == "floor-screen · viewer"
+        assert not visible(d, "upload-form") and not visible(d, "card-audit")
+        assert visible(d, "btn-estop")                       # every role may stop the machine
+        url = d.execute_script("return window.helixDashboard.ws.url")
+        assert "token=" in url and viewer not in url and "api_key" not in url, url
+        screenshot(d, "e2e_viewer")
+        d.find_element("id", "btn-logout").click()
+        wait_for(lambda: visible(d, "login"), what="login after logout")
+        stack.api("POST", "/api/jobs", {"file": "builtin:propeller", "name": "audited"})     # the admin key
+        _login(d, stack.url)
+        wait_for(lambda: visible(d, "card-audit"), what="audit trail for admin")
+        rows = wait_for(lambda: d.find_elements("css selector", "#audit tbody tr"), what="audit rows")
+        assert any("POST /api/jobs" in row.text and "legacy (admin)" in row.text for row in rows)
+        assert text(d, "whoami") == "legacy · admin"
+        screenshot(d, "e2e_admin_audit")
+    log = (stack.tmp / "data" / "helixhost.log")
+    logs = log.read_text() if log.exists() else ""
+    logs += (stack.tmp / "daemon.log").read_text()
+    assert viewer not in logs and API_KEY not in logs.split("generated a new API key")[0]

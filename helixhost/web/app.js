@@ -3,7 +3,8 @@
  * Plain JS, no build step, no third-party code: the controller PC may be offline.
  * Talks only to the daemon that served this page (docs/CONTRACTS.md, "Daemon"):
  *   HTTP  /api/...           with header X-Api-Key
- *   WS    /websocket?api_key= status events (>= 2 Hz), job events, log lines
+ *   WS    /websocket?token=    status events (>= 2 Hz), job events, log lines; the token is one-shot
+ *                              (POST /api/access/oneshot right before connecting): no key in any URL
  * Light by design: live pictures are fetched at most once a second and only while a print is active
  * and the tab is visible, one request in flight at a time; the log keeps the last LOG_MAX lines; the job list
  * is only rebuilt when its content changed.
@@ -118,7 +119,8 @@
         } else if (j && j.message) message = j.message;
       } catch (_) { message = text.trim().slice(0, 300); }
     } catch (_) { /* no body */ }
-    if (r.status === 401 || r.status === 403) message = refusalMessage(r.status);
+    if (r.status === 403 && code === 'role_required') { /* keep the daemon's message: it names the role */ }
+    else if (r.status === 401 || r.status === 403) message = refusalMessage(r.status);
     else if (r.status === 413 && !/limit/i.test(message)) {
       message = `The file is larger than the daemon's upload limit${S.uploadLimitBytes ? ' (' + fmtBytes(S.uploadLimitBytes) + ')' : ''}. ` +
         'Use a smaller file (e.g. a decimated mesh) or raise server.upload_limit_mb in the settings.' + (message ? ' (' + message + ')' : '');
@@ -139,7 +141,7 @@
     }
     if (!r.ok) {
       const err = await errorFromResponse(r);
-      if ((r.status === 401 || r.status === 403) && !opts.noAuthLogout) authLost(err.message);
+      if ((r.status === 401 || (r.status === 403 && err.code !== 'role_required')) && !opts.noAuthLogout) authLost(err.message);
       throw err;
     }
     if (opts.blob) return r.blob();
@@ -215,6 +217,7 @@
     }
     sessionStorage.setItem(KEY_STORE, key);
     startSession(st);
+    loadRole();
     return true;
   }
 
@@ -247,7 +250,7 @@
     S.wsWanted = true;
     connectWs();
     scheduleLive(0);
-    S.jobsTimer = setInterval(() => { if (!document.hidden) { refreshJobs(); } }, JOBS_POLL_MS);
+    S.jobsTimer = setInterval(() => { if (!document.hidden) { refreshJobs(); if (S.role === 'admin') refreshAudit(); } }, JOBS_POLL_MS);
     S.staleTimer = setInterval(checkStale, 1000);
     if (!S.rafId) S.rafId = requestAnimationFrame(frame);
   }
@@ -265,6 +268,8 @@
     $('job-list').replaceChildren();
     $('log').replaceChildren();
     S.key = null;
+    S.role = null;
+    $('whoami').hidden = true; $('card-audit').hidden = true; $('upload-form').hidden = false;
   }
 
   // Pick up machine facts and limits wherever the daemon puts them (version, printer, files answers).
@@ -431,11 +436,44 @@
     }
   }
 
+  // ------------------------------------------------------------ roles and audit (issue 15)
+  async function loadRole() {
+    let me;
+    try { me = await api('GET', '/api/access/whoami'); } catch (_) { return; }
+    S.role = me.role;
+    document.body.dataset.role = me.role || '';
+    setText('whoami', `${me.name} · ${me.role}`);
+    $('whoami').hidden = false;
+    $('card-audit').hidden = me.role !== 'admin';
+    if (me.role === 'viewer') $('upload-form').hidden = true;     // the daemon refuses it anyway (403 names the role)
+    if (me.role === 'admin') refreshAudit();
+  }
+
+  async function refreshAudit() {
+    let rows;
+    try { rows = listOf(await api('GET', '/api/audit?limit=50'), 'audit'); } catch (_) { return; }
+    $('audit').tBodies[0].replaceChildren(...rows.map((a) => el('tr', { title: a.detail || '' },
+      el('td', { text: fmtTime(a.time) }),
+      el('td', { text: a.who ? `${a.who} (${a.role})` : '(wrong key)' }),
+      el('td', { text: a.remote || '' }),
+      el('td', { text: `${a.method} ${a.path}` }),
+      el('td', { class: a.status >= 400 ? 'r-failed' : '', text: String(a.status) }))));
+  }
+  $('btn-audit-refresh').addEventListener('click', refreshAudit);
+
   // ------------------------------------------------------------ websocket
-  function connectWs() {
+  async function connectWs() {
     if (!S.wsWanted || !S.key) return;
     const proto = location.protocol === 'https:' ? 'wss' : 'ws';
-    const url = `${proto}://${location.host}/websocket?api_key=${encodeURIComponent(S.key)}`;
+    let token;
+    try {
+      token = (await api('POST', '/api/access/oneshot')).token;   // one connection, 10 s; never the key in a URL
+    } catch (e) {
+      if (S.wsWanted && e.status !== 401 && e.status !== 403) scheduleReconnect();
+      return;
+    }
+    if (!S.wsWanted || !S.key) return;
+    const url = `${proto}://${location.host}/websocket?token=${encodeURIComponent(token)}`;
     let ws;
     try { ws = new WebSocket(url); } catch (e) { scheduleReconnect(); return; }
     S.ws = ws;
