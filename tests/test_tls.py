@@ -4,6 +4,7 @@ are refused. Binds 127.0.0.1 only."""
 from __future__ import annotations
 
 import asyncio
+import os
 import shutil
 import signal
 import ssl
@@ -12,6 +13,7 @@ import subprocess
 import aiohttp
 import pytest
 
+from conftest import PYTHON
 from test_api import start_daemon
 
 OPENSSL = shutil.which("openssl")
@@ -52,6 +54,14 @@ def test_https_and_wss_with_a_self_signed_certificate(procs, tmp_path):
                 async with s.get(f"http://127.0.0.1:{port}/api/version") as r:
                     await r.read()
     asyncio.run(go())
+    # the CLI's job commands over HTTPS, trusting the daemon's certificate
+    env = {**os.environ, "HELIXHOST_CA_FILE": str(cert), "HELIXHOST_API_KEY": api_key}
+    job = [PYTHON, "-m", "helixhost.cli", "job", "--url", f"https://127.0.0.1:{port}", "list"]
+    r = subprocess.run(job, capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 0, r.stderr + r.stdout
+    env.pop("HELIXHOST_CA_FILE")
+    r = subprocess.run(job, capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 1 and "CERTIFICATE_VERIFY_FAILED" in r.stderr, r.stderr
     p.send_signal(signal.SIGTERM)
     rest = p.communicate(timeout=30)[0].decode()
     assert p.returncode == 0, rest

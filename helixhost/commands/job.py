@@ -4,7 +4,9 @@
     helixhost job start ID | pause [ID] | resume [ID] | abort [ID] | list [--state S] | status [--watch]
 
 Daemon URL: ``--url``, else ``$HELIXHOST_URL``, else from the settings (``--config``).  API key:
-``--api-key``, else ``$HELIXHOST_API_KEY``, else the settings' key / ``data_dir/api_key``.
+``--api-key``, else ``$HELIXHOST_API_KEY``, else the settings' key / ``data_dir/api_key`` (any key of
+``helixhost keys add``; job control needs the operator role).  HTTPS: the daemon's certificate is
+trusted from ``$HELIXHOST_CA_FILE``, else ``server.tls_cert`` of the settings, else the system's CAs.
 Errors from the API are printed as one line (``helixhost: error 409 conflict: ...``), exit code 1.
 """
 from __future__ import annotations
@@ -33,10 +35,13 @@ class ApiFailure(Exception):
 class Client:
     """Tiny synchronous client of the daemon's API (stdlib only)."""
 
-    def __init__(self, url: str, api_key: str | None, timeout: float = 60.0):
+    def __init__(self, url: str, api_key: str | None, timeout: float = 60.0, cafile: str | None = None):
         self.url = url.rstrip("/")
         self.api_key = api_key
         self.timeout = timeout
+        # https with the daemon's own (e.g. self-signed) certificate: $HELIXHOST_CA_FILE or server.tls_cert
+        import ssl
+        self.ssl = ssl.create_default_context(cafile=cafile) if cafile else None
 
     def request(self, method: str, path: str, body: bytes | None = None, content_type: str | None = None):
         req = urllib.request.Request(self.url + path, data=body, method=method)
@@ -45,7 +50,7 @@ class Client:
         if content_type:
             req.add_header("Content-Type", content_type)
         try:
-            with urllib.request.urlopen(req, timeout=self.timeout) as r:
+            with urllib.request.urlopen(req, timeout=self.timeout, context=self.ssl) as r:
                 data = r.read()
                 ctype = r.headers.get("Content-Type", "")
         except urllib.error.HTTPError as e:
@@ -124,16 +129,19 @@ def register(sub) -> None:
 def _client(args) -> Client:
     url = args.url or os.environ.get("HELIXHOST_URL")
     key = args.api_key or os.environ.get("HELIXHOST_API_KEY")
+    cafile = os.environ.get("HELIXHOST_CA_FILE")
     if not url or not key:
         from ..settings import Settings
         settings = Settings.load(args.config, overrides={"data_dir": args.data_dir})
         url = url or settings.server.url
+        if cafile is None and settings.server.tls_cert is not None and url.startswith("https:"):
+            cafile = str(settings.server.tls_cert)
         if not key:
             key = settings.read_api_key()
             if key is None:
                 raise ApiFailure(0, "no_api_key", f"no API key: give --api-key or set HELIXHOST_API_KEY (the daemon "
                                                   f"writes its key to {settings.data_dir / 'api_key'} on first start)")
-    return Client(url, key, timeout=args.timeout)
+    return Client(url, key, timeout=args.timeout, cafile=cafile)
 
 
 def _active_id(c: Client, states=("printing", "paused")) -> int:
