@@ -22,6 +22,14 @@ server:
   #                        # ["http://192.168.1.20:8080"]; "*" allows any (the API key is still required)
   status_hz: 4             # WebSocket status messages per second (2 .. 50)
   control_timeout_s: 30    # longest an API call waits for the print engine to confirm start/pause/...
+  # access (issue 15): keys with roles are made with 'helixhost keys add NAME --role viewer|operator|admin';
+  # the key above (or data_dir/api_key) is the admin key 'legacy'
+  allow_key_in_url: false  # accept /websocket?api_key= (keys end up in access logs); the dashboard uses tokens
+  # metrics_token: ...     # bearer token (>= 16 chars) a Prometheus scraper may use for GET /metrics only
+  # tls_cert: /etc/helixhost/tls/cert.pem   # PEM certificate (chain) and key: serve HTTPS and WSS; without
+  # tls_key: /etc/helixhost/tls/key.pem     # them, listening beyond 127.0.0.1 logs a NO TLS warning
+  auth_max_failures: 5     # failed authentications per client address before it must wait (1 s, 2, 4, ...)
+  auth_backoff_max_s: 300  # longest wait after repeated failures
 
 machine:
   profile: helix-mini      # machine profile: a shipped name (helix-mini, helix-ref) or a .yaml path
