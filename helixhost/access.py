@@ -377,6 +377,8 @@ class Access:
         tok = getattr(srv, "metrics_token", None)
         self.metrics_token = tok.strip().encode() if tok else None
         self.legacy = import_legacy_key(self.store, legacy_key)
+        self._watched: dict = {}                 # open WebSocket -> Principal (closed when its key is revoked)
+        self._watch_task: asyncio.Task | None = None
 
     # -- who is asking, may they ----------------------------------------------------------------
     @staticmethod
@@ -506,8 +508,52 @@ class Access:
         except Exception:
             log.exception("cannot write the audit record of %s %s", request.method, request.path)
 
+    # -- open WebSockets of revoked keys ---------------------------------------------------------
+    WATCH_EVERY_S = 2.0
+
+    def watch(self, request, ws) -> None:
+        """Close ``ws`` (code 4403) as soon as the key it was opened with is revoked."""
+        p = request.get(PRINCIPAL)
+        if p is None or p.key_id is None:
+            return
+        self._watched[ws] = p
+        if self._watch_task is None or self._watch_task.done():
+            self._watch_task = asyncio.ensure_future(self._watch_loop())
+
+    async def _watch_loop(self) -> None:
+        while self._watched:
+            await asyncio.sleep(self.WATCH_EVERY_S)
+            valid: dict = {}
+            for ws, p in list(self._watched.items()):
+                if ws.closed:
+                    self._watched.pop(ws, None)
+                    continue
+                if p.key_id not in valid:
+                    try:
+                        valid[p.key_id] = self.keys.still_valid(p)
+                    except Exception:
+                        valid[p.key_id] = True          # a busy database closes nobody
+                if not valid[p.key_id]:
+                    self._watched.pop(ws, None)
+                    log.warning("closing a WebSocket of the revoked key %r", p.name)
+                    try:
+                        await ws.close(code=4403, message=b"the key was revoked")
+                    except Exception:
+                        pass
+
+    async def _stop_watch(self, app) -> None:
+        t = self._watch_task
+        if t is not None:
+            t.cancel()
+            try:
+                await t
+            except (asyncio.CancelledError, Exception):
+                pass
+
     # -- routes ---------------------------------------------------------------------------------
-    def add_routes(self, r) -> None:
+    def add_routes(self, app) -> None:
+        app.on_cleanup.append(self._stop_watch)
+        r = app.router
         r.add_post("/api/access/oneshot", self.oneshot)
         r.add_get("/api/access/whoami", self.whoami)
         r.add_get("/api/access/keys", self.list_keys)

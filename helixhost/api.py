@@ -856,6 +856,7 @@ class Api:
         await ws.prepare(request)
         q = self.hub.add()
         self._sockets.add(ws)
+        self.access.watch(request, ws)              # closed at once if its key is revoked
         sender = None
         try:
             await ws.send_json({"type": "hello", "server": "helixhost", "version": __version__,
@@ -983,7 +984,7 @@ class Api:
         r.add_post("/api/jobs/{id}/abort", self.job_abort)
         r.add_get("/api/history", self.history)
         r.add_get("/websocket", self.websocket)
-        self.access.add_routes(r)
+        self.access.add_routes(app)
         from .metrics import add_routes as add_metrics_routes
         add_metrics_routes(app, self)
         r.add_get("/static/{path:.+}", self.static)

@@ -331,3 +331,26 @@ def test_keys_cli_shows_once_and_lists(tmp_path):
     assert r.returncode == 1 and "key name" in r.stderr
     r = subprocess.run(base + ["revoke", "nobody"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "no key named 'nobody'" in r.stderr
+
+
+async def test_revoking_a_key_closes_its_open_websockets(ha):
+    async with aiohttp.ClientSession(ha.url) as s:
+        async with s.post("/api/access/oneshot", headers={"X-Api-Key": ha.keys["viewer"]}) as r:
+            tok = (await r.json())["token"]
+        async with s.ws_connect(f"/websocket?token={tok}") as ws, \
+                s.ws_connect("/websocket", headers={"X-Api-Key": ha.keys["operator"]}) as other:
+            assert (await ws.receive_json(timeout=5))["type"] == "hello"
+            ha.store.key_revoke("k-viewer")
+            t0 = time.monotonic()
+            while True:
+                msg = await ws.receive(timeout=10)
+                if msg.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.CLOSING):
+                    break
+            assert ws.close_code == 4403 and time.monotonic() - t0 < 5
+            assert not other.closed                      # the other key's socket stays open
+            await other.send_json({"op": "ping"})
+            for _ in range(50):
+                if (await other.receive_json(timeout=5))["type"] == "pong":
+                    break
+            else:
+                pytest.fail("no pong on the socket of a valid key")
