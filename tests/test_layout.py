@@ -217,6 +217,8 @@ def test_no_module_is_too_long():
         "helixhost/geometry/model.py": "loading, repair and placement share the repair report; not split yet",
         "helixhost/wire/link.py": "transport and reliability are one state machine (window, RTO, credits)",
         "helixhost/motion/drive.py": "the CiA 402 client: state machine, poll and watchdog share one connection",
+        "helixhost/host/access.py": "keys, roles, one-shot tokens, backoff and the audit middleware: the one gate "
+                                    "every request passes; to be split by concern (issue 15 follow-up)",
         "helixhost/qualify/driver.py": "the driver conformance suite: 22 checks, one short method each, sharing "
                                        "one session with the board (sequence numbers, credits, job ids)",
         "helixhost/host/printing/controller.py": "the sequence of a print (commands, job task, segment, sender, "
