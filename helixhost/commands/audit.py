@@ -20,8 +20,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..settings import Settings
-    from ..store import JobStore
+    from ..host.settings import Settings
+    from ..host.store import JobStore
     settings = Settings.load(args.config, overrides={"data_dir": args.data_dir})
     db = settings.data_dir / "helixhost.db"
     if not db.exists():

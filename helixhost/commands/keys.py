@@ -13,8 +13,8 @@ import time
 
 def _store(args):
     from ..host.access import import_legacy_key
-    from ..settings import Settings
-    from ..store import JobStore
+    from ..host.settings import Settings
+    from ..host.store import JobStore
     settings = Settings.load(args.config, overrides={"data_dir": args.data_dir})
     store = JobStore(settings.data_dir / "helixhost.db")
     try:
@@ -50,7 +50,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from ..host.access import AccessError, add_key, public_key
-    from ..store import StoreError
+    from ..host.store import StoreError
     store = _store(args)
     try:
         if args.keys_cmd == "add":

@@ -39,6 +39,8 @@ import urllib.parse
 from pathlib import Path
 from typing import Any, Iterable
 
+from .store_access import KeyAuditRecords
+
 STATES = ("queued", "printing", "paused", "completed", "aborted", "failed", "interrupted")
 FINAL_STATES = frozenset({"completed", "aborted", "failed"})
 ACTIVE_STATES = frozenset({"printing", "paused"})
@@ -185,7 +187,7 @@ def _now() -> float:
     return time.time()
 
 
-class JobStore:
+class JobStore(KeyAuditRecords):
     """SQLite job store. ``path``: database file; ``files_dir``: folder for uploaded files."""
 
     def __init__(self, path: str | os.PathLike, files_dir: str | os.PathLike | None = None):
@@ -562,63 +564,6 @@ class JobStore:
         rows = self._db.execute("SELECT * FROM jobs WHERE state IN ('completed','aborted','failed') "
                                 "ORDER BY finished DESC, id DESC LIMIT ?", (limit,))
         return [self._job(r) for r in rows]
-
-    # -- API keys and audit trail (issue 15; hashing and roles live in helixhost.host.access) -----------
-    def key_insert(self, key_id: str, name: str, role: str, hash_: str, legacy: bool = False) -> dict:
-        try:
-            with self._tx() as c:
-                c.execute("INSERT INTO api_keys (id, name, role, hash, created, legacy) VALUES (?,?,?,?,?,?)",
-                          (key_id, name, role, hash_, _now(), int(bool(legacy))))
-        except sqlite3.IntegrityError:
-            raise Conflict(f"a key named {name!r} exists already (revoked keys keep their name); "
-                           f"choose another name (helixhost keys list shows them)") from None
-        return self.key_get(key_id)
-
-    def key_get(self, key_id: str) -> dict | None:
-        r = self._db.execute("SELECT * FROM api_keys WHERE id=?", (str(key_id),)).fetchone()
-        return dict(r) if r else None
-
-    def key_by_name(self, name: str) -> dict | None:
-        r = self._db.execute("SELECT * FROM api_keys WHERE name=?", (str(name),)).fetchone()
-        return dict(r) if r else None
-
-    def key_list(self) -> list[dict]:
-        return [dict(r) for r in self._db.execute("SELECT * FROM api_keys ORDER BY created, name")]
-
-    def key_update_hash(self, key_id: str, hash_: str) -> None:
-        with self._tx() as c:
-            c.execute("UPDATE api_keys SET hash=? WHERE id=?", (hash_, str(key_id)))
-
-    def key_revoke(self, name: str) -> dict:
-        with self._tx() as c:
-            n = c.execute("UPDATE api_keys SET revoked=? WHERE name=? AND revoked IS NULL",
-                          (_now(), str(name))).rowcount
-        row = self.key_by_name(name)
-        if row is None:
-            raise NotFound(f"no key named {name!r}; helixhost keys list shows the keys")
-        if not n:
-            raise Conflict(f"the key {name!r} was revoked already")
-        return row
-
-    def key_touch(self, key_id: str) -> None:
-        with self._tx() as c:
-            c.execute("UPDATE api_keys SET last_used=? WHERE id=?", (_now(), str(key_id)))
-
-    def audit_add(self, who, role, remote, method: str, path: str, status: int, detail=None) -> int:
-        with self._tx() as c:
-            return c.execute("INSERT INTO audit (time, who, role, remote, method, path, status, detail) "
-                             "VALUES (?,?,?,?,?,?,?,?)", (_now(), who, role, remote, str(method), str(path),
-                                                          int(status), detail)).lastrowid
-
-    def audit_list(self, limit: int = 100, since: float | None = None) -> list[dict]:
-        """Audit records, newest first."""
-        limit = max(1, min(int(limit), 100_000))
-        if since is None:
-            rows = self._db.execute("SELECT * FROM audit ORDER BY id DESC LIMIT ?", (limit,))
-        else:
-            rows = self._db.execute("SELECT * FROM audit WHERE time>=? ORDER BY id DESC LIMIT ?",
-                                    (float(since), limit))
-        return [dict(r) for r in rows]
 
     # -- journal ---------------------------------------------------------------------------------
     def journal_write(self, job_id, abs_line: int) -> None:
