@@ -53,6 +53,33 @@ class Head:
         return self.first + self.nozzles
 
 
+@dataclass(frozen=True)
+class Compensation:
+    """The profile's ``compensation:`` section (helixhost.calibration.bleed documents the rule).
+
+    bleed: binder wicks this far into the sand, so the printed part is eroded by it on the print grid;
+    scale: parts are scaled about their own centre before slicing (cure shrink).  Defaults change nothing."""
+    bleed_xy_mm: float = 0.0
+    bleed_z_mm: float = 0.0
+    scale_xy: float = 1.0
+    scale_z: float = 1.0
+
+    @property
+    def bleeds(self) -> bool:
+        return self.bleed_xy_mm > 0.0 or self.bleed_z_mm > 0.0
+
+    @property
+    def scales(self) -> bool:
+        return self.scale_xy != 1.0 or self.scale_z != 1.0
+
+    @classmethod
+    def from_section(cls, c: Section) -> "Compensation":
+        return cls(bleed_xy_mm=c.getfloat("bleed_xy_mm", 0.0, minval=0.0, maxval=5.0),
+                   bleed_z_mm=c.getfloat("bleed_z_mm", 0.0, minval=0.0, maxval=5.0),
+                   scale_xy=c.getfloat("scale_xy", 1.0, minval=0.8, maxval=1.25),
+                   scale_z=c.getfloat("scale_z", 1.0, minval=0.8, maxval=1.25))
+
+
 @dataclass
 class Machine:
     name: str
@@ -70,6 +97,7 @@ class Machine:
     binder_fill: float = 0.75  # binder per area: fraction of one largest drop per pitch x pitch cell
     seam_policy: str = "feather"  # head overlaps: "feather" (linear cross-fade) or "hard" (split at the middle)
     source: str = ""
+    compensation: Compensation = Compensation()   # bleed and shrink (profile section ``compensation:``)
     nozzle_radius_mm: np.ndarray = field(repr=False, default=None)
     nozzle_phase_rad: np.ndarray = field(repr=False, default=None)
     nozzle_dz_mm: np.ndarray = field(repr=False, default=None)
@@ -134,6 +162,7 @@ class Machine:
         outs = sec.getintlist("nozzles_out", [], minval=0, maxval=max(N - 1, 0))
         fill = sec.getfloat("binder_fill", 0.75, above=0.0, maxval=1.0)
         seam = sec.getstr("seam_policy", "feather", choices=["feather", "hard"])
+        comp = Compensation.from_section(sec.getsection("compensation", {}))
         sec.check_unused()
 
         radius = np.concatenate([h.radius_mm + h.pitch_mm * np.arange(h.nozzles) for h in heads])
@@ -143,7 +172,7 @@ class Machine:
         m = cls(name=name, description=description, layer_mm=layer, z0_mm=z0, phi0_rad=phi0,
                 lines_per_rev=L, line_rate_hz=rate, bits_per_pixel=bpp, build_height_mm=height,
                 drop_volumes_pl=tuple(vols), heads=tuple(heads), nozzles_out=tuple(sorted(set(outs))),
-                binder_fill=fill, seam_policy=seam,
+                binder_fill=fill, seam_policy=seam, compensation=comp,
                 source=sec.source, nozzle_radius_mm=radius, nozzle_phase_rad=phase, nozzle_dz_mm=dz,
                 nozzle_head=head_of, _raw=dict(sec.data))
         for a in (radius, phase, dz, head_of):

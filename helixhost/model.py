@@ -706,10 +706,13 @@ def prepare(model: Any, machine, units: str = "mm") -> PreparedModel:
     if isinstance(model, trimesh.Trimesh):
         report = RepairReport(source="<mesh>")
         mesh = repair_mesh(model.copy(), report, "<mesh>")
+        from .calibration.scale import apply_scale      # compensation.scale_xy/_z: shrink, about its centre
+        apply_scale(mesh, m)
         report.extents_mm = tuple(float(x) for x in mesh.extents)
         label = str(model.metadata.get("name", "mesh"))
         placed = [_placed(1, label, "<mesh>", 1, mesh)]
         check_fit(placed, m)
+        _bleed_warnings(placed, [mesh], m, report)
         return PreparedModel(mesh, report, placed, name=str(model.metadata.get("name", "mesh")))
     if isinstance(model, (str, os.PathLike)):
         s = str(model)
@@ -732,6 +735,14 @@ def prepare(model: Any, machine, units: str = "mm") -> PreparedModel:
 
 
 BUILTINS = ("builtin:propeller",)
+
+
+def _bleed_warnings(placed, meshes, machine, report) -> None:
+    """Warn (report, log, MeshWarning) about parts the machine's bleed compensation erases."""
+    from .calibration.scale import bleed_warnings
+    for w in bleed_warnings(placed, meshes, machine):
+        report.warnings.append(w)
+        _warn(w)
 
 
 def _load_builtin(name: str) -> LoadedMesh:
@@ -760,6 +771,8 @@ def _prepare_job(job: Job, machine) -> PreparedModel:
         base = cache[key].mesh.copy()
         if any(part.rotate_deg):
             base.apply_transform(_rotation(part.rotate_deg, base.bounds.mean(axis=0)))
+        from .calibration.scale import apply_scale      # compensation.scale_xy/_z: shrink, about its centre
+        apply_scale(base, machine)
         _place_at(base, part.translate_mm if part.translate_mm is not None else
                   (0.5 * (machine.r_min_mm + machine.r_max_mm), 0.0, machine.z0_mm))
         for c in range(part.copies):
@@ -772,6 +785,7 @@ def _prepare_job(job: Job, machine) -> PreparedModel:
             placed.append(_placed(idx, label, str(part.file), c + 1, mc))
             meshes.append(mc)
     check_fit(placed, machine)
+    _bleed_warnings(placed, meshes, machine, total)
     mesh = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
     mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     total.extents_mm = tuple(float(x) for x in mesh.extents)

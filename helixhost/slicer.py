@@ -298,8 +298,15 @@ class HelixSlicer:
 
         Line ``k`` covers nozzles ``start[i]:stop[i]`` for ``i in range(offsets[k], offsets[k+1])``;
         runs are sorted by start within a line, disjoint and never adjacent.  Memory is bounded by
-        the chunk size and the number of runs, never (L, N)."""
-        return self._runs_raw(self._check_rev(n))
+        the chunk size and the number of runs, never (L, N).  With a bleed in the machine's
+        ``compensation:`` section these are the compensated samples (helixhost.calibration.bleed)."""
+        n = self._check_rev(n)
+        if self.machine.compensation.bleeds:
+            if getattr(self, "_eroder", None) is None:
+                from .calibration.bleed import BleedEroder
+                self._eroder = BleedEroder(self)
+            return self._eroder.runs(n)
+        return self._runs_raw(n)
 
     def coverage(self, n: int) -> np.ndarray:
         """Dense bool (L, N): ``[k, j]`` is True when nozzle j's sample at line k of revolution n is
