@@ -725,6 +725,9 @@ def prepare(model: Any, machine, units: str = "mm") -> PreparedModel:
             pm.report.source = s
             return pm
         p = Path(s)
+        from .calibration.pattern import is_pattern_file, prepare_pattern   # print-grid calibration jobs
+        if is_pattern_file(p):
+            return prepare_pattern(p, m)
         if p.suffix.lower() in (".yaml", ".yml"):
             model = Job.load(p)
         else:

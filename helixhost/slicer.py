@@ -157,6 +157,8 @@ class HelixSlicer:
             machine = Machine.load(machine)
         self.machine = machine
         mesh = _load_mesh(model, machine)
+        from .calibration.pattern import pattern_of     # print-grid calibration jobs (issue 14)
+        self._pattern = pattern_of(mesh, machine)
         self._prepare_mesh(mesh)
         self._prepare_machine()
         self._revolutions = None
@@ -278,6 +280,8 @@ class HelixSlicer:
     def revolutions(self) -> range:
         """Revolution indices that hold material: from the mesh z-bounds and nozzle dz offsets,
         with empty end revolutions trimmed (a few tries at each end)."""
+        if self._revolutions is None and self._pattern is not None:
+            self._revolutions = self._pattern.revolutions
         if self._revolutions is None:
             lo, hi = self._rev_bounds()
             tries = 0
@@ -301,6 +305,8 @@ class HelixSlicer:
         the chunk size and the number of runs, never (L, N).  With a bleed in the machine's
         ``compensation:`` section these are the compensated samples (helixhost.calibration.bleed)."""
         n = self._check_rev(n)
+        if self._pattern is not None:                   # defined on the grid: printed as it is
+            return self._pattern.runs(self.machine, n)
         if self.machine.compensation.bleeds:
             if getattr(self, "_eroder", None) is None:
                 from .calibration.bleed import BleedEroder
