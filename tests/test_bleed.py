@@ -273,3 +273,20 @@ def test_default_profiles_slice_as_before():
         assert all(np.array_equal(x, y) for x, y in zip(a, b))
     assert getattr(sl, "_eroder", None) is None
     assert isinstance(BleedEroder(sl, 0.2, 0.0), BleedEroder)
+
+
+def test_vanishing_check_finds_thin_parts_at_any_angle_and_never_false_alarms():
+    from helixhost.calibration.bleed import vanishing_parts
+    tilt = trimesh.transformations.rotation_matrix(math.pi / 4, [1, 0, 0])
+    thin = trimesh.creation.box(extents=[10, 10, 0.25])
+    thin.apply_transform(tilt)                    # extents ~7 mm: only the voxel depth can tell
+    thick = trimesh.creation.box(extents=[10, 10, 1.2])
+    thick.apply_transform(tilt)
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.7)          # holds a ball of 0.4
+    bead = trimesh.creation.icosphere(subdivisions=3, radius=0.38)         # does not
+    got = dict(vanishing_parts([("thin", thin), ("thick", thick), ("ball", ball), ("bead", bead)], 0.4, 0.4))
+    assert set(got) == {"thin", "bead"} and got["thin"] < 1.0
+    # bleed in xy only: a flat disc 0.5 mm thick holds a horizontal disc of radius 0.4
+    disc = trimesh.creation.cylinder(radius=3.0, height=0.5)
+    assert vanishing_parts([("disc", disc)], 0.4, 0.0) == []
+    assert vanishing_parts([("disc", disc)], 0.0, 0.3) == [("disc", pytest.approx(0.5 / 0.6))]

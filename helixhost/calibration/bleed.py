@@ -275,33 +275,46 @@ def _csr(lines, starts, stops, L: int, N: int):
     return offsets, start, stop_m
 
 
-def vanishing_parts(parts, bleed_xy_mm: float, bleed_z_mm: float, max_points: int = 60_000):
+def vanishing_parts(parts, bleed_xy_mm: float, bleed_z_mm: float, max_voxels: int = 200_000):
     """Parts the bleed erases: ``parts`` is [(label, trimesh.Trimesh)], returns [(label, depth)] for
-    each part that holds no ellipsoid of semi-axes (bleed_xy, bleed_xy, bleed_z) anywhere.
+    each part that holds no ellipsoid of semi-axes (bleed_xy, bleed_xy, bleed_z) anywhere (with a zero
+    bleed_z: no horizontal disc of radius bleed_xy; with a zero bleed_xy: no vertical segment).
 
-    ``depth`` is the largest scaled inside distance found (1 = exactly the bleed).  The part is scaled by
-    1/bleed per axis and the signed distance of a grid of inside points is measured (trimesh); a part is
-    named only when even the grid's resolution cannot bring it to 1, so no warning is a false alarm."""
-    import trimesh
-    if bleed_xy_mm <= 0 and bleed_z_mm <= 0:
+    ``depth`` is the largest inside distance found in units of the bleed (1 = exactly the bleed).  An
+    extent under twice the bleed along an axis is decided at once; otherwise voxel centres are tested
+    inside (trimesh) and an exact Euclidean distance transform (scipy) gives each its distance to the
+    nearest outside centre, which bounds the true depth from above; a part is named only when even that
+    bound plus half a voxel stays below 1, so a warning is never a false alarm (a part just thicker than
+    twice the bleed may go unnamed)."""
+    from scipy.ndimage import distance_transform_edt
+    b = np.array([bleed_xy_mm, bleed_xy_mm, bleed_z_mm], dtype=np.float64)
+    if not (b > 0).any():
         return []
-    bxy = bleed_xy_mm if bleed_xy_mm > 0 else bleed_z_mm * 1e-3
-    bz = bleed_z_mm if bleed_z_mm > 0 else bleed_xy_mm * 1e-3
     out = []
     for label, mesh in parts:
-        v = np.asarray(mesh.vertices, dtype=np.float64) / np.array([bxy, bxy, bz])
-        sm = trimesh.Trimesh(v, np.asarray(mesh.faces), process=False)
-        lo, hi = sm.bounds
-        ext = np.maximum(hi - lo, 1e-9)
-        if np.any(ext < 2.0):                       # thinner than 2 bleeds along an axis: nothing fits
-            out.append((label, float(ext.min() / 2)))
+        lo, hi = np.asarray(mesh.bounds, dtype=np.float64)
+        ext = hi - lo
+        if np.any((b > 0) & (ext < 2 * b)):
+            out.append((label, float(np.min(np.where(b > 0, ext / np.where(b > 0, 2 * b, 1), np.inf)))))
             continue
-        pitch = max(0.25, float((np.prod(ext) / max_points) ** (1 / 3)))
-        axes = [np.arange(lo[i] + pitch / 2, hi[i], pitch) for i in range(3)]
+        pitch = np.where(b > 0, b / 4.0, b[b > 0].min() / 4.0)
+        cnt = np.ceil(ext / pitch)
+        if np.prod(cnt) > max_voxels:
+            pitch = pitch * (np.prod(cnt) / max_voxels) ** (1 / 3)
+            cnt = np.ceil(ext / pitch)
+        cnt = cnt.astype(np.int64)
+        axes = [lo[i] + (np.arange(cnt[i]) + 0.5) * ext[i] / cnt[i] for i in range(3)]
+        step = ext / cnt
         pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        inside = sm.contains(pts) if len(pts) else np.zeros(0, bool)
-        pts = pts[inside]
-        depth = float(trimesh.proximity.signed_distance(sm, pts).max()) if len(pts) else 0.0
-        if depth + pitch * math.sqrt(3) / 2 < 1.0:
+        inside = np.zeros(tuple(cnt + 2), dtype=bool)          # a border of outside voxels
+        inside[1:-1, 1:-1, 1:-1] = mesh.contains(pts).reshape(tuple(cnt))
+        if not inside.any():
+            out.append((label, 0.0))
+            continue
+        # distances in units of the bleed; an axis without bleed is never crossed (sampling huge)
+        samp = np.where(b > 0, step / np.where(b > 0, b, 1), 1e9)
+        depth = float(distance_transform_edt(inside, sampling=samp).max())
+        half = 0.5 * float(np.sqrt(np.sum(np.where(b > 0, samp, 0.0) ** 2)))
+        if depth + half < 1.0:
             out.append((label, depth))
     return out

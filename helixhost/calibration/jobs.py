@@ -29,7 +29,7 @@ from PIL import Image, ImageDraw
 from .pattern import MARK_KEYS, GridPattern
 
 __all__ = ["KINDS", "generate", "nozzle_check", "head_align", "density_ladder", "coupon", "coupon_features",
-           "seams", "ladder_fills", "decode_nozzle_check"]
+           "seams", "ladder_fills", "decode_nozzle_check", "decode_points"]
 
 KINDS = ("nozzle-check", "head-align", "density-ladder", "coupon")
 
@@ -94,35 +94,35 @@ def nozzle_check(machine, steps: int = 10, mark_mm: float = 1.5, gap_mm: float =
     return GridPattern("nozzle-check", machine.name, machine.num_nozzles, machine.lines_per_rev, mk.arrays(), info)
 
 
-def decode_nozzle_check(xy_mm: np.ndarray, machine, info: dict, radial_error_mm: float = 0.0) -> set[int]:
-    """Nozzles whose dash is seen, from drop positions (x, y) in mm as a top-view photo gives them.
+def decode_nozzle_check(xy_mm: np.ndarray, info: dict) -> set[int]:
+    """Nozzles whose dash is seen, from drop positions (x, y) in mm as a top-view photo gives them."""
+    ids = decode_points(xy_mm, info)
+    return {int(v) for v in np.unique(ids[ids >= 0])}
+
+
+def decode_points(xy_mm: np.ndarray, info: dict) -> np.ndarray:
+    """The nozzle each drop position (x, y) of a nozzle check belongs to (-1: comb or nothing).
 
     Reads as an operator does: the head from the angle, the step from the position along the staircase,
-    the group from the radius, which need only be known to within half a group (steps x pitch / 2), so a
-    photo need not resolve single nozzles.  ``radial_error_mm`` is ignored (the caller perturbs xy)."""
+    and the group from the radius, which need only be known to within half a group (steps x pitch / 2,
+    0.35 mm on the shipped machines), so a photo need not resolve single nozzles."""
     steps, mark, gap, x_start = info["steps"], info["mark_mm"], info["gap_mm"], info["start_mm"]
     r = np.hypot(xy_mm[:, 0], xy_mm[:, 1])
     ang = np.degrees(np.arctan2(xy_mm[:, 1], xy_mm[:, 0])) % 360.0
-    seen: set[int] = set()
+    out = np.full(len(xy_mm), -1, dtype=np.int64)
     heads = sorted(info["heads"], key=lambda b: b["angle_deg"])
     for bi, b in enumerate(heads):
         a1 = heads[bi + 1]["angle_deg"] if bi + 1 < len(heads) else 360.0
-        sel = (ang >= b["angle_deg"]) & (ang < a1)
-        if not sel.any():
-            continue
-        rr = r[sel]
-        x = np.radians(ang[sel] - b["angle_deg"]) * rr - x_start        # along the staircase, mm
-        dash = x >= 0                                                    # the comb lies before it
-        x, rr = x[dash], rr[dash]
+        idx = np.flatnonzero((ang >= b["angle_deg"]) & (ang < a1))
+        rr = r[idx]
+        x = np.radians(ang[idx] - b["angle_deg"]) * rr - x_start        # along the staircase, mm
         s = np.floor(x / (mark + gap)).astype(np.int64)
-        inmark = (x - s * (mark + gap)) <= mark
-        ok = inmark & (s >= 0) & (s < steps)
-        s, rr = s[ok], rr[ok]
+        ok = (x >= 0) & ((x - s * (mark + gap)) <= mark) & (s < steps)   # on a dash (the comb lies before)
         g = np.round((rr - b["radius_mm"] - s * b["pitch_mm"]) / (steps * b["pitch_mm"])).astype(np.int64)
         i = g * steps + s
-        good = (i >= 0) & (i < b["nozzles"])
-        seen.update(int(v) for v in np.unique(i[good] + b["first"]))
-    return seen
+        ok &= (i >= 0) & (i < b["nozzles"])
+        out[idx[ok]] = i[ok] + b["first"]
+    return out
 
 
 # ------------------------------------------------------------------------------------ head align

@@ -27,6 +27,7 @@ defined: the bleed compensation does not erode it (a one-nozzle mark would vanis
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -240,9 +241,8 @@ def is_pattern_file(path) -> bool:
     p = Path(path)
     if p.suffix.lower() not in (".yaml", ".yml") or not p.is_file():
         return False
-    with open(p, "rb") as f:
-        head = f.read(4096).decode("utf-8", "replace")
-    return any(line.startswith("pattern:") for line in head.splitlines())
+    text = p.read_bytes().decode("utf-8", "replace")
+    return re.search(r"^pattern:", text, re.M) is not None       # a top-level key (jobs have none such)
 
 
 def prepare_pattern(path, machine):
