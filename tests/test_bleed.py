@@ -31,6 +31,15 @@ def positions(m: Machine, n: int, k: np.ndarray, j: np.ndarray) -> np.ndarray:
     return np.stack([r * np.cos(ang), r * np.sin(ang), z], axis=-1)
 
 
+def covered(offsets, start, stop):
+    """(line, nozzle) of every sample the CSR runs cover."""
+    line = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    cnt = stop - start
+    k = np.repeat(line, cnt)
+    j = np.repeat(start - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))
+    return k, j
+
+
 def expand(runs, L, N) -> np.ndarray:
     offsets, start, stop = runs
     out = np.zeros((L, N), dtype=bool)
@@ -115,11 +124,7 @@ def test_box_keeps_its_corners_within_a_pitch_and_a_layer():
     pts = []
     for n in sl.revolutions:
         offsets, start, stop = sl.runs(n)
-        line = np.repeat(np.arange(m.lines_per_rev), np.diff(offsets))
-        cnt = stop - start
-        k = np.repeat(line, cnt)
-        j = np.repeat(start - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))
-        q = positions(m, n, k, j)
+        q = positions(m, n, *covered(offsets, start, stop))
         assert np.all(q >= slo - tol - 1e-9) and np.all(q <= shi + tol + 1e-9), n
         pts.append(q)
         # every sample strictly inside the eroded box prints
@@ -231,11 +236,7 @@ def test_thin_part_vanishes_with_a_warning_naming_it(tmp_path):
     hit = {"block": 0, "plate": 0, "fin": 0, "wall": 0}
     for n in sl.revolutions:
         offsets, start, stop = sl.runs(n)
-        line = np.repeat(np.arange(m.lines_per_rev), np.diff(offsets))
-        cnt = stop - start
-        k = np.repeat(line, cnt)
-        j = np.repeat(start - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))
-        q = positions(m, n, k, j)
+        q = positions(m, n, *covered(offsets, start, stop))
         hit["block"] += int((q[:, 1] < -10).sum())
         hit["fin"] += int((q[:, 1] > 10).sum())
         mid = np.abs(q[:, 1]) < 10

@@ -23,18 +23,14 @@ from helixhost.machine import Machine
 from helixhost.model import MeshError, prepare
 from helixhost.slicer import HelixSlicer
 
+from test_bleed import covered
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def drops(sl: HelixSlicer, n: int):
     """(line, nozzle) of every covered sample of revolution n."""
-    o, a, b = sl.runs(n)
-    L = sl.machine.lines_per_rev
-    line = np.repeat(np.arange(L), np.diff(o))
-    cnt = b - a
-    k = np.repeat(line, cnt)
-    j = np.repeat(a - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))
-    return k, j
+    return covered(*sl.runs(n))
 
 
 def xy_of(m: Machine, k, j) -> np.ndarray:
@@ -125,12 +121,8 @@ def test_head_align_reading_gives_the_true_phase_and_radius(profile):
     true = Machine.from_dict(d)
     pat = head_align(prof)
     info = pat.info["seams"][0]
-    o, a, b = pat.runs(prof, pat.revolutions.start)
+    k, j = covered(*pat.runs(prof, pat.revolutions.start))
     L = prof.lines_per_rev
-    line = np.repeat(np.arange(L), np.diff(o))
-    cnt = b - a
-    k = np.repeat(line, cnt)
-    j = np.repeat(a - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))
     xy = xy_of(true, k, j)
     ang = np.degrees(np.arctan2(xy[:, 1], xy[:, 0])) % 360
     r = np.hypot(xy[:, 0], xy[:, 1])
