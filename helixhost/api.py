@@ -991,6 +991,8 @@ class Api:
         r.add_post("/api/jobs/{id}/resume", self.job_resume)
         r.add_post("/api/jobs/{id}/abort", self.job_abort)
         r.add_get("/api/history", self.history)
+        from .calibration.web import add_routes as _calibration_routes       # issue 14
+        _calibration_routes(r, self)
         r.add_get("/websocket", self.websocket)
         r.add_get("/static/{path:.+}", self.static)
         r.add_get("/{filename:" + STATIC_RE + "}", self.web_file)

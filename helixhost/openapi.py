@@ -203,6 +203,10 @@ SPEC: dict = {
 }
 
 
+from .calibration.web import openapi_paths as _calibration_paths   # noqa: E402  (issue 14)
+SPEC["paths"].update(_calibration_paths(_op, _json, _err, _png))
+
+
 def spec() -> dict:
     """A fresh copy of the OpenAPI document."""
     return copy.deepcopy(SPEC)

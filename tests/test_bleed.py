@@ -291,3 +291,25 @@ def test_vanishing_check_finds_thin_parts_at_any_angle_and_never_false_alarms():
     disc = trimesh.creation.cylinder(radius=3.0, height=0.5)
     assert vanishing_parts([("disc", disc)], 0.4, 0.0) == []
     assert vanishing_parts([("disc", disc)], 0.0, 0.3) == [("disc", pytest.approx(0.5 / 0.6))]
+
+
+def test_slice_images_show_the_compensated_samples(tmp_path):
+    """helixhost slice with a profile that sets a bleed writes the eroded revolution, and the preview runs."""
+    from PIL import Image
+    from helixhost.cli import main
+    mini = Machine.load("helix-mini")
+    d = mini.to_dict()
+    d["compensation"] = {"bleed_xy_mm": 0.5, "bleed_z_mm": 0.4}
+    prof = tmp_path / "bled.yaml"
+    import yaml
+    prof.write_text(yaml.safe_dump(d))
+    assert main(["slice", "builtin:propeller", "--machine", str(prof), "--out", str(tmp_path / "s"), "--revs", "20",
+                 "--disk-size", "0"]) == 0
+    m = Machine.load(prof)
+    pm = prepare("builtin:propeller", m)
+    want = HelixSlicer(pm, m).coverage(20)
+    raw = HelixSlicer(pm, mini).coverage(20)
+    got = ~np.array(Image.open(tmp_path / "s" / "rev_00020.png"))[::-1].T
+    assert np.array_equal(got, want) and want.sum() < 0.9 * raw.sum() and not (want & ~raw).any()
+    assert main(["preview", "builtin:propeller", "--machine", str(prof), "--out", str(tmp_path / "p.png")]) == 0
+    assert (tmp_path / "p.png").stat().st_size > 1000

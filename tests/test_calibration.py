@@ -256,7 +256,7 @@ def test_coupon_closed_loop_on_the_print_grid(tmp_path):
     n = 5                                                           # z 2.0..2.4 mm: inside the plate
     k, j = drops(sl, n)
     xy = xy_of(m, k, j)
-    # back to coupon coordinates: the job turns it by 90 deg and puts its centre at (r, 0)
+    # back to coupon coordinates: its long side lies along y, its centre at (r, 0)
     r0 = 0.5 * (m.r_min_mm + m.r_max_mm)
     u, w = xy[:, 1], -(xy[:, 0] - r0)                                # coupon x, y
     rd = {"plate_x": np.ptp(u[np.abs(w) < 2]), "plate_y": np.ptp(w[np.abs(u) < 2])}

@@ -253,7 +253,9 @@ def coupon_features() -> dict:
 
 
 def coupon_mesh():
-    """The coupon, watertight (manifold3d booleans), bottom at z = 0, centred on the origin."""
+    """The coupon, watertight (manifold3d booleans), bottom at z = 0, centred on the origin, its long side
+    (plate_x) along y: placed on +x (the default for a bare file) it lies along the arm's path, so it fits
+    the narrow annulus of helix-mini too."""
     import trimesh
     plate = trimesh.creation.box(extents=[60, 40, 4])
     plate.apply_translation([0, 0, 2])
@@ -275,6 +277,7 @@ def coupon_mesh():
         holes.append(c)
     solid = trimesh.boolean.union([plate] + steps + pins, engine="manifold")
     out = trimesh.boolean.difference([solid] + holes, engine="manifold")
+    out.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [0, 0, 1]))
     out.metadata["name"] = "coupon"
     return out
 
@@ -287,8 +290,8 @@ def coupon(machine, out_dir: Path) -> tuple[Path, Path]:
     job = out_dir / "coupon.yaml"
     r = 0.5 * (machine.r_min_mm + machine.r_max_mm)
     job.write_text(yaml.safe_dump({"name": "coupon", "machine": machine.name,
-                                   "parts": [{"file": "coupon.stl", "translate_mm": [round(r, 3), 0.0, machine.z0_mm],
-                                              "rotate_deg": [0, 0, 90]}]}, sort_keys=False))
+                                   "parts": [{"file": "coupon.stl", "translate_mm": [round(r, 3), 0.0, machine.z0_mm]}]},
+                                  sort_keys=False))
     (out_dir / "coupon-features.yaml").write_text(yaml.safe_dump(
         {name: {"nominal_mm": v[0], "kind": v[1], "axis": v[2], "where": v[3]}
          for name, v in coupon_features().items()}, sort_keys=False))
