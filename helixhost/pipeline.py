@@ -126,6 +126,9 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
         if isinstance(model, str):
             from .model import prepare
             model = prepare(model, machine, **({"units": units} if units else {})).mesh
+        elif machine.compensation.scales:           # a built-in model: shrink-scaled like a file (issue 14)
+            from .calibration.scale import apply_scale
+            model = apply_scale(model.copy(), machine)
         _W["mesh"] = model
         _W["slicer"] = HelixSlicer(model, machine)
         from .datapath import FiringPlanner

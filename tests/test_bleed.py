@@ -313,3 +313,22 @@ def test_slice_images_show_the_compensated_samples(tmp_path):
     assert np.array_equal(got, want) and want.sum() < 0.9 * raw.sum() and not (want & ~raw).any()
     assert main(["preview", "builtin:propeller", "--machine", str(prof), "--out", str(tmp_path / "p.png")]) == 0
     assert (tmp_path / "p.png").stat().st_size > 1000
+
+
+def test_pipeline_scales_a_builtin_model_like_a_file():
+    """The daemon hands built-in models to the workers as meshes: they are shrink-scaled there too."""
+    import asyncio
+    from helixhost.builtin import propeller
+    from helixhost.pipeline import RevolutionPipeline
+    mini = Machine.load("helix-mini")
+    m = with_comp(mini, scale_z=1.2)
+
+    async def revs(machine):
+        pipe = RevolutionPipeline(propeller(mini), machine, workers=1, lookahead_revs=1)
+        try:
+            return (await pipe.start()).revolutions
+        finally:
+            await pipe.aclose()
+    plain, scaled = asyncio.run(revs(mini)), asyncio.run(revs(m))
+    assert plain.start == scaled.start == 0
+    assert abs(len(scaled) - 1.2 * len(plain)) <= 1.5, (plain, scaled)

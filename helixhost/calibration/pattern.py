@@ -184,30 +184,41 @@ class GridPattern:
             us = [s, np.zeros(int(b.sum()), np.int64)]
             vs = [np.minimum(e, L), e[b] - L]
             fills = [m["fill"][mark], m["fill"][mark][b]]
+            groups = [2 * mark, 2 * mark[b] + 1]         # a mark's pieces, before and after line L
         if not cols:
             return _csr([], [], [], L, N)
         col = np.concatenate(cols)
         u = np.concatenate(us)
         v = np.concatenate(vs)
         f = np.concatenate(fills)
+        grp = np.concatenate(groups)
         ok = v > u
-        col, u, v, f = col[ok], u[ok], v[ok], f[ok]
+        col, u, v, f, grp = col[ok], u[ok], v[ok], f[ok], grp[ok]
         full = f >= 1.0
         # overlapping marks in one column: union by a per-column sweep
         rows, ra, rb = transpose_runs(*_union(col[full], u[full], v[full]))
         lines, starts, stops = [rows], [ra], [rb]
-        if (~full).any():                            # thinned marks: sample by sample
-            cnt = v[~full] - u[~full]
-            jj = np.repeat(col[~full], cnt)
-            kk = np.repeat(u[~full] - np.cumsum(cnt) + cnt, cnt) + np.arange(int(cnt.sum()))
-            keep = _hash_unit((n % THIN_LAYERS) * L + kk, jj) < np.repeat(f[~full], cnt)
-            jj, kk = jj[keep], kk[keep]
-            if len(jj):
-                c2, u2, v2 = _union(jj, kk, kk + 1)
-                r2, a2, b2 = transpose_runs(c2, u2, v2)
-                lines.append(r2)
-                starts.append(a2)
-                stops.append(b2)
+        if (~full).any():                            # thinned marks: a dense block per mark piece
+            layer = (n % THIN_LAYERS) * L
+            for g in np.unique(grp[~full]):
+                sel_g = np.flatnonzero(grp == g)
+                c, uu, vv = col[sel_g], u[sel_g], v[sel_g]
+                c0, k0, k1 = int(c.min()), int(uu.min()), int(vv.max())
+                ks = np.arange(k0, k1)[:, None]
+                js = np.arange(c0, int(c.max()) + 1)
+                lo = np.full(len(js), k1)
+                hi = np.full(len(js), k0)
+                lo[c - c0], hi[c - c0] = uu, vv
+                blk = (ks >= lo[None, :]) & (ks < hi[None, :])
+                blk &= _hash_unit(layer + ks, js[None, :]) < f[sel_g[0]]
+                pad = np.zeros((blk.shape[0], blk.shape[1] + 2), np.int8)
+                pad[:, 1:-1] = blk
+                d = np.diff(pad, axis=1)
+                r1, a1 = np.nonzero(d == 1)
+                _, b1 = np.nonzero(d == -1)
+                lines.append(r1 + k0)
+                starts.append(a1 + c0)
+                stops.append(b1 + c0)
         if len(lines) > 1:                           # union of full and thinned marks, per line
             ln, a, b = _union(np.concatenate(lines), np.concatenate(starts), np.concatenate(stops))
             lines, starts, stops = [ln], [a], [b]
