@@ -70,6 +70,14 @@ def test_nozzle_check_every_mark_decodes_to_its_own_nozzle(tmp_path, name):
     keep = ~np.isin(j, list(clogged))
     seen = decode_nozzle_check(xy_photo[keep], GridPattern.load(job.job_file).info)
     assert set(range(m.num_nozzles)) - seen == clogged
+    assert "No dash is expected" not in job.sheet_txt.read_text()           # feathered seams: all fire
+
+
+def test_nozzle_check_sheet_names_the_nozzles_that_never_fire(tmp_path):
+    d = Machine.load("helix-mini").to_dict()
+    d.update(seam_policy="hard", nozzles_out=[100])
+    job = generate("nozzle-check", Machine.from_dict(d), tmp_path)
+    assert "these 5 nozzles" in job.sheet_txt.read_text() and ": 100, 428-431" in job.sheet_txt.read_text()
 
 
 def test_nozzle_check_prints_through_the_pipeline(tmp_path):

@@ -354,6 +354,10 @@ def generate(kind: str, machine, out_dir) -> CalibrationJob:
         for b in pat.info["heads"]:
             lines.append(f"  head {b['head']}: first = {b['first']}, {b['nozzles']} nozzles, block at "
                          f"{b['angle_deg']:.2f} deg, inner edge radius {b['radius_mm']:.3f} mm")
+        silent = _silent_nozzles(machine)
+        if len(silent):
+            lines += ["", f"No dash is expected from these {len(silent)} nozzles: this profile never fires them "
+                          f"(nozzles_out, or the far side of a seam with seam_policy hard): {_ranges(silent)}"]
         lines += ["", "Enter what you read (machine nozzle numbers, comma separated):",
                   f"  helixhost calibrate apply nozzle-check --machine {prof} --missing 17,403",
                   "Nozzles back in service after cleaning: --restored 17. Add --write to store it (shows the diff first)."]
@@ -412,6 +416,24 @@ def generate(kind: str, machine, out_dir) -> CalibrationJob:
         raise ValueError(f"unknown calibration {kind!r}; one of: {', '.join(KINDS)}")
     txt = _write_sheet(out, kind, "\n".join(lines) + "\n")
     return CalibrationJob(kind, job, txt, out / f"{kind}-sheet.png", [job, txt, out / f"{kind}-sheet.png"])
+
+
+def _silent_nozzles(machine) -> np.ndarray:
+    """Nozzles the data path never fires on this profile (their column of the drop tile is empty)."""
+    from ..datapath import FiringPlanner
+    return np.flatnonzero(~(np.asarray(FiringPlanner(machine).tile) > 0).any(axis=0))
+
+
+def _ranges(ix) -> str:
+    out, ix = [], [int(i) for i in ix]
+    i = 0
+    while i < len(ix):
+        j = i
+        while j + 1 < len(ix) and ix[j + 1] == ix[j] + 1:
+            j += 1
+        out.append(str(ix[i]) if i == j else f"{ix[i]}-{ix[j]}")
+        i = j + 1
+    return ", ".join(out)
 
 
 def _coupon_png(path: Path, machine_name: str) -> None:
