@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 
 import numpy as np
 import pytest
@@ -36,8 +37,10 @@ async def test_nozzle_check_prints_and_every_nozzle_reads_back_from_the_driver_r
         assert store.get_job(jid)["state"] == "completed"
         want = GridPattern.load(job.job_file).revolutions
         last = tmp_path / "rec" / "printed" / f"rev_{want.stop - 1:05d}.png"
-        for _ in range(200):                                        # the driver writes its record at the end
-            if last.exists():
+        t_end = time.monotonic() + 20                               # the driver writes its record at the end,
+        while time.monotonic() < t_end:                             # a revolution in pieces: wait until it rests
+            pend = list(last.parent.glob("*.tmp.png"))
+            if last.exists() and not pend and time.time() - last.stat().st_mtime > 0.5:
                 break
             await asyncio.sleep(0.05)
         printed = watch.stop()
