@@ -26,6 +26,7 @@ STAGES = {
     "helixhost": 0, "helixhost.config": 0,
     "helixhost.geometry": 1,
     "helixhost.datapath": 2,
+    "helixhost.calibration": 2,      # commissioning jobs and readings -> profile: geometry and the firing planner
     "helixhost.wire": 3,
     "helixhost.motion": 4,
     "helixhost.host": 5,
@@ -138,7 +139,7 @@ def test_the_checker_sees_a_wrong_way_import(tmp_path):
     assert got == [(1, "helixhost.host.store"), (2, "helixhost.wire"), (3, "helixhost.geometry.machine"),
                    (4, "helixhost.host"), (5, "helixhost")]
     assert [stage_of(m) for _, m in got] == [5, 3, 1, 5, 0]
-    assert stage_of("helixhost.calibration") is None          # a new top-level module: placed nowhere yet
+    assert stage_of("helixhost.packing") is None              # a new top-level module: placed nowhere yet
     assert stage_of("helixhost.config") == 0 and stage_of("helixhost.host.printing.sync") == 5
 
 

@@ -157,6 +157,8 @@ class HelixSlicer:
             machine = Machine.load(machine)
         self.machine = machine
         mesh = _load_mesh(model, machine)
+        from .pattern import pattern_of     # print-grid calibration jobs (issue 14)
+        self._pattern = pattern_of(mesh, machine)
         self._prepare_mesh(mesh)
         self._prepare_machine()
         self._revolutions = None
@@ -278,6 +280,8 @@ class HelixSlicer:
     def revolutions(self) -> range:
         """Revolution indices that hold material: from the mesh z-bounds and nozzle dz offsets,
         with empty end revolutions trimmed (a few tries at each end)."""
+        if self._revolutions is None and self._pattern is not None:
+            self._revolutions = self._pattern.revolutions
         if self._revolutions is None:
             lo, hi = self._rev_bounds()
             tries = 0
@@ -298,8 +302,17 @@ class HelixSlicer:
 
         Line ``k`` covers nozzles ``start[i]:stop[i]`` for ``i in range(offsets[k], offsets[k+1])``;
         runs are sorted by start within a line, disjoint and never adjacent.  Memory is bounded by
-        the chunk size and the number of runs, never (L, N)."""
-        return self._runs_raw(self._check_rev(n))
+        the chunk size and the number of runs, never (L, N).  With a bleed in the machine's
+        ``compensation:`` section these are the compensated samples (helixhost.geometry.bleed)."""
+        n = self._check_rev(n)
+        if self._pattern is not None:                   # defined on the grid: printed as it is
+            return self._pattern.runs(self.machine, n)
+        if self.machine.compensation.bleeds:
+            if getattr(self, "_eroder", None) is None:
+                from .bleed import BleedEroder
+                self._eroder = BleedEroder(self)
+            return self._eroder.runs(n)
+        return self._runs_raw(n)
 
     def coverage(self, n: int) -> np.ndarray:
         """Dense bool (L, N): ``[k, j]`` is True when nozzle j's sample at line k of revolution n is

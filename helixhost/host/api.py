@@ -889,6 +889,8 @@ class Api:
         r.add_post("/api/jobs/{id}/resume", self.job_resume)
         r.add_post("/api/jobs/{id}/abort", self.job_abort)
         r.add_get("/api/history", self.history)
+        from .calibration_api import add_routes as _calibration_routes       # issue 14
+        _calibration_routes(r, self)
         r.add_get("/websocket", self.websocket)
         self.access.add_routes(app)
         from .metrics import add_routes as add_metrics_routes
