@@ -65,6 +65,9 @@ ROUTE_ROLES: dict[tuple[str, str], str] = {
     ("GET", "/api/printer"): "viewer",
     ("POST", "/api/printer/emergency_stop"): "viewer",      # every authenticated role, on purpose
     ("POST", "/api/printer/reset"): "operator",
+    ("POST", "/api/calibration/{kind}"): "operator",        # queues a calibration job like any job
+    ("GET", "/api/calibration/{kind}/sheet.png"): "viewer",
+    ("POST", "/api/calibration/apply/{kind}"): "admin",     # writes the machine profile
     ("GET", "/api/printer/live/{kind}.png"): "viewer",
     ("GET", "/api/files"): "viewer",
     ("POST", "/api/files"): "operator",
