@@ -207,7 +207,8 @@ messages:
   - name: host_ms
     type: u32
     offset: 0
-  doc: host alive; sent every 100 ms when nothing else was sent
+  doc: 'host alive; sent every 100 ms when nothing else was sent, 20 ms after the last frame while frames are unacked;
+    1.1: header ack = the host''s next seq (tail-loss probe: a driver whose expected is before it NAKs)'
 - id: '0x07'
   name: TileBegin
   direction: host->driver

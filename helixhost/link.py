@@ -8,9 +8,11 @@ asyncio-friendly: the port is read by a reader thread and written by a writer th
 loop is never blocked by the port.
 
 * Sequenced frames (CONFIGURE, LINES, STOP_AT) get 16-bit sequence numbers; at most ``window_frames``
-  frames / ``window_bytes`` bytes are unacked. Every unacked frame is retransmitted when the oldest
-  one is older than the RTO (RFC 6298 from measured RTT, Karn's rule, exponential backoff) or on a
-  NAK status (the driver's duplicate ack after a gap).
+  frames / ``window_bytes`` bytes are unacked. Every unacked frame is retransmitted on a NAK status (the
+  driver's duplicate ack after a gap, or after a heartbeat whose header ack = our next seq shows it lost
+  the last frame: tail-loss probe), when the driver reports a damaged frame, or when the retransmission
+  timer expires (RFC 6298: restarted on every ack of new data, RTO from RTT samples without queueing and
+  wire time, Karn's rule, exponential backoff, floor 250 ms; see PROTOCOL.md section 3).
 * Credits: a LINES frame is sent only when ``status.free_lines`` / ``status.free_bytes`` minus the
   lines/bytes of every unacked LINES frame leaves room for it: the driver's buffer is never overrun.
 * Protocol 1.1: ``upload_tile`` sends the machine's drop tile (chunked TILE_DATA over the same window,
@@ -86,9 +88,12 @@ class _Tx:
 class InkjetLink:
     """Host side of the inkjet link (see module docstring). All coroutines run on one event loop."""
 
+    TICK_LATE_S = 0.05      # the 10 ms ticker ran this much later than due: the host itself was starved
+    PROBE_S = 0.02          # heartbeat this soon after the last frame while frames are unacked (tail-loss probe)
+
     def __init__(self, url: str, baudrate: int = 3_000_000, *, open_timeout_s: float = 3.0,
                  heartbeat_s: float = 0.1, driver_timeout_s: float = 1.0, window_frames: int = 32,
-                 window_bytes: int = 48 * 1024, rto_initial_s: float = 1.0, rto_min_s: float = 0.05,
+                 window_bytes: int = 48 * 1024, rto_initial_s: float = 1.0, rto_min_s: float = 0.25,
                  rto_max_s: float = 2.0, reconnect: bool = True, max_payload: int = P.MAX_PAYLOAD):
         if not (1 <= window_frames <= SEQ_MOD // 4):
             raise ValueError(f"window_frames must be 1..{SEQ_MOD // 4}, got {window_frames}")
@@ -126,12 +131,22 @@ class InkjetLink:
         self._last_rx = 0.0
         self._last_tx = 0.0
         self._last_retx = 0.0
+        # retransmission timer (RFC 6298 5.1/5.3): started when a frame goes out into an empty window,
+        # restarted on every ack of new data and on every retransmission; _tick_t: when the ticker last ran
+        self._timer_t0 = 0.0
+        self._last_status_t = 0.0
+        self._tick_t = 0.0
+        self._tick_skipped = False
+        self._wire_s_per_byte = 10.0 / max(1, self.baudrate)       # 8N1
+        self._peer_errors: int | None = None
+        self._retx_log: collections.deque = collections.deque(maxlen=20)    # why the last retransmits happened
         self._connected = False
         self._opened = False
         self._port_ok = False
         self._stats = {"retransmits": 0, "retransmit_events": 0, "naks": 0, "frames_tx": 0, "frames_rx": 0,
                        "bytes_tx": 0, "bytes_rx": 0, "lines_tx": 0, "line_bytes_tx": 0, "driver_errors": 0,
-                       "reconnects": 0, "port_errors": 0, "credit_waits": 0}
+                       "reconnects": 0, "port_errors": 0, "credit_waits": 0,
+                       "error_retransmits": 0, "late_ticks": 0}
 
     # ------------------------------------------------------------------ public API
     async def open(self) -> dict:
@@ -316,7 +331,8 @@ class InkjetLink:
         d = dict(self._stats)
         d.update(crc_errors=self._dec.errors, decoder=dict(self._dec.stats), rtt_s=self.srtt, rto_s=self.rto,
                  unacked=len(self._unacked), pending=len(self._pending), connected=self._connected,
-                 driver_crc_errors=self._status.crc_errors if self._status else 0)
+                 driver_crc_errors=self._status.crc_errors if self._status else 0,
+                 retransmit_log=list(self._retx_log))
         return d
 
     @property
@@ -551,6 +567,8 @@ class InkjetLink:
             self._seq = (self._seq + 1) % SEQ_MOD
             tx.frame = P.encode(tx.msg, seq=tx.seq)
             tx.t_sent = time.monotonic()
+            if not self._unacked:
+                self._timer_t0 = tx.t_sent
             self._unacked[tx.seq] = tx
             if tx.lines:
                 self._stats["lines_tx"] += tx.lines
@@ -561,7 +579,10 @@ class InkjetLink:
 
     def _retransmit(self, why: str):
         now = time.monotonic()
+        self._retx_log.append({"why": why, "frames": len(self._unacked), "waited_s": round(now - self._timer_t0, 4),
+                               "rto_s": round(self.rto, 4), "srtt_s": self.srtt and round(self.srtt, 4)})
         self._last_retx = now
+        self._timer_t0 = now
         self._stats["retransmit_events"] += 1
         for tx in self._unacked.values():
             tx.retx += 1
@@ -569,6 +590,10 @@ class InkjetLink:
             self._stats["retransmits"] += 1
             self._send_raw(tx.frame)
         log.debug("retransmitted %d frames (%s), rto %.3f", len(self._unacked), why, self.rto)
+
+    def _wire_s(self, tx: _Tx) -> float:
+        """Nominal time the frame takes on the wire at the link's baud rate."""
+        return len(tx.frame) * self._wire_s_per_byte
 
     def _rtt_sample(self, r: float):
         if self.srtt is None:
@@ -603,6 +628,7 @@ class InkjetLink:
                 w[1].set_result(m)
             return
         if isinstance(m, P.Status):
+            self._last_status_t = now
             self._on_status(m, now)
             return
         if isinstance(m, P.TileStatus):
@@ -642,21 +668,35 @@ class InkjetLink:
             self._pump()
             return
         acked_any = False
+        newest = None
         while self._unacked:
             seq, tx = next(iter(self._unacked.items()))
             if not _before(seq, ack):
                 break
             self._unacked.popitem(last=False)
             acked_any = True
-            if tx.retx == 0:
-                self._rtt_sample(now - tx.t_sent)
+            newest = tx
             if tx.acked_fut is not None and not tx.acked_fut.done():
                 tx.acked_fut.set_result(None)
+        if newest is not None:
+            # one RTT sample per ack of new data (Karn: none when that frame was retransmitted), measured as the
+            # timer measures it: from when the frame could first be answered (sent, or the previous ack if it
+            # queued behind earlier frames) less its own wire time, which the timer adds back per frame
+            if newest.retx == 0:
+                self._rtt_sample(max(0.0, now - max(newest.t_sent, self._timer_t0) - self._wire_s(newest)))
+            self._timer_t0 = now
         self._status = s
+        errs, self._peer_errors = self._peer_errors, s.crc_errors
         if s.flags & P.Status.FLAG_NAK and self._unacked:
             self._stats["naks"] += 1
             if now - self._last_retx > (self.srtt or self.rto) * 0.5:
                 self._retransmit("nak")
+        elif errs is not None and s.crc_errors != errs and self._unacked:
+            # the driver threw away a damaged frame since its last report: if it was the last one we sent,
+            # no later frame reveals the gap (no NAK), so resend now instead of waiting for the RTO
+            self._stats["error_retransmits"] += 1
+            if now - self._last_retx > (self.srtt or self.rto) * 0.5:
+                self._retransmit("driver frame error")
         if acked_any:
             self.rto = min(self.rto, self.rto_max_s)
         self._events(old, s)
@@ -704,14 +744,27 @@ class InkjetLink:
             self._status_waiters.remove(w)
 
     async def _ticker(self):
+        self._tick_t = time.monotonic()
         while True:
             await asyncio.sleep(0.01)
             now = time.monotonic()
-            if now - self._last_tx >= self.heartbeat_s:
-                self._send_raw(P.encode(P.Heartbeat(host_ms=int(now * 1000) & 0xFFFFFFFF)))
-            if self._unacked and self._port_ok:
+            # a tick that comes late means this process did not run (CPU busy): acks may be waiting unread in
+            # the port, so the timer is judged on the next tick, after they were taken
+            late = now - self._tick_t > self.TICK_LATE_S and not self._tick_skipped
+            self._tick_t, self._tick_skipped = now, late
+            if late:
+                self._stats["late_ticks"] += 1
+            if now - self._last_tx >= (self.PROBE_S if self._unacked else self.heartbeat_s):
+                # header ack = our next sequence number: a driver that has not seen every frame before it
+                # NAKs. With frames unacked it goes out PROBE_S after the last one (tail-loss probe: the last
+                # frame of a burst lost is found in ~PROBE_S + RTT, not after an RTO)
+                self._send_raw(P.encode(P.Heartbeat(host_ms=int(now * 1000) & 0xFFFFFFFF), ack=self._seq))
+            if self._unacked and self._port_ok and not late:
                 oldest = next(iter(self._unacked.values()))
-                if now - oldest.t_sent > self.rto:
+                # and only once the driver has spoken since the frame could have reached it: a driver that
+                # says nothing is busy or gone (driver_lost), and its next report acks what it has taken
+                if now - self._timer_t0 > self.rto + self._wire_s(oldest) and \
+                        self._last_status_t > self._timer_t0 + self._wire_s(oldest):
                     self.rto = min(self.rto_max_s, self.rto * 2)
                     self._retransmit("rto")
             if self._connected and now - self._last_rx > self.driver_timeout_s:

@@ -431,6 +431,12 @@ class InkjetSim:
             self._tx_pending_status = True
             return False
         if isinstance(msg, P.Heartbeat):
+            # 1.1: its header ack is the host's next sequence number; after expected = frames were lost
+            # after the last one that arrived (nothing later revealed the gap): NAK now
+            d = (msg.ack - self._expected) % SEQ_MOD
+            if self.version >= (1, 1) and 0 < d < SEQ_MOD // 2:
+                self._nak = True
+                self._tx_pending_status = True
             return False
         if isinstance(msg, P.Abort):
             self._abort(msg)
