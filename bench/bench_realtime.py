@@ -8,8 +8,14 @@ blades (the densest part) and moved down to z0, printed by an in-process ``Print
 Figures: underruns (goal 0); the host's own CPU (this process: event loop + link threads; the
 simulator and the worker processes excluded) in % of one core (goal <= 25 %), the workers' CPU
 reported separately; event-loop lag p50/p99/max (goal p99 <= 5 ms); and the highest line rate the host
-sustains: the time scale is raised until the print needs the arm slowed (speed factor < 1) or
-underruns; line rate = 10 kHz x the highest time scale that ran at full speed with no underrun.
+sustains, as two figures (the time scale is raised until the first underrun):
+
+* ``full_speed_line_rate_hz``: 10 kHz x the highest time scale that ran, like every lower one, at full
+  speed throughout (speed factor 1.0, no speed change) with no underrun: "highest line rate without
+  underruns and without slowing the arm";
+* ``max_effective_line_rate_hz``: the highest *effective* line rate (lines fired per second of streaming,
+  ramps included) of any print without underruns, the arm slowed or not (``..._min_speed_factor`` says by
+  how much). This is not a full-speed figure.
 
 ``--codec 2,1`` runs the whole measurement per line codec, in that order, in one run (``print.codec``:
 2 = coverage runs on the driver's drop tile, uploaded once per simulator start and not counted in the
@@ -188,11 +194,17 @@ async def run_codec(codec, machine: Machine, stl: Path, stl2: Path, work: Path, 
           f"host CPU {rt['host_cpu_s']} s in {rt['print_wall_s']} s = {rt['host_cpu_pct_of_core']} % of a core, "
           f"effective {rt['effective_line_rate_hz']:.0f} lines/s, workers {rt['worker_cpu_s']} s CPU, sim {rt['sim_cpu_s']} s CPU, loop lag ms {rt['loop_lag_ms']}"
           + ("" if ok else f"; ended {rt['state']}: {rt['message']}"))
-    # the highest line rate without underruns: raise the time scale until the first underrun (the
-    # controller slows the arm where the link or the workers cannot keep up, so the effective line
-    # rate, lines fired per simulated second of printing, is the figure; full speed is noted)
+    # raise the time scale until the first underrun. Two figures: the highest nominal rate that ran at full
+    # speed throughout (speed factor 1.0, like every lower time scale), and the highest effective rate of any
+    # print without underruns (the controller may have slowed the arm for it)
+    def full_speed(r):
+        return r["state"] == "idle" and r["underruns"] == 0 and r["speed_changes"] == 0 \
+            and r["min_speed_factor"] >= 1.0
     best = rt["effective_line_rate_hz"] if ok and rt["underruns"] == 0 else None
     best_ts = 1.0 if best is not None else None
+    best_min_f = rt["min_speed_factor"] if best is not None else None
+    full_ts = 1.0 if full_speed(rt) else None
+    first_slow_ts = None if full_ts else 1.0
     sweep = []
     for ts in [float(x) for x in args.sweep.split(",") if x]:
         if best is None:
@@ -213,8 +225,17 @@ async def run_codec(codec, machine: Machine, stl: Path, stl2: Path, work: Path, 
               f"loop lag p99 {r['loop_lag_ms']['p99']} ms")
         if not good:
             break
+        if full_speed(r) and first_slow_ts is None:
+            full_ts = ts
+        elif first_slow_ts is None:
+            first_slow_ts = ts
         if r["effective_line_rate_hz"] > best:
-            best, best_ts = r["effective_line_rate_hz"], ts
+            best, best_ts, best_min_f = r["effective_line_rate_hz"], ts, r["min_speed_factor"]
+    print(f"full speed (factor 1.0 throughout, no underrun) up to time scale {full_ts} = "
+          f"{(full_ts or 0) * machine.line_rate_hz:g} lines/s"
+          + (f" (first slow-down at time scale {first_slow_ts:g})" if first_slow_ts else " (top of the sweep)")
+          + f"; highest effective rate without underruns, slow-downs allowed: {best} lines/s at time scale "
+            f"{best_ts} (lowest speed factor {best_min_f})")
     out.update({"codec": rt.get("codec"), "tile_upload_s": rt.get("tile_upload_s"),
                 "tile_bytes": rt.get("tile_bytes"), "bytes_sent": rt.get("bytes_sent"),
                 "prepare_wall_s": rt.get("prepare_wall_s"),
@@ -227,7 +248,10 @@ async def run_codec(codec, machine: Machine, stl: Path, stl2: Path, work: Path, 
                 "loop_lag_p99_ms": rt["loop_lag_ms"]["p99"], "loop_lag_max_ms": rt["loop_lag_ms"]["max"],
                 "speed_changes": rt["speed_changes"], "min_speed_factor": rt["min_speed_factor"],
                 "effective_line_rate_hz": rt["effective_line_rate_hz"],
-                "max_sustained_line_rate_hz": best, "max_sustained_at_time_scale": best_ts,
+                "full_speed_line_rate_hz": full_ts * machine.line_rate_hz if full_ts else None,
+                "full_speed_at_time_scale": full_ts, "first_slowdown_time_scale": first_slow_ts,
+                "max_effective_line_rate_hz": best, "max_effective_at_time_scale": best_ts,
+                "max_effective_min_speed_factor": best_min_f,
                 "buffer_lines": args.buffer_lines or "sim default",
                 "sweep": sweep})
     return out
