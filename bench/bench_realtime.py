@@ -265,7 +265,10 @@ def main() -> None:
     ap.add_argument("--sweep", default="2,3,4,6,8", help="time scales tried after time scale 1")
     ap.add_argument("--sweep-revs", type=int, default=3, help="revolutions per sweep print")
     ap.add_argument("--buffer-lines", type=int, default=None, help="simulated driver's line buffer (default: sim's)")
+    ap.add_argument("--models", type=Path, default=None, help="the shared model corpus (default ../shared/models)")
     args = ap.parse_args()
+    global MODELS
+    MODELS = args.models or MODELS
     out = asyncio.run(main_async(args))
     print(json.dumps(out))
 
