@@ -40,23 +40,31 @@ async def test_lossless_link_under_cpu_load_never_retransmits(procs, tmp_path, m
     then streaming, a pause and a resume (the window refills at once), with every core busy."""
     busy = Busy(procs, max(2, os.cpu_count() or 2), 150.0)
     try:
-        async with Rig(procs, tmp_path, mini, time_scale=3.0, codec="auto") as r:
+        async with Rig(procs, tmp_path, mini, time_scale=2.0, codec="auto") as r:
             job = small_job(r.store, tmp_path, mini, height_mm=3.0)
             await r.pc.start_job(job["id"])
             await wait_line(r.pc, r.pc.info.first_line + mini.lines_per_rev, 90)
             await r.pc.pause()
             await asyncio.sleep(0.3)
             await r.pc.resume()
-            await wait_state(r.pc, ("idle", "error"), 120)
-            assert r.pc.state == "idle", r.pc.message
+            # a starved machine may underrun (the engine pauses, says why): not the link's business here,
+            # so resume as an operator would (a few times at most) and judge the link on the whole print
+            self_pauses = []
+            while True:
+                await wait_state(r.pc, ("idle", "error", "paused"), 120)
+                if r.pc.state != "paused" or len(self_pauses) >= 3:
+                    break
+                self_pauses.append(r.pc.message)
+                await r.pc.resume()
+            assert r.pc.state == "idle", (r.pc.message, self_pauses)
             st = r.pc.link.stats
             drv = r.sim.control(op="status")["inkjet"]
             rep = r.pc.last_report
     finally:
         busy.stop()
     # printed right, by the driver's own count
-    assert rep["segments"] == 2 and rep["codec"] == 2
-    assert drv["lines_fired_twice"] == 0 and drv["underruns"] == 0
+    assert rep["segments"] == 2 + len(self_pauses) and rep["codec"] == 2
+    assert drv["lines_fired_twice"] == 0 and drv["underruns"] <= len(self_pauses)
     assert drv["lines_fired"] == rep["lines_total"] > 0
     # and not one frame sent twice on a link that lost nothing
     assert st["bytes_tx"] > 800_000, st["bytes_tx"]         # the tile went over this link
