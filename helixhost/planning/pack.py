@@ -21,12 +21,14 @@ max-plus correlation of the dilated map with the part's bottom ``zlo``; it is co
 band's footprint into blocks of rows with the same runs, each block a 2-D window maximum
 (two ``scipy.ndimage.maximum_filter1d`` passes), so the cost does not grow with the part's area.
 
-Each part goes where the build height ``max(current top, its top)`` is lowest, then its own top,
-then nearest the axis (a compact, inner sweep), over all offsets (any angle around the axis, any
+Each part goes where the build height ``max(target, its top)`` is lowest (target: the current top,
+at least the tallest part and volume / annulus area), then its own top (``strategy="low"``, the
+default; ``"stack"``: the highest bottom, which keeps the floor for tall parts), then nearest the axis (a compact, inner sweep), over all offsets (any angle around the axis, any
 radius) and all its candidate orientations: ``none`` keeps the file's orientation, ``z`` adds
 turns about the vertical (its minimal-area rectangle and quarter turns), ``free`` also lays the
 part on each face of its oriented bounding box and its most stable resting poses
-(``trimesh.poses``).  Parts go in order of decreasing footprint (in their lowest orientation), then height.
+(``trimesh.poses``).  Parts go in order of decreasing footprint (in their lowest orientation), then height
+(``order="area"``, the default; ``"height"``: the other way round).
 
 Nothing is ever interlocked: each packed part lies wholly above every part packed before it in
 every column they share, so the cake can be emptied part by part, in reverse packing order, each
@@ -395,8 +397,18 @@ def _load(spec: PartSpec):
     return load_mesh(spec.file, normalize_units(spec.units, spec.file)).mesh
 
 
+def _order_key(u: "_Unique", order: str, cell: float):
+    low = u.columns[0]                     # the lowest orientation
+    h, a = -round(float(low.ext[2]) / cell), -low.area_cells
+    return (h, a) if order == "height" else (a, h)
+
+
+ORDERS = ("height", "area")
+
+
 def pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float | None = None,
-         progress=None, cancel: threading.Event | None = None, name: str = "packed build") -> PackResult:
+         progress=None, cancel: threading.Event | None = None, name: str = "packed build",
+         order: str = "area", strategy: str = "low") -> PackResult:
     """Pack ``specs`` (PartSpec list) into ``machine``; copies that do not fit are in ``unplaced``.
 
     progress: optional callable(done, total, label) after each copy; cancel: a threading.Event that
@@ -445,17 +457,17 @@ def pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float 
         u = uniques[(s.file, s.units)]
         for c in range(s.copies):
             todo.append((u, c + 1, s.copies))
-    # large footprints first (they need the most free floor), then tall parts
-    def order_key(t):
-        u = t[0]
-        low = u.columns[0]                 # the lowest orientation
-        return (-low.area_cells, -round(float(low.ext[2]) / cell))
-    todo.sort(key=order_key)
+    todo.sort(key=lambda t: _order_key(t[0], order, cell))
 
     grid = _Grid(machine, cell, gap_mm)
     z_top = machine.z0_mm + machine.build_height_mm
     placements, unplaced = [], []
     cur_top = machine.z0_mm
+    # no build can be lower than its tallest part (lowest orientation) nor than volume / annulus area
+    vol = sum(t[0].volume for t in todo)
+    area = math.pi * (machine.r_max_mm ** 2 - machine.r_min_mm ** 2)
+    target = machine.z0_mm + max(max(float(t[0].columns[0].ext[2]) for t in todo), vol / area)
+    stack = strategy == "stack"
     total = len(todo)
     for i, (u, copy, copies) in enumerate(todo):
         if cancel is not None and cancel.is_set():
@@ -464,8 +476,7 @@ def pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float 
         best = None
         for col in u.columns:
             ez = float(col.ext[2])
-            if best is not None and (round(max(cur_top, machine.z0_mm + ez) / cell),
-                                     round((machine.z0_mm + ez) / cell)) > best[0][:2]:
+            if best is not None and round(max(target, machine.z0_mm + ez) / cell) > best[0][0]:
                 continue            # cannot beat the best orientation so far: its top can only be higher
             Z = grid.bottoms(col)
             if Z is None:
@@ -474,17 +485,21 @@ def pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float 
             ok = np.isfinite(Z) & (top <= z_top + 1e-6)
             if not ok.any():
                 continue
-            prim = np.where(ok, np.maximum(top, np.float32(cur_top)), np.inf)
+            prim = np.where(ok, np.maximum(top, np.float32(target)), np.inf)
             pmin = float(prim.min())
             cand = prim <= pmin + 0.25 * cell
-            tmin = float(top[cand].min())
-            cand &= top <= tmin + 0.25 * cell
+            if stack:       # under the target height: the highest bottom (keeps the floor for tall parts)
+                sec = -float(Z[cand].max())
+                cand &= Z >= -sec - 0.25 * cell
+            else:           # the lowest top
+                sec = float(top[cand].min())
+                cand &= top <= sec + 0.25 * cell
             oys, oxs = np.nonzero(cand)
             cx = grid.x0 + (oxs + 1) * cell + 0.5 * col.ext[0]
             cy = grid.x0 + (oys + 1) * cell + 0.5 * col.ext[1]
             r = np.hypot(cx, cy)
             j = int(np.argmin(r))
-            key = (round(pmin / cell), round(tmin / cell), float(r[j]))
+            key = (round(pmin / cell), round(sec / cell), float(r[j]))
             if best is None or key < best[0]:
                 best = (key, col, int(oys[j]), int(oxs[j]), float(Z[oys[j], oxs[j]]))
         if best is None:
@@ -503,6 +518,7 @@ def pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float 
                 translate_mm=(bx + 0.5 * col.ext[0], by + 0.5 * col.ext[1], z),
                 z_top_mm=z + float(col.ext[2]), volume_mm3=u.volume, mesh=placed))
             cur_top = max(cur_top, z + float(col.ext[2]))
+            target = max(target, cur_top)
         if progress is not None:
             progress(i + 1, total, label)
     return PackResult(machine=machine, placements=placements, unplaced=unplaced, gap_mm=float(gap_mm),
