@@ -593,6 +593,7 @@ class PreparedModel:
     report: RepairReport
     parts: list
     name: str = "model"
+    part_meshes: list = field(default_factory=list)   # one placed mesh per entry of ``parts`` (jobs)
 
     @property
     def z_range_mm(self) -> tuple[float, float]:
@@ -775,4 +776,4 @@ def _prepare_job(job: Job, machine) -> PreparedModel:
     mesh = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
     mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     total.extents_mm = tuple(float(x) for x in mesh.extents)
-    return PreparedModel(mesh, total, placed, name=job.name)
+    return PreparedModel(mesh, total, placed, name=job.name, part_meshes=meshes)
