@@ -165,6 +165,32 @@ def _attribute(n: int, k: np.ndarray, jmid: np.ndarray) -> np.ndarray:
     out = np.full(len(pts), -1, dtype=np.int64)
     if len(cand) == 0 or len(pts) == 0:
         return out
+    # a coarse xy raster of the candidates' boxes: a point whose cell meets one box only is that part's
+    g, R = _S["cell"], m.r_max_mm + 1.0
+    nc = int(math.ceil(2 * R / g))
+    cnt = np.zeros((nc, nc), dtype=np.int32)
+    lab = np.full((nc, nc), -1, dtype=np.int64)
+    i0 = np.clip(np.floor((lo[cand, :2] + R) / g).astype(np.int64), 0, nc - 1)
+    i1 = np.clip(np.floor((hi[cand, :2] + R) / g).astype(np.int64), 0, nc - 1)
+    for c, a, b in zip(cand, i0, i1):
+        cnt[a[1]:b[1] + 1, a[0]:b[0] + 1] += 1
+        lab[a[1]:b[1] + 1, a[0]:b[0] + 1] = c
+    ij = np.clip(np.floor((pts[:, :2] + R) / g).astype(np.int64), 0, nc - 1)
+    pc = cnt[ij[:, 1], ij[:, 0]]
+    single = pc == 1
+    out[single] = lab[ij[single, 1], ij[single, 0]]
+    rest = np.flatnonzero(~single)
+    if len(rest) == 0:
+        return out
+    sub = _attribute_exact(pts[rest], cand)
+    out[rest] = sub
+    return out
+
+
+def _attribute_exact(pts: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """Part of each point among ``cand``: its box, the mesh where boxes overlap, else the nearest box."""
+    lo, hi = _S["lo"], _S["hi"]
+    out = np.full(len(pts), -1, dtype=np.int64)
     inside = np.all((pts[:, None, :] >= lo[cand][None] - 1e-3) & (pts[:, None, :] <= hi[cand][None] + 1e-3), axis=2)
     count = inside.sum(axis=1)
     one = count == 1
@@ -179,9 +205,11 @@ def _attribute(n: int, k: np.ndarray, jmid: np.ndarray) -> np.ndarray:
         left = np.flatnonzero(amb & (out < 0))
         if len(left):
             out[left] = cand[np.argmax(inside[left], axis=1)]
-    for i in np.flatnonzero(count == 0):          # float noise at a face: nearest box
-        d = np.linalg.norm(np.maximum(np.maximum(lo[cand] - pts[i], pts[i] - hi[cand]), 0), axis=1)
-        out[i] = cand[int(np.argmin(d))]
+    none = np.flatnonzero(count == 0)           # float noise at a face: the nearest box
+    if len(none):
+        q = pts[none][:, None, :]
+        d = np.linalg.norm(np.maximum(np.maximum(lo[cand][None] - q, q - hi[cand][None]), 0), axis=2)
+        out[none] = cand[np.argmin(d, axis=1)]
     return out
 
 
@@ -272,7 +300,7 @@ def estimate(job, machine, preflight: bool = True, workers: int = 2, accel_rps2:
     _S.update(machine=machine, slicer=slicer, planner=planner, tables=binder_tables(planner),
               cum_area=np.concatenate([[0.0], np.cumsum(sample_area)]),
               lo=np.array([m.bounds[0] for m in meshes]), hi=np.array([m.bounds[1] for m in meshes]),
-              meshes=meshes)
+              meshes=meshes, cell=4.0)
     chunks = [list(revs[i:i + chunk_revs]) for i in range(0, len(revs), chunk_revs)]
     totals = [np.zeros(len(parts)) for _ in range(3)]
     done = 0
