@@ -4,8 +4,9 @@
 
 A dense packed helix-ref job of 3,750 revolutions (the whole 1500 mm height): ``helixhost pack``
 packs 100 parts of the shared corpus + the built-in propeller (bench_pack's 100-part mix, free
-rotation, 3 mm gap) into one layer; the layer is repeated up the build (>= 3 mm between layers)
-until its top copy ends at the top of the volume.  Figures: wall and CPU seconds of the whole-job
+rotation, 3 mm gap) into one layer; the layer is repeated up the build, evenly from z0 until its top
+copy ends at the top of the volume: as many layers as fit >= 3 mm apart, at most 1000 parts (the job
+file's limit), so 10 layers of 100 parts.  Figures: wall and CPU seconds of the whole-job
 preflight (every revolution sliced, exact binder per part) on 2 workers, against the goal of 30 s,
 the same on 1 worker, and the estimate's time, binder and sand.  The last line is one JSON object.
 """
@@ -36,6 +37,7 @@ def dense_job(out: Path, machine, layers: int | None) -> tuple[Path, int]:
     h = res.height_mm
     span = machine.build_height_mm - h
     n = layers or int(span // (h + 3.0)) + 1
+    n = min(n, 1000 // len(doc["parts"]))          # a job file holds at most 1000 entries
     step = span / (n - 1) if n > 1 else 0.0
     assert n == 1 or step >= h + 3.0
     parts = []

@@ -963,6 +963,15 @@ class Api:
                 pass
         self._tasks.clear()
 
+    # -- build planning (helixhost.planning.http) -------------------------------------------------
+    async def jobs_pack(self, request):
+        from .planning.http import pack_job
+        return await pack_job(self, request)
+
+    async def job_estimate(self, request):
+        from .planning.http import estimate_job
+        return await estimate_job(self, request)
+
     # -- routes ----------------------------------------------------------------------------------
     def build(self) -> web.Application:
         # the body limit is enforced by upload() itself (413 with the limit); this only bounds JSON bodies
@@ -983,6 +992,8 @@ class Api:
         r.add_delete("/api/files/{name}", self.delete_file)
         r.add_get("/api/jobs", self.list_jobs)
         r.add_post("/api/jobs", self.create_job)
+        r.add_post("/api/jobs/pack", self.jobs_pack)              # helixhost.planning.http
+        r.add_get("/api/jobs/{id}/estimate", self.job_estimate)
         r.add_get("/api/jobs/{id}", self.get_job)
         r.add_delete("/api/jobs/{id}", self.delete_job)
         r.add_get("/api/jobs/{id}/preview.png", self.preview)

@@ -131,6 +131,24 @@ SPEC: dict = {
                                                                 "409": _err("printing or paused")},
                           tag="jobs", params=[JOB_ID]),
         },
+        "/api/jobs/pack": {"post": _op("Pack uploaded parts into the build volume and store the job file", {
+            "201": _json("packed: file (the stored job file; queue it with POST /api/jobs), picture_png_base64, summary, placements"),
+            "400": _err("bad request body"), "404": _err("no such file"),
+            "422": _err("a model cannot be used, or the parts do not fit (unplaced lists them)")}, tag="jobs",
+            body={"required": True, "content": {"application/json": {"schema": {
+                "type": "object", "required": ["parts"], "properties": {
+                    "parts": {"type": "array", "items": {"type": "object", "required": ["file"], "properties": {
+                        "file": {"type": "string"}, "copies": {"type": "integer", "minimum": 1, "maximum": 1000},
+                        "units": {"type": "string"}}}},
+                    "gap_mm": {"type": "number", "minimum": 0, "maximum": 100},
+                    "rotate": {"type": "string", "enum": ["none", "z", "free"]},
+                    "name": {"type": "string"}, "partial": {"type": "boolean"}}}}}})},
+        "/api/jobs/{id}/estimate": {"get": _op("Print time, binder and sand of the job, after a preflight of every "
+                                               "revolution", {
+            "200": _json("estimate (time_s, binder_ml, sand_*_l, parts[])"), "404": _err("no such job"),
+            "422": _err("the model cannot be used, or a revolution fails the preflight (revolution, parts)")},
+            tag="jobs", params=[JOB_ID, {"name": "preflight", "in": "query", "schema": {"type": "string",
+                                          "enum": ["0", "1"]}, "description": "0: time and sand only"}])},
         "/api/jobs/{id}/preview.png": {"get": _op("Preview picture of the job's model on the machine", {
             "200": _png("preview"), "404": _err("no such job"), "422": _err("the model cannot be sliced"),
             "503": _err("slicer/preview module unavailable")}, tag="jobs", params=[JOB_ID])},
