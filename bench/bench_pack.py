@@ -168,11 +168,18 @@ def main() -> None:
               f"{base_file['density']:.4f}, {base_file['placed']} placed, {base_file['unplaced']} unplaced")
         ratio_file = s["density"] / base_file["density"] if base_file["density"] else float("inf")
         print(f"  density ratio packer / baseline: {ratio:.2f}x (laid flat), {ratio_file:.2f}x (file orientation)")
+        tallest = max(sorted(_load(x).extents)[0] for x in specs)
+        bound = max(tallest, s["volume_lower_bound_mm"])
+        best_ratio = base["height_mm"] / bound
+        print(f"  no packing is lower than {bound:.1f} mm (the tallest part's smallest box extent {tallest:.1f} mm, "
+              f"volume bound {s['volume_lower_bound_mm']:.1f} mm): the best possible ratio to the laid-flat "
+              f"baseline is {best_ratio:.2f}x; the packer is {s['height_mm'] / bound:.2f}x that bound")
         fig[f"parts_{n}"] = {"height_mm": s["height_mm"], "lower_bound_mm": s["volume_lower_bound_mm"],
                              "height_over_bound": round(s["height_mm"] / s["volume_lower_bound_mm"], 3),
                              "density": s["density"], "unplaced": len(s["unplaced"]),
                              "baseline_height_mm": base["height_mm"], "baseline_density": base["density"],
                              "baseline_unplaced": base["unplaced"], "density_ratio": round(ratio, 3),
+                             "height_bound_mm": round(bound, 3), "best_possible_ratio": round(best_ratio, 3),
                              "baseline_file_height_mm": base_file["height_mm"],
                              "baseline_file_density": base_file["density"],
                              "density_ratio_file": round(ratio_file, 3),

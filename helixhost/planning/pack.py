@@ -400,10 +400,12 @@ def _load(spec: PartSpec):
 def _order_key(u: "_Unique", order: str, cell: float):
     low = u.columns[0]                     # the lowest orientation
     h, a = -round(float(low.ext[2]) / cell), -low.area_cells
+    if order == "volume":
+        return (-(h * a), a)
     return (h, a) if order == "height" else (a, h)
 
 
-ORDERS = ("height", "area")
+ORDERS = ("area", "height", "volume")
 
 
 def pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float | None = None,
