@@ -158,3 +158,23 @@ def test_the_distance_oracle_itself():
     assert min_distance(a, e, 5.0) == 0.0
     f = trimesh.creation.box([2, 2, 2])                       # nested inside a
     assert min_distance(a, f, 5.0) == 0.0
+
+
+def test_ctrl_c_cancels_cleanly(tmp_path, procs):
+    import signal
+    import subprocess
+    import time
+    from conftest import PYTHON
+    out = tmp_path / "c.yaml"
+    p = procs.start([PYTHON, "-m", "helixhost.cli", "pack", "builtin:propeller:60", "--machine", "helix-mini",
+                     "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    buf = b""
+    t_end = time.monotonic() + 120
+    while b"packing:" not in buf and time.monotonic() < t_end and p.poll() is None:
+        buf += p.stderr.read1(4096)          # the progress bar is up: packing has started
+    p.send_signal(signal.SIGINT)
+    rest_out, rest_err = p.communicate(timeout=60)
+    err = (buf + rest_err).decode()
+    assert p.returncode == 130, err
+    assert "cancelled; nothing written" in err and "Traceback" not in err
+    assert not out.exists() and not out.with_suffix(".png").exists()
