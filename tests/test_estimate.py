@@ -152,4 +152,6 @@ async def test_binder_matches_what_the_simulated_driver_fired(procs, tmp_path, m
         assert ((255 - img.astype(np.int64)) % 85 == 0).all()
         fired += float(np.bincount(lev.ravel(), minlength=len(vols)) @ vols)
     assert fired > 0
+    print(f"estimate {est.binder_pl:.1f} pl, driver fired {fired:.1f} pl over revolutions {revs.start}..{revs.stop - 1}, "
+          f"difference {100 * (est.binder_pl - fired) / fired:+.4f} %")
     assert abs(est.binder_pl - fired) <= 0.005 * fired, (est.binder_pl, fired)
