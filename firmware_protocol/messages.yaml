@@ -208,7 +208,7 @@ messages:
     type: u32
     offset: 0
   doc: 'host alive; sent every 100 ms when nothing else was sent, 20 ms after the last frame while frames are unacked;
-    1.1: header ack = the host''s next seq (tail-loss probe: a driver whose expected is before it NAKs)'
+    1.1: header ack = the host''s next seq (tail-loss probe: a driver whose expected is before it NAKs; 0 = no probe)'
 - id: '0x07'
   name: TileBegin
   direction: host->driver

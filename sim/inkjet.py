@@ -432,9 +432,10 @@ class InkjetSim:
             return False
         if isinstance(msg, P.Heartbeat):
             # 1.1: its header ack is the host's next sequence number; after expected = frames were lost
-            # after the last one that arrived (nothing later revealed the gap): NAK now
+            # after the last one that arrived (nothing later revealed the gap): NAK now. 0 = no probe
+            # (what hosts without it send; a host whose next seq is 0 loses just that one probe)
             d = (msg.ack - self._expected) % SEQ_MOD
-            if self.version >= (1, 1) and 0 < d < SEQ_MOD // 2:
+            if self.version >= (1, 1) and msg.ack != 0 and 0 < d < SEQ_MOD // 2:
                 self._nak = True
                 self._tx_pending_status = True
             return False

@@ -132,3 +132,41 @@ async def test_a_1_0_driver_ignores_the_probe(rig):
     enc.set(-0.05, 1.0)
     await link.wait_status(lambda s: s.state == P.State.DONE, 20)
     check_fired(sim, 0, lv)
+
+
+async def test_a_heartbeat_without_the_probe_never_draws_a_nak(rig):
+    """Hosts without the probe send header ack 0: with the driver's expected seq anywhere (here in the upper
+    half of the space, where 0 would read as 'ahead'), that must not look like a loss."""
+    import time
+    clock, enc, make_sim, make_link, _ = rig
+    sim, port = await make_sim()
+    sim._expected = 60000
+    r, w = await asyncio.open_connection("127.0.0.1", port)
+    dec = P.FrameDecoder()
+    naks = statuses = 0
+    t_end = time.monotonic() + 0.6
+    while time.monotonic() < t_end:
+        w.write(P.encode(P.Heartbeat(host_ms=1), ack=0))
+        await w.drain()
+        try:
+            data = await asyncio.wait_for(r.read(4096), 0.05)
+        except asyncio.TimeoutError:
+            continue
+        for m in dec.feed(data):
+            if isinstance(m, P.Status):
+                statuses += 1
+                naks += bool(m.flags & P.Status.FLAG_NAK)
+    w.close()
+    assert statuses >= 3 and naks == 0
+    # and the same heartbeat with the host's real next seq ahead of expected does draw one
+    r, w = await asyncio.open_connection("127.0.0.1", port)
+    dec = P.FrameDecoder()
+    w.write(P.encode(P.Heartbeat(host_ms=2), ack=60005))
+    await w.drain()
+    got = False
+    t_end = time.monotonic() + 2
+    while not got and time.monotonic() < t_end:
+        for m in dec.feed(await asyncio.wait_for(r.read(4096), 2)):
+            got |= isinstance(m, P.Status) and bool(m.flags & P.Status.FLAG_NAK)
+    w.close()
+    assert got
