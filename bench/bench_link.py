@@ -30,6 +30,7 @@ import asyncio
 import importlib.util
 import json
 import os
+import shutil
 import signal
 import socket
 import statistics
@@ -145,6 +146,7 @@ def baseline_link_class(rev: str):
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)
+    shutil.rmtree(d, ignore_errors=True)
     return mod.InkjetLink
 
 
@@ -217,6 +219,7 @@ async def one_print(link_cls, time_scale: float, load_n: int, load_s: float, pau
         finally:
             procs.stop_all()
             LINK.InkjetLink = CURRENT_LINK
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------- part 2: one dropped frame
@@ -271,6 +274,7 @@ async def drops(link_cls, trials: int, load_n: int, load_s: float) -> dict:
         if proxy is not None:
             await proxy.close()
         procs.stop_all()
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------- main
@@ -297,7 +301,7 @@ async def amain(a) -> dict:
             print(f"[{name}] recovery after one {mode} frame lost: median {d[mode]['median_ms']} ms, "
                   f"max {d[mode]['max_ms']} ms over {d[mode]['n']}", flush=True)
         fig[key] = {"retransmits_per_print": [p["retransmits"] for p in prints],
-                    "retransmits_median": statistics.median(p["retransmits"] for p in prints),
+                    "retransmits_median": statistics.median(p["retransmits"] for p in prints) if prints else None,
                     "lines_fired_twice": sum(p["lines_fired_twice"] or 0 for p in prints),
                     "underruns": sum(p["underruns"] for p in prints),
                     "recovery_mid_ms": d["mid"]["median_ms"], "recovery_tail_ms": d["tail"]["median_ms"],
