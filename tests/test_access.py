@@ -260,6 +260,12 @@ async def test_failed_auth_backoff_over_http(tmp_path, caplog):
                     assert (await r.json())["error"]["code"] == "too_many_failures"
             async with s.get("/api/version") as r:                       # open routes stay open
                 assert r.status == 200
+            # the emergency stop is never held back by the backoff: the right key reaches the handler (whatever
+            # the machine answers), a wrong one is refused as wrong, not told to wait
+            async with s.post("/api/printer/emergency_stop", headers={"X-Api-Key": KEY}) as r:
+                assert r.status not in (401, 403, 429), (r.status, await r.text())
+            async with s.post("/api/printer/emergency_stop", headers={"X-Api-Key": "wrong-wrong-wrong"}) as r:
+                assert r.status == 403
             await asyncio.sleep(1.1)
             async with s.get("/api/jobs", headers={"X-Api-Key": KEY}) as r:
                 assert r.status == 200

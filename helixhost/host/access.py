@@ -408,7 +408,10 @@ class Access:
             return None
         addr = request.remote or "?"
         wait = self.limiter.retry_after(addr)
-        if wait is not None:
+        # the emergency stop is never held back by the backoff: a right key stops the machine even from an
+        # address that is being refused (a wrong one still counts as a failure, and keys are far too long to
+        # guess through it)
+        if wait is not None and (request.method, path) not in ANY_ROLE:
             raise _err(429, "too_many_failures", f"too many failed authentications from {addr}; wait "
                                                  f"{wait:.0f} s and check the key (the wait doubles while "
                                                  f"failures go on)", retry_after_s=round(wait, 1))
