@@ -407,7 +407,7 @@ async def test_codec2_refused_on_a_protocol_1_0_driver_and_auto_prints_with_code
     """A 1.0 driver (``helixhost-sim --protocol-version 1.0``: no drop tile, no codec 2): print.codec 2
     refuses the job with what to do and the job stays queued; auto prints it for real with codec 1,
     exactly, as the driver's own record says."""
-    sim = Sim(procs, tmp_path / "rec", time_scale=10.0, extra=("--protocol-version", "1.0"))
+    sim = Sim(procs, tmp_path / "rec", time_scale=5.0, extra=("--protocol-version", "1.0"))
     st = sim.control(op="status")["inkjet"]
     assert st["version"] == "1.0" and st["tile"]["tile_state"] == "NONE", st
     store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
