@@ -6,7 +6,7 @@
 
 The DriveSim is the Encoder of the inkjet driver (``helixsim.inkjet.InkjetSim``, when present).
 When everything listens, one JSON line goes to stdout:
-``{"ready": true, "modbus_port": P, "inkjet_url": "socket://127.0.0.1:P" | "/dev/pts/N" | null,
+``{"ready": true, "modbus_port": P | null, "drive_url": "tcp://127.0.0.1:P" | "rtu:///dev/pts/M?baudrate=B", "inkjet_url": "socket://127.0.0.1:P" | "/dev/pts/N" | null,
 "control_port": P | null, "pid": N, "drive_map": NAME, "time_scale": X}``.  SIGTERM / SIGINT (or the
 control port's shutdown) stop it cleanly with exit status 0.
 """
@@ -47,7 +47,12 @@ def _positive(s: str) -> float:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="helixhost-sim", description="The simulated helix printer: a CiA 402 "
                                 "servo drive on Modbus TCP and the inkjet driver, on one simulated clock.")
-    p.add_argument("--modbus-port", type=_port, required=True, help="Modbus TCP port on 127.0.0.1 (0 = any)")
+    p.add_argument("--modbus-port", type=_port, default=None,
+                   help="Modbus TCP port on 127.0.0.1 (0 = any); required unless --modbus-rtu-pty")
+    p.add_argument("--modbus-rtu-pty", action="store_true",
+                   help="serve the drive as Modbus RTU on a pty pair through a paced line (helixsim.rtu); "
+                        "the ready line's drive_url is rtu:///dev/pts/M?baudrate=B")
+    p.add_argument("--rtu-baudrate", type=int, default=115200, help="RTU line baud rate (default 115200)")
     p.add_argument("--drive-map", default="generic-cia402", help="drive map name or .yaml path")
     p.add_argument("--time-scale", type=_positive, default=1.0, help="simulated seconds per wall second")
     g = p.add_mutually_exclusive_group()
@@ -91,14 +96,37 @@ async def run(args) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     closers = []
+    rtu_line = None
+    drive_url = None
+    if args.modbus_port is None and not args.modbus_rtu_pty:
+        print("helixhost-sim: give --modbus-port P (Modbus TCP) or --modbus-rtu-pty (Modbus RTU)", file=sys.stderr)
+        return 2
+    if args.modbus_port is not None and args.modbus_rtu_pty:
+        print("helixhost-sim: --modbus-port and --modbus-rtu-pty exclude each other: the drive has one link",
+              file=sys.stderr)
+        return 2
     try:
+        if args.modbus_rtu_pty:
+            from .rtu import RtuPtyLine
+            try:
+                rtu_line = RtuPtyLine(args.rtu_baudrate)
+            except ValueError as e:
+                print(f"helixhost-sim: --rtu-baudrate: {e}", file=sys.stderr)
+                return 2
+            drive_path, host_path = rtu_line.open()
+            closers.append(rtu_line.close)
+            await drive.serve_rtu(drive_path, args.rtu_baudrate)
+            closers.append(drive.close)
+            drive_url = f"rtu://{host_path}?baudrate={args.rtu_baudrate}"
         try:
-            modbus_port = await drive.serve("127.0.0.1", args.modbus_port)
+            modbus_port = None if args.modbus_port is None else await drive.serve("127.0.0.1", args.modbus_port)
         except (OSError, RuntimeError) as e:
             print(f"helixhost-sim: cannot serve Modbus TCP on 127.0.0.1:{args.modbus_port}: {e}; "
                   f"pick a free port", file=sys.stderr)
             return 2
-        closers.append(drive.close)
+        if args.modbus_port is not None:
+            closers.append(drive.close)
+            drive_url = f"tcp://127.0.0.1:{modbus_port}"
         inkjet = None
         inkjet_url = None
         if args.inkjet_port is not None or args.inkjet_pty:
@@ -132,10 +160,12 @@ async def run(args) -> int:
         control_port = None
         if args.control_port is not None:
             ctl = ControlServer(drive, inkjet, on_shutdown=stop.set)
+            ctl.rtu = rtu_line
             control_port = await ctl.serve("127.0.0.1", args.control_port)
             closers.append(ctl.close)
         print(json.dumps({"ready": True, "modbus_port": modbus_port, "inkjet_url": inkjet_url,
-                          "control_port": control_port, "pid": os.getpid(), "drive_map": drive.map.name,
+                          "control_port": control_port, "drive_url": drive_url,
+                          "rtu": rtu_line.status() if rtu_line is not None else None, "pid": os.getpid(), "drive_map": drive.map.name,
                           "time_scale": clock.time_scale, "breaks": sorted(args.breaks)}), flush=True)
         await stop.wait()
     finally:

@@ -89,13 +89,18 @@ class ControlServer:
         try:
             if op == "status":
                 return {"ok": True, "drive": self.drive.status(),
+                        "rtu": self.rtu.status() if getattr(self, "rtu", None) is not None else None,
                         "inkjet": self.inkjet.status() if self.inkjet is not None else None}, False
             if op == "inject":
                 target = req.pop("target", None)
                 fault = req.pop("fault", None)
                 if not isinstance(fault, str):
                     return {"ok": False, "error": "inject needs \"fault\": a fault name"}, False
-                if target == "drive":
+                if target == "rtu":
+                    if getattr(self, "rtu", None) is None:
+                        return {"ok": False, "error": "no RTU line in this simulator (start it with --modbus-rtu-pty)"}, False
+                    res = self.rtu.inject(fault, **req)
+                elif target == "drive":
                     res = await self.drive.inject_async(fault, **req)
                 elif target == "inkjet":
                     if self.inkjet is None:
@@ -109,6 +114,8 @@ class ControlServer:
                 return {"ok": True, "result": res}, False
             if op == "clear":
                 await self.drive.clear()
+                if getattr(self, "rtu", None) is not None:
+                    self.rtu.clear()
                 if self.inkjet is not None and hasattr(self.inkjet, "clear"):
                     r = self.inkjet.clear()
                     if inspect.isawaitable(r):

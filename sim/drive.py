@@ -425,6 +425,9 @@ class DriveSim:
 
     async def _listen(self) -> None:
         from pymodbus.server import ModbusTcpServer
+        if getattr(self, "_rtu", None) is not None:
+            await self._listen_rtu()
+            return
         self._server = ModbusTcpServer(self._device(), address=(self.host, self.port))
         await self._server.serve_forever(background=True)
         if self.port == 0:
@@ -439,6 +442,22 @@ class DriveSim:
         self.last_request_wall = time.monotonic()
         self._tasks.append(asyncio.create_task(self._watchdog(), name="drive-sim-watchdog"))
         return self.port
+
+    async def _listen_rtu(self) -> None:
+        from pymodbus import FramerType
+        from pymodbus.server import ModbusSerialServer
+        path, baudrate = self._rtu
+        self._server = ModbusSerialServer(self._device(), framer=FramerType.RTU, port=path, baudrate=baudrate,
+                                          timeout=1.0, reconnect_delay=0.1)
+        await self._server.serve_forever(background=True)
+
+    async def serve_rtu(self, path: str, baudrate: int = 115200) -> None:
+        """Serve Modbus RTU on the serial device ``path`` (the drive end of a :class:`helixsim.rtu.RtuPtyLine`)."""
+        self._rtu = (path, int(baudrate))
+        self.port = None
+        await self._listen()
+        self.last_request_wall = time.monotonic()
+        self._tasks.append(asyncio.create_task(self._watchdog(), name="drive-sim-watchdog"))
 
     async def close(self) -> None:
         for t in self._tasks:

@@ -389,10 +389,20 @@ class InkjetSim:
             log.exception("inkjet sim loop crashed")
             raise
 
+    def _pty_baud(self, now_w: float) -> int:
+        """The baud rate the host set on the pty (termios, as a UART would be clocked), re-read every 50 ms;
+        the configured ``baudrate`` when the speed is not a standard termios one (or nobody set it yet)."""
+        if now_w < getattr(self, "_pty_baud_at", 0.0):
+            return self._pty_baud_v
+        from .ptybaud import termios_baud
+        self._pty_baud_at = now_w + 0.05
+        self._pty_baud_v = termios_baud(self._pty[1]) or self.baudrate
+        return self._pty_baud_v
+
     def _step(self):
         now_w = time.monotonic()
         now_s = self.clock.now()
-        rate = self.baudrate / 10.0
+        rate = (self._pty_baud(now_w) if self._pty is not None else self.baudrate) / 10.0
         if self._last_sim is None:
             self._last_sim = now_s
         self._rx_allow = min(self._rx_allow + (now_s - self._last_sim) * rate,
