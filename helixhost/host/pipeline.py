@@ -58,6 +58,7 @@ class JobInfo:
     num_nozzles: int
     bits_per_pixel: int
     bounds_mm: list            # [[xmin, ymin, zmin], [xmax, ymax, zmax]] of the sliced mesh
+    parts: list = field(default_factory=list)   # [(index 1-based, label)] of the placed parts
 
     @property
     def first_line(self) -> int:
@@ -125,7 +126,10 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
     try:
         if isinstance(model, str):
             from ..geometry.model import prepare
-            model = prepare(model, machine, **({"units": units} if units else {})).mesh
+            pm = prepare(model, machine, **({"units": units} if units else {}))
+            model = pm.mesh
+            _W["part_meshes"] = list(pm.part_meshes or [model])
+            _W["parts"] = [(int(p.index), str(p.label)) for p in pm.parts]
         elif machine.compensation.scales:           # a built-in model: shrink-scaled like a file (issue 14)
             from ..geometry.shrink import apply_scale
             model = apply_scale(model.copy(), machine)
@@ -166,7 +170,19 @@ def _worker_info() -> JobInfo:
     m = _W["machine"]
     b = np.asarray(_W["mesh"].bounds, dtype=float)
     return JobInfo(revolutions=s.revolutions, lines_per_rev=m.lines_per_rev, num_nozzles=m.num_nozzles,
-                   bits_per_pixel=m.bits_per_pixel, bounds_mm=b.tolist())
+                   bits_per_pixel=m.bits_per_pixel, bounds_mm=b.tolist(),
+                   parts=list(_W.get("parts") or [(1, "model")]))
+
+
+def _excluding(s, exclusions):
+    """The slicer, or one leaving the excluded parts out (helixhost.host.exclusion)."""
+    if not exclusions:
+        return s
+    from .exclusion import ExcludingSlicer, RunFilter
+    f = _W.get("run_filter")
+    if f is None:
+        f = _W["run_filter"] = RunFilter(_W["machine"], _W.get("part_meshes") or [_W["mesh"]])
+    return ExcludingSlicer(s, f, exclusions)
 
 
 def _pool_edges(total: int, parts: int) -> np.ndarray:
@@ -241,10 +257,10 @@ def _coverage_preview(runs, L: int, N: int, rows: np.ndarray, cols_n: int, top: 
     return out.T.copy()
 
 
-def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float) -> RevolutionData:
+def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float, s=None) -> RevolutionData:
     """Codec 2: the revolution's coverage runs as codec-2 blocks; no levels unless recording."""
     from ..wire import encode_run_blocks
-    s = _slicer()
+    s = _slicer() if s is None else s
     m: Machine = _W["machine"]
     L, N, bpp = m.lines_per_rev, m.num_nozzles, m.bits_per_pixel
     base = n * L
@@ -279,12 +295,13 @@ def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float) -> Revolutio
                           cpu_s=time.process_time() - t_cpu, wall_s=time.perf_counter() - t_wall)
 
 
-def _worker_produce(n: int, from_line: int | None) -> RevolutionData:
-    """Revolution ``n`` from absolute line ``from_line`` (None = its first line)."""
+def _worker_produce(n: int, from_line: int | None, exclusions=()) -> RevolutionData:
+    """Revolution ``n`` from absolute line ``from_line`` (None = its first line); ``exclusions``:
+    ``(part, from_line)`` pairs whose runs are left out (helixhost.host.exclusion)."""
     from ..datapath import FiringPlanner
     from ..wire import encode_line_blocks
     t_wall, t_cpu = time.perf_counter(), time.process_time()
-    s = _slicer()
+    s = _excluding(_slicer(), exclusions)
     m: Machine = _W["machine"]
     L, N, bpp = m.lines_per_rev, m.num_nozzles, m.bits_per_pixel
     base = n * L
@@ -295,7 +312,7 @@ def _worker_produce(n: int, from_line: int | None) -> RevolutionData:
     if planner is None:
         planner = _W["planner"] = FiringPlanner(m)
     if _W.get("codec", 1) == 2:
-        return _produce_tile(n, k_from, t_wall, t_cpu)
+        return _produce_tile(n, k_from, t_wall, t_cpu, s)
     rows = _pool_edges(N, PREVIEW_ROWS)
     cols_n = min(PREVIEW_COLS, L)
     preview = np.zeros((len(rows), cols_n), dtype=np.uint8)
@@ -391,6 +408,7 @@ class RevolutionPipeline:
         self.revs_done = 0
         self.worker_cpu_s = 0.0
         self.worker_wall_s = 0.0
+        self.exclusions: list = []      # [(part, from_line)] applied to every revolution submitted
 
     async def start(self) -> JobInfo:
         """Start the workers (once per job) and learn the job's revolutions."""
@@ -431,7 +449,7 @@ class RevolutionPipeline:
         info = self._require_info()
         while len(self._queue) < self.lookahead_revs and self._next_rev < info.revolutions.stop:
             n, fl = self._next_rev, self._from_line
-            self._queue.append((n, fl, self._pool.submit(_worker_produce, n, fl)))
+            self._queue.append((n, fl, self._pool.submit(_worker_produce, n, fl, tuple(self.exclusions))))
             self._next_rev += 1
             self._from_line = None
 
@@ -469,21 +487,59 @@ class RevolutionPipeline:
         self._fill()
         if not self._queue:
             return None
-        n, fl, fut = self._queue[0]
-        try:
-            rev = await asyncio.wrap_future(fut)
-        except concurrent.futures.process.BrokenProcessPool as e:
-            raise PipelineError(f"a slicing worker died preparing revolution {n}: {e}") from None
-        except PipelineError:
-            raise
-        except Exception as e:
-            raise PipelineError(f"preparing revolution {n} failed: {type(e).__name__}: {e}") from e
+        while True:
+            n, fl, fut = self._queue[0]
+            try:
+                rev = await asyncio.wrap_future(fut)
+            except asyncio.CancelledError:
+                if self._queue and self._queue[0][2] is not fut:
+                    continue                 # re-submitted by exclude() while we waited
+                raise
+            except Exception:
+                if self._queue and self._queue[0][2] is not fut:
+                    continue
+                return await self._next_failed(n, fut)
+            if self._queue and self._queue[0][2] is not fut:
+                continue                     # re-encoded for an exclusion while we waited: take the new one
+            break
         self._queue.popleft()
         self.revs_done += 1
         self.worker_cpu_s += rev.cpu_s
         self.worker_wall_s += rev.wall_s
         self._fill()
         return rev
+
+    def exclusion_line(self) -> int:
+        """The first line not yet handed out: where an exclusion made now takes effect."""
+        info = self._require_info()
+        if self._queue:
+            n, fl, _ = self._queue[0]
+            return fl if fl is not None else n * info.lines_per_rev
+        return min(self._next_rev * info.lines_per_rev, info.last_line + 1)
+
+    def exclude(self, part: int, from_line: int) -> None:
+        """Leave part ``part`` out from absolute line ``from_line`` on: revolutions already submitted that
+        reach that line are submitted again with the exclusion (their old encoding is dropped)."""
+        self.exclusions.append((int(part), int(from_line)))
+        L = self._require_info().lines_per_rev
+        redo = []
+        for n, fl, fut in self._queue:
+            if (n + 1) * L > from_line:
+                fut.cancel()
+                fut = self._pool.submit(_worker_produce, n, fl, tuple(self.exclusions))
+            redo.append((n, fl, fut))
+        self._queue = collections.deque(redo)
+
+    async def _next_failed(self, n: int, fut):
+        try:
+            fut.result()
+        except concurrent.futures.process.BrokenProcessPool as e:
+            raise PipelineError(f"a slicing worker died preparing revolution {n}: {e}") from None
+        except PipelineError:
+            raise
+        except Exception as e:
+            raise PipelineError(f"preparing revolution {n} failed: {type(e).__name__}: {e}") from e
+        raise PipelineError(f"preparing revolution {n} failed")
 
     def worker_pids(self) -> list[int]:
         procs = getattr(self._pool, "_processes", None) or {}

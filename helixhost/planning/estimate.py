@@ -157,8 +157,10 @@ def binder_tables(planner) -> list:
 _S: dict = {}          # preflight state: set in the parent before the worker pool forks
 
 
-def _attribute(n: int, k: np.ndarray, jmid: np.ndarray) -> np.ndarray:
-    """Part index (0-based) of each run from its middle sample; -1 where none holds it."""
+def _attribute(n: int, k: np.ndarray, jmid: np.ndarray, S: dict | None = None) -> np.ndarray:
+    """Part index (0-based) of each run from its middle sample; -1 where none holds it.
+    ``S``: the state (machine, lo, hi, meshes, cell); the preflight's ``_S`` by default."""
+    _S = globals()["_S"] if S is None else S
     m, lo, hi = _S["machine"], _S["lo"], _S["hi"]
     L = m.lines_per_rev
     ang = m.phi0_rad + 2 * np.pi * k / L + m.nozzle_phase_rad[jmid]
@@ -186,13 +188,14 @@ def _attribute(n: int, k: np.ndarray, jmid: np.ndarray) -> np.ndarray:
     rest = np.flatnonzero(~single)
     if len(rest) == 0:
         return out
-    sub = _attribute_exact(pts[rest], cand)
+    sub = _attribute_exact(pts[rest], cand, _S)
     out[rest] = sub
     return out
 
 
-def _attribute_exact(pts: np.ndarray, cand: np.ndarray) -> np.ndarray:
+def _attribute_exact(pts: np.ndarray, cand: np.ndarray, S: dict | None = None) -> np.ndarray:
     """Part of each point among ``cand``: its box, the mesh where boxes overlap, else the nearest box."""
+    _S = globals()["_S"] if S is None else S
     lo, hi = _S["lo"], _S["hi"]
     out = np.full(len(pts), -1, dtype=np.int64)
     inside = np.all((pts[:, None, :] >= lo[cand][None] - 1e-3) & (pts[:, None, :] <= hi[cand][None] + 1e-3), axis=2)

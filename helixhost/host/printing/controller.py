@@ -45,6 +45,7 @@ import numpy as np
 from ...geometry.machine import Machine
 from ..pipeline import PipelineError, RevolutionPipeline
 from . import recovery
+from .. import exclusion
 from .base import (ACTIVE_JOB_STATES, LoopLag, PrintConfig, PrintError, StopPrint as _Stop, as_dict as _as_dict,
                    block_range, read_settings, wire_job_id)
 from .governor import RateMeter, SpeedGovernor, production_rate
@@ -315,6 +316,39 @@ class PrintController:
                                                             name=f"print-{self.job_id}")
         await ready                      # raises what preparing raised
 
+    async def exclude(self, job_id, part) -> dict:
+        """Stop printing one part of the current job (printing or paused); the others go on.
+        Returns the exclusion recorded: {"job", "part", "label", "from_line"} (helixhost.host.exclusion)."""
+        if self.job_id is None or str(job_id) != str(self.job_id) or self._pipe is None or self.info is None \
+                or self.state not in ("printing", "paused", "starting"):
+            raise PrintError(f"job {job_id} is not the print in progress (the printer is {self.state}"
+                             f"{', job ' + str(self.job_id) if self.job_id is not None else ''}): only a printing or "
+                             f"paused job can exclude a part")
+        try:
+            idx, label = exclusion.resolve_part(self.info.parts, part)
+        except exclusion.ExclusionError as e:
+            raise PrintError(f"job {job_id}: {e}") from None
+        done = dict(exclusion.exclusions_of(self.store.get_job(self.job_id)))
+        if idx in done:
+            raise PrintError(f"job {job_id}: part {idx} ({label}) is already excluded from line {done[idx]}")
+        if self.state == "paused":
+            last = self._read_last_fired()
+            if last is None:
+                last = self.store.journal_read(self.job_id)
+            at = self.info.first_line if last is None else last + 1
+        else:
+            at = self._pipe.exclusion_line()
+        at = max(self.info.first_line, min(int(at), self.info.last_line + 1))
+        # recorded before it is applied (no await between): a crash after this resumes with the part out
+        job = self.store.get_job(self.job_id)
+        self.store.update_job(self.job_id, options=exclusion.with_exclusion(job.get("options"), idx, label, at))
+        msg = f"part {idx} ({label}) excluded from line {at} (revolution {at // self.machine.lines_per_rev})"
+        self.store.add_event(self.job_id, "exclude", msg)
+        self._pipe.exclude(idx, at)
+        self._publish("exclude", job=self.job_id, part=idx, label=label, from_line=at, message=msg)
+        log.info("job %s: %s", self.job_id, msg)
+        return {"job": self.job_id, "part": idx, "label": label, "from_line": at, "message": msg}
+
     async def pause(self) -> int:
         """Decelerate and stop at a recorded line; returns the last fired line."""
         if self.state != "printing" or self._task is None:
@@ -436,6 +470,8 @@ class PrintController:
                                                 record_dir=self.cfg.record_dir, codec=self.codec,
                                                 worker_delay_s=self.worker_delay_s, mp_context=self.mp_context)
                 self.info = await self._pipe.start()
+                # parts excluded earlier (before a pause, a crash or a restart): they stay out
+                self._pipe.exclusions = exclusion.exclusions_of(self.store.get_job(job["id"]))
                 if len(self.info.revolutions) == 0:
                     raise PrintError(f"job {self.job_id}: the model holds no material inside the printable "
                                      f"annulus ({self.machine.r_min_mm:.1f}..{self.machine.r_max_mm:.1f} mm)")
