@@ -116,3 +116,19 @@ async def test_watch_progress_bar_until_done(tmp_path):
         h.store.close()
         import logging
         logging.getLogger("helixhost").removeHandler(ring)
+
+
+def test_exclude_refused_when_not_printing(daemon):
+    """``helixhost job exclude ID PART`` reaches POST /api/jobs/{id}/exclude; a queued job is refused with
+    one line naming why (the mid-print exclusion itself: tests/test_exclude_hil.py)."""
+    stl = daemon["tmp"] / "cube2.stl"
+    trimesh.creation.box(extents=(10, 10, 10)).export(stl)
+    r = job(daemon, "submit", str(stl))
+    assert r.returncode == 0, r.stderr
+    jid = int(r.stdout.split("job ")[1].split()[0])
+    r = job(daemon, "exclude", str(jid), "1")
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 1 and len(err) == 1 and "409" in err[0] and "only a printing or paused job" in err[0], r.stderr
+    r = job(daemon, "exclude", "99999", "1")
+    assert r.returncode == 1 and "404" in r.stderr
+    job(daemon, "abort", str(jid))

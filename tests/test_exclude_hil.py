@@ -110,24 +110,114 @@ async def test_exclude_mid_print_from_driver_record(procs, tmp_path, mini):
         wait_record_written(r.sim)
         printed = r.watcher.stop()
 
-    # the expectation, computed here: the uninterrupted job, and each part alone
+    check_record(printed, path, mini, info.revolutions, A, part=2)
+
+
+def check_record(printed: dict, path: str, mini, revs, A: int, part: int) -> None:
+    """Every revolution the driver fired against the expectation computed here: the uninterrupted
+    job's levels, with ``part`` (sliced on its own) blank from line ``A`` on and nothing else changed."""
+    L = mini.lines_per_rev
     pm = prepare(path, mini)
     full = HelixSlicer(pm.mesh, mini)
     planner = FiringPlanner(mini)
     parts = [HelixSlicer(m, mini) for m in pm.part_meshes]
-    for n in info.revolutions:
+    weak = True
+    for n in revs:
         assert n in printed, f"the driver recorded no revolution {n}"
         got = decode(printed[n])
         want = planner.firing(full, n)
-        cov2 = parts[1].coverage(n)
+        cov2 = parts[part - 1].coverage(n)
         k_a = min(L, max(0, A - n * L))
         expect = want.copy()
         expect[k_a:][cov2[k_a:]] = 0
-        others = parts[0].coverage(n) | parts[2].coverage(n)
+        others = np.zeros_like(cov2)
+        for i, ps in enumerate(parts):
+            if i != part - 1:
+                others |= ps.coverage(n)
         assert np.array_equal(got[others], want[others]), f"revolution {n}: another part's drops changed"
         assert np.array_equal(got[:k_a][cov2[:k_a]], want[:k_a][cov2[:k_a]]), \
             f"revolution {n}: part 2 before line {A} is not what it would have been"
         assert not got[k_a:][cov2[k_a:]].any(), f"revolution {n}: part 2 fired at or after line {A}"
         assert np.array_equal(got, expect), f"revolution {n} differs from the expectation"
-        if k_a < L:
-            assert want[k_a:][cov2[k_a:]].any(), f"revolution {n}: part 2 had nothing to leave out (weak test)"
+        if k_a < L and want[k_a:][cov2[k_a:]].any():
+            weak = False
+    assert not weak, f"part {part} had no drops to leave out after line {A}: the test proves nothing"
+
+
+@pytest.mark.slow
+def test_exclusion_survives_kill9_and_recovery(procs, tmp_path, request):
+    """Through the API: exclude, kill -9 the daemon at once (before the line fires), restart: the
+    recovered print keeps the part out, from the driver's record."""
+    import json
+    import os
+    import signal
+    import time
+    import urllib.error
+    import urllib.request
+
+    from conftest import free_port
+    from helixhost.geometry.machine import Machine
+    from helixhost.host.store import JobStore
+    from test_printer_hil import RecordWatcher, Sim
+    from test_recovery_hil import KEY, Api, _killpg, start_daemon, wait_job
+
+    mini = Machine.load("helix-mini")
+    rec = tmp_path / "rec"
+    sim = Sim(procs, rec, time_scale=2.0)
+    watcher = RecordWatcher(rec)
+    port = free_port()
+    d = sim.settings_dict(tmp_path / "data", record_dir=str(rec), codec=1)
+    d["server"].update(port=port, api_key=KEY)
+    cfg = tmp_path / "helixhost.yaml"
+    cfg.write_text(yaml.safe_dump(d))
+    daemon = start_daemon(procs, cfg, port, tmp_path / "daemon1.log")
+    request.addfinalizer(lambda: _killpg(daemon.pid))
+    api = Api(port)
+    scratch = JobStore(tmp_path / "scratch.db", files_dir=tmp_path / "scratch")
+    try:
+        _, path = three_boxes(scratch, tmp_path, height_mm=6.0)
+    finally:
+        scratch.close()
+    api.upload("box.stl", (tmp_path / "box.stl").read_bytes())
+    name = api.upload("boxes.yaml", (tmp_path / "boxes.yaml").read_bytes())
+    jid = api.call("POST", "/api/jobs", {"file": name})["job"]["id"]
+    api.call("POST", f"/api/jobs/{jid}/start")
+    L = mini.lines_per_rev
+    t_end = time.monotonic() + 60
+    def fired():
+        st = api.call("GET", "/api/printer")
+        return (st.get("printer") or st.get("status") or st).get("last_fired") or -1
+    while fired() < L // 2:
+        assert time.monotonic() < t_end, "printing did not get going"
+        time.sleep(0.02)
+
+    def post(body):
+        req = urllib.request.Request(api.base + f"/api/jobs/{jid}/exclude", data=json.dumps(body).encode(),
+                                     method="POST", headers={"X-Api-Key": KEY, "Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(req, timeout=30) as r:
+                return r.status, json.loads(r.read())
+        except urllib.error.HTTPError as e:
+            return e.code, json.loads(e.read())
+    code, ans = post({})
+    assert code == 400 and "name the part" in ans["error"]["message"], ans
+    code, ans = post({"part": 9})
+    assert code == 409 and "no part 9" in ans["error"]["message"], ans
+    code, ans = post({"part": 3})
+    assert code == 200, ans
+    A = ans["exclusion"]["from_line"]
+    os.kill(daemon.pid, signal.SIGKILL)
+    daemon.wait(10)
+    killed = sim.control(op="status")["inkjet"]["last_fired"]
+    assert killed < A, (killed, A)      # line A had not fired yet: the recovered print must apply the exclusion
+    time.sleep(2.0)
+    daemon2 = start_daemon(procs, cfg, port, tmp_path / "daemon2.log")
+    request.addfinalizer(lambda: _killpg(daemon2.pid))
+    job = wait_job(api, jid, ("completed", "failed", "interrupted", "aborted"), 120, daemon2)
+    assert job["state"] == "completed", job
+    assert job["options"]["excluded"] == [{"part": 3, "label": "box.stl copy 3", "from_line": A}]
+    wait_record_written(sim)
+    printed = watcher.stop()
+    revs = sorted(int(p.stem.split("_")[1]) for p in (rec / "sliced").glob("rev_*.png"))
+    assert revs and revs[0] == 0
+    check_record(printed, path, mini, revs, A, part=3)

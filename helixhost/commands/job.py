@@ -2,6 +2,7 @@
 
     helixhost job submit FILE [--name N] [--units U] [--start [--wait]]
     helixhost job start ID | pause [ID] | resume [ID] | abort [ID] | list [--state S] | status [--watch]
+    helixhost job exclude ID PART      (stop printing one part: its index or label; the others go on)
 
 Daemon URL: ``--url``, else ``$HELIXHOST_URL``, else from the settings (``--config``).  API key:
 ``--api-key``, else ``$HELIXHOST_API_KEY``, else the settings' key / ``data_dir/api_key`` (any key of
@@ -117,6 +118,9 @@ def register(sub) -> None:
                       ("abort", "abort the printing job (or cancel a queued one)")):
         a = js.add_parser(name, parents=[shared], help=hlp)
         a.add_argument("id", type=int, nargs="?", help="job id (default: the job printing or paused)")
+    ex = js.add_parser("exclude", parents=[shared], help="stop printing one part of the printing job; the others go on")
+    ex.add_argument("id", type=int, help="job id (printing or paused)")
+    ex.add_argument("part", help="the part: its index (1..; helixhost estimate lists them) or its label")
     ls = js.add_parser("list", parents=[shared], help="list jobs")
     ls.add_argument("--state", help="only these states (comma-separated)")
     ls.add_argument("--json", action="store_true", help="print JSON")
@@ -253,6 +257,11 @@ def run(args) -> int:
                 jid = _active_id(c, ("printing", "paused", "interrupted") if cmd != "pause" else ("printing",))
             r = c.post(f"/api/jobs/{jid}/{cmd}")
             print(r.get("message", f"job {jid} {cmd}"))
+            return 0
+        if cmd == "exclude":
+            part = int(args.part) if args.part.strip().isdigit() else args.part
+            r = c.post(f"/api/jobs/{args.id}/exclude", {"part": part})
+            print(r.get("message") or f"job {args.id}: part {args.part} excluded")
             return 0
         if cmd == "list":
             q = f"?state={args.state}" if args.state else ""

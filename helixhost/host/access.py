@@ -84,6 +84,7 @@ ROUTE_ROLES: dict[tuple[str, str], str] = {
     ("POST", "/api/jobs/{id}/pause"): "operator",
     ("POST", "/api/jobs/{id}/resume"): "operator",
     ("POST", "/api/jobs/{id}/abort"): "operator",
+    ("POST", "/api/jobs/{id}/exclude"): "operator",
     ("GET", "/api/history"): "viewer",
     ("GET", "/websocket"): "viewer",
     ("POST", "/api/access/oneshot"): "viewer",

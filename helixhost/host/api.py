@@ -870,6 +870,10 @@ class Api:
         from .planning_api import estimate_job
         return await estimate_job(self, request)
 
+    async def job_exclude(self, request):
+        from .exclusion_api import exclude_part          # issue 13: exclude a part mid-print
+        return await exclude_part(self, request)
+
     # -- routes ----------------------------------------------------------------------------------
     def build(self) -> web.Application:
         # the body limit is enforced by upload() itself (413 with the limit); this only bounds JSON bodies
@@ -899,6 +903,7 @@ class Api:
         r.add_post("/api/jobs/{id}/pause", self.job_pause)
         r.add_post("/api/jobs/{id}/resume", self.job_resume)
         r.add_post("/api/jobs/{id}/abort", self.job_abort)
+        r.add_post("/api/jobs/{id}/exclude", self.job_exclude)
         r.add_get("/api/history", self.history)
         from .calibration_api import add_routes as _calibration_routes       # issue 14
         _calibration_routes(r, self)

@@ -156,6 +156,15 @@ SPEC: dict = {
         "/api/jobs/{id}/pause": _control("pause", " (decelerate, stop at a recorded line)"),
         "/api/jobs/{id}/resume": _control("resume", " (re-sync from the recorded line)"),
         "/api/jobs/{id}/abort": _control("abort", " (quick stop; a queued job is just cancelled)"),
+        "/api/jobs/{id}/exclude": {"post": _op("Stop printing one part of the printing or paused job; the others go "
+                                               "on (from the first line not yet handed to the sender)", {
+            "200": _json("exclusion: part, label, from_line; job (options.excluded lists them)"),
+            "400": _err("no part named"), "404": _err("no such job"),
+            "409": _err("not the print in progress, no such part, or the part is already excluded")}, tag="jobs",
+            params=[JOB_ID], body={"required": True, "content": {"application/json": {"schema": {
+                "type": "object", "required": ["part"], "properties": {
+                    "part": {"oneOf": [{"type": "integer", "minimum": 1}, {"type": "string"}],
+                             "description": "the part's index (1..) or its label"}}}}}})},
         "/api/history": {"get": _op("Finished jobs, most recent first", {"200": _json("history", schema={
             "type": "object", "properties": {"jobs": {"type": "array", "items": {"$ref": "#/components/schemas/Job"}},
                                              "events": {"type": "array", "items": {"$ref": "#/components/schemas/Event"}}}})},
