@@ -82,8 +82,10 @@ def test_run_filter_drops_only_that_part_from_the_line(tmp_path, mini):
     assert np.array_equal(got, want)
 
 
-async def test_exclude_mid_print_from_driver_record(procs, tmp_path, mini):
-    async with Rig(procs, tmp_path, mini, time_scale=2.0, codec=1) as r:
+@pytest.mark.parametrize("codec", [1, "auto"])
+async def test_exclude_mid_print_from_driver_record(procs, tmp_path, mini, codec):
+    """codec 1 (drop levels) and auto (codec 2 on the 1.1 simulator: coverage runs on the driver's tile)."""
+    async with Rig(procs, tmp_path, mini, time_scale=2.0, codec=codec) as r:
         job, path = three_boxes(r.store, tmp_path)
         await r.pc.start_job(job["id"])
         L = mini.lines_per_rev
@@ -103,6 +105,7 @@ async def test_exclude_mid_print_from_driver_record(procs, tmp_path, mini):
             await r.pc.exclude(job["id"], 2)
         await wait_state(r.pc, ("idle", "error"), 120)
         assert r.pc.state == "idle", r.pc.message
+        assert r.pc.last_report["codec"] == (1 if codec == 1 else 2)
         stored = r.store.get_job(job["id"])
         assert stored["state"] == "completed"
         assert stored["options"]["excluded"] == [{"part": 2, "label": "box.stl copy 2", "from_line": A}]
