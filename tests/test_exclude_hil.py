@@ -103,6 +103,7 @@ async def test_exclude_mid_print_from_driver_record(procs, tmp_path, mini, codec
         assert A < info.last_line - L, "the exclusion came too late to test anything"
         with pytest.raises(PrintError, match="already excluded"):
             await r.pc.exclude(job["id"], 2)
+        assert [(p["index"], p["excluded_from"]) for p in r.pc.status()["parts"]] == [(1, None), (2, A), (3, None)]
         await wait_state(r.pc, ("idle", "error"), 120)
         assert r.pc.state == "idle", r.pc.message
         assert r.pc.last_report["codec"] == (1 if codec == 1 else 2)

@@ -419,7 +419,40 @@
     $('btn-resume').disabled = !(hasJob && sl === 'paused');
     $('btn-abort').disabled = !(hasJob && isActive(st));
     $('btn-reset').hidden = !RESETTABLE.has(sl);
+    renderParts(st);
     highlightCurrentJob();
+  }
+
+  // issue 13: the current job's parts, each with an Exclude button (POST /api/jobs/{id}/exclude)
+  function renderParts(st) {
+    const parts = Array.isArray(st.parts) ? st.parts : [];
+    const panel = $('parts-panel');
+    if (!panel) return;
+    panel.hidden = !(parts.length > 1 && isActive(st));
+    const key = JSON.stringify([st.job_id, parts, st.state]);
+    if (panel.dataset.key === key) return;
+    panel.dataset.key = key;
+    const list = $('parts-list');
+    list.replaceChildren(...parts.map((p) => el('li', {},
+      el('span', { text: `${p.index}. ${p.label}` + (p.excluded_from !== null && p.excluded_from !== undefined
+        ? ` — excluded from line ${p.excluded_from}` : '') }),
+      (p.excluded_from === null || p.excluded_from === undefined)
+        ? el('button', { class: 'btn btn-small', type: 'button', text: 'Exclude',
+          onclick: () => excludePart(st.job_id, p) })
+        : null)));
+  }
+
+  async function excludePart(id, p) {
+    const ok = await confirmAction(`Exclude part ${p.index}?`,
+      `${p.label} stops printing from the next revolution not yet sent to the driver; the other parts go on. ` +
+      'This cannot be undone.', 'Exclude part');
+    if (!ok) return;
+    try {
+      await api('POST', `/api/jobs/${encodeURIComponent(id)}/exclude`, { json: { part: p.index } });
+      clearError();
+    } catch (e) {
+      showError(`Could not exclude part ${p.index} of job #${id}: ${e.message}`);
+    }
   }
 
   function checkStale() {

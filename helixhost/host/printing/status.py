@@ -49,7 +49,17 @@ def status_of(self) -> dict:
         "progress": round(progress, 5), "time_left_s": time_left,
         "loop_lag_ms": self._lag.snapshot(), "message": self.message,
         "codec": self.codec, "tile": dict(self.tile_status),
+        "parts": parts_of(self),
     }
+
+
+def parts_of(self) -> list:
+    """The current job's placed parts for the dashboard: index, label, excluded_from (line, or None)."""
+    info, pipe = self.info, self._pipe
+    if info is None or self.job_id is None:
+        return []
+    out = dict((int(p), int(a)) for p, a in (pipe.exclusions if pipe is not None else []))
+    return [{"index": int(i), "label": str(lb), "excluded_from": out.get(int(i))} for i, lb in (info.parts or [])]
 
 def report_of(self) -> dict:
     """The job's report (``self``: the controller): lines sent and fired, underruns, speed changes, timing."""
