@@ -225,3 +225,24 @@ def test_exclusion_survives_kill9_and_recovery(procs, tmp_path, request):
     revs = sorted(int(p.stem.split("_")[1]) for p in (rec / "sliced").glob("rev_*.png"))
     assert revs and revs[0] == 0
     check_record(printed, path, mini, revs, A, part=3)
+
+
+async def test_exclude_while_paused_from_the_resume_line(procs, tmp_path, mini):
+    """Paused: the part is left out from the resume line (last fired + 1), mid-revolution."""
+    async with Rig(procs, tmp_path, mini, time_scale=2.0, codec="auto") as r:
+        job, path = three_boxes(r.store, tmp_path)
+        await r.pc.start_job(job["id"])
+        L = mini.lines_per_rev
+        await wait_line(r.pc, r.pc.info.first_line + L + L // 3)
+        last = await r.pc.pause()
+        ex = await r.pc.exclude(job["id"], 1)
+        A = ex["from_line"]
+        assert A == last + 1 and ex["label"] == "box.stl copy 1"
+        await r.pc.resume()
+        await wait_state(r.pc, ("idle", "error"), 120)
+        assert r.pc.state == "idle", r.pc.message
+        info = r.pc.info
+        assert r.store.get_job(job["id"])["options"]["excluded"][0]["from_line"] == A
+        wait_record_written(r.sim)
+        printed = r.watcher.stop()
+    check_record(printed, path, mini, info.revolutions, A, part=1)
