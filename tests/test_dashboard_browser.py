@@ -147,8 +147,9 @@ def _box_stl(path: Path, machine_name: str = "helix-mini") -> Path:
 class Stack:
     """helixhost-sim + helixhost serve, each a subprocess in its own session, on free loopback ports."""
 
-    def __init__(self, tmp: Path):
+    def __init__(self, tmp: Path, profile: str = "helix-mini"):
         self.tmp = tmp
+        self.profile = profile          # a machine name or a profile .yaml path (calibration writes to it)
         self.procs = ProcessGroup()
         self.url = None
 
@@ -170,7 +171,7 @@ class Stack:
             "server:\n"
             f"  host: 127.0.0.1\n  port: {http}\n  api_key: {API_KEY}\n  data_dir: {data}\n"
             "  upload_limit_mb: 2\n  log_level: INFO\n"
-            "machine:\n  profile: helix-mini\n"
+            f"machine:\n  profile: {self.profile}\n"
             f"inkjet:\n  url: {inkjet_url}\n"
             f"drive:\n  url: tcp://127.0.0.1:{modbus}\n"
             "print:\n  workers: 1\n  lookahead_revs: 2\n")

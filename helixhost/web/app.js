@@ -270,6 +270,7 @@
     S.key = null;
     S.role = null;
     $('whoami').hidden = true; $('card-audit').hidden = true; $('upload-form').hidden = false;
+    document.dispatchEvent(new CustomEvent('helix:logout'));
   }
 
   // Pick up machine facts and limits wherever the daemon puts them (version, printer, files answers).
@@ -447,6 +448,7 @@
     $('card-audit').hidden = me.role !== 'admin';
     if (me.role === 'viewer') $('upload-form').hidden = true;     // the daemon refuses it anyway (403 names the role)
     if (me.role === 'admin') refreshAudit();
+    document.dispatchEvent(new CustomEvent('helix:role', { detail: me }));   // planning.js (issues 13, 14)
   }
 
   async function refreshAudit() {
@@ -681,6 +683,7 @@
     list.replaceChildren(...items);
     $('job-empty').hidden = items.length > 0;
     highlightCurrentJob();
+    document.dispatchEvent(new CustomEvent('helix:jobs', { detail: jobs }));  // planning.js adds the estimates
   }
 
   function highlightCurrentJob() {
@@ -994,6 +997,10 @@
   document.addEventListener('visibilitychange', () => {
     if (!document.hidden && S.key) { scheduleLive(0); refreshJobs(); }
   });
+
+  // ---------------------------------------------- for planning.js (build planning, calibration: issues 13, 14)
+  S.lib = { api, el, num, fmt, fmtDuration, listOf, showError, clearError, confirmAction, refreshJobs,
+            scheduleJobsRefresh };
 
   // ----------------------------------------------------------------- boot
   async function boot() {
