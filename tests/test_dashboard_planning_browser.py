@@ -205,3 +205,62 @@ def test_pack_queue_and_estimate(stack, tmp_path):
         except BaseException:
             screenshot(d, "e2e_pack_FAILED")
             raise
+
+
+def test_coupon_readings_show_the_fit(stack):
+    """Caliper values made from a known print (xy: 1 % large, surfaces 0.2 mm out per side; z: true size, 0.1 mm
+    out): the page shows the compensation the model M = g * D + 2 * sigma * e gives, and writes nothing."""
+    before = stack.profile_path.read_text()
+    g, e, ez = 1.01, 0.2, 0.1
+    nominal = {"plate_x": (60, 1), "plate_y": (40, 1), "hole_6": (6, -1), "pin_5": (5, 1),
+               "plate_z": (4, 1), "step_2": (8, 1), "step_4": (12, 1)}
+    readings = {k: round((g * d + 2 * s * e) if k not in ("plate_z", "step_2", "step_4") else d + 2 * s * ez, 4)
+                for k, (d, s) in nominal.items()}
+    with chromium() as d:
+        _ready(d, stack)
+        d.find_element("css selector", "#cal-kind option[value=coupon]").click()
+        for k, v in readings.items():
+            d.find_element("id", "rd-" + k).send_keys(str(v))
+        btn = d.find_element("id", "btn-readings-check")
+        d.execute_script("arguments[0].scrollIntoView({block: 'center'})", btn)
+        btn.click()
+        diff = wait_for(lambda: visible(d, "readings-diff") and text(d, "readings-diff"), timeout=30,
+                        what=f"coupon diff (status {text(d, 'readings-status')!r})")
+        assert f"compensation.scale_xy: 1 -> {round(1 / g, 5)}" in diff, diff
+        assert f"compensation.bleed_xy_mm: 0 -> {round(e / g, 4)}" in diff, diff
+        assert f"compensation.bleed_z_mm: 0 -> {ez}" in diff and "scale_z:" not in diff.split("\n\n")[0], diff
+        assert "xy: printed/nominal 1.01000" in diff and "4 readings, residual RMS 0.000 mm" in diff, diff
+        fit = json.loads(d.find_element("id", "readings-diff").get_attribute("data-fit"))
+        assert fit["xy"]["readings"] == 4 and fit["z"]["readings"] == 3
+        assert d.find_element("id", "btn-readings-write").is_enabled()
+        screenshot(d, "e2e_calibration_coupon_fit")
+    assert stack.profile_path.read_text() == before
+
+
+def test_pack_that_does_not_fit_names_the_parts(stack):
+    """70 propellers do not fit helix-mini (the API test's case): the daemon's does_not_fit text, naming the
+    parts left out, is shown; no picture, nothing to queue.  An empty selection is named before sending."""
+    with chromium() as d:
+        _ready(d, stack)
+        d.find_element("id", "btn-pack-files").click()
+        li = wait_for(lambda: d.find_elements("css selector", '#pack-files li[data-file="builtin:propeller"]'),
+                      what="propeller listed")[0]
+        d.execute_script("arguments[0].scrollIntoView({block: 'center'})", li)
+        for box in d.find_elements("css selector", "#pack-files input[type=checkbox]"):
+            assert not box.is_selected()
+        d.find_element("id", "btn-pack").click()
+        wait_for(lambda: "tick at least one part" in text(d, "pack-status"), what="nothing ticked")
+        li.find_element("css selector", "input[type=checkbox]").click()
+        n = li.find_element("css selector", "input[type=number]")
+        n.clear()
+        n.send_keys("70")
+        d.find_element("id", "btn-pack").click()
+        msg = wait_for(lambda: d.execute_script("const p = document.getElementById('pack-status');"
+                                                "return p.classList.contains('bad') && /fit/.test(p.textContent) ? "
+                                                "p.textContent : null"), timeout=180, what="does-not-fit message")
+        import re
+        n_out = int(re.search(r"(\d+) parts do not fit", msg).group(1))
+        named = re.findall(r"builtin:propeller copy \d+", msg)
+        assert 0 < n_out < 70 and len(named) == n_out and "partial" in msg, msg
+        assert not visible(d, "pack-result") and not visible(d, "btn-pack-queue")
+        screenshot(d, "e2e_pack_does_not_fit")

@@ -275,9 +275,12 @@
       class: l.startsWith('+') && !l.startsWith('+++') ? 'add' : l.startsWith('-') && !l.startsWith('---') ? 'del' : '',
       text: l + '\n' }));
     const extra = [];
-    for (const c of r.changes) extra.push(`${c.key}: ${JSON.stringify(c.old)} -> ${JSON.stringify(c.new)}\n`);
-    for (const n of r.notes || []) extra.push(`note: ${n}\n`);
-    if (r.fit) extra.push(`fit: ${JSON.stringify(r.fit)}\n`);
+    for (const c of r.changes) {
+      extra.push(`${Array.isArray(c.key) ? c.key.join('.') : c.key}: ${JSON.stringify(c.old)} -> ${JSON.stringify(c.new)}\n`);
+    }
+    if (!r.changes.length) extra.push('no value changes\n');
+    for (const n of r.notes || []) extra.push(`note: ${n}\n`);        // the coupon's fit and its quality, per axis
+    $('readings-diff').dataset.fit = r.fit ? JSON.stringify(r.fit) : '';
     pre.replaceChildren(...extra.map((t) => el('span', { text: t })), ...(r.diff ? [el('span', { text: '\n' }), ...lines] : []));
     pre.hidden = false;
   }
