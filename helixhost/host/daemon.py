@@ -58,7 +58,10 @@ class Engine:
         return self.controller is not None and self.state == "ready"
 
     def info(self) -> dict:
-        return {"available": self.available, "state": self.state, "error": self.error}
+        err, ctl = self.error, self.controller
+        if err is None and ctl is not None and getattr(ctl, "state", None) == "disconnected":
+            err = getattr(ctl, "message", "") or "not connected to the machine yet; retrying"   # the keeper's word
+        return {"available": self.available, "state": self.state, "error": err}
 
     async def start(self) -> None:
         ev = self._event()

@@ -87,8 +87,12 @@ class LoopLag:
     ``snapshot()`` -> {p50, p99, max, samples} in milliseconds over the last ``window`` samples;
     ``job_snapshot()`` over everything since ``reset_job()``."""
 
+    #: the probe's period while no job is in hand (``active`` False): an idle daemon costs next to nothing
+    IDLE_PERIOD_S = 0.5
+
     def __init__(self, period_s: float = 0.005, window: int = 4000):
         self.period_s = period_s
+        self.active = True               # the controller sets it False while idle (slow probe)
         self.recent: collections.deque = collections.deque(maxlen=window)
         self.job: list[float] = []
         self._task: asyncio.Task | None = None
@@ -101,8 +105,9 @@ class LoopLag:
         loop = asyncio.get_running_loop()
         while True:
             t0 = loop.time()
-            await asyncio.sleep(self.period_s)
-            lag = max(0.0, loop.time() - t0 - self.period_s) * 1000.0
+            period = self.period_s if self.active else self.IDLE_PERIOD_S
+            await asyncio.sleep(period)
+            lag = max(0.0, loop.time() - t0 - period) * 1000.0
             self.recent.append(lag)
             if len(self.job) < 2_000_000:
                 self.job.append(lag)

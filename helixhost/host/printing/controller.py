@@ -45,6 +45,7 @@ import numpy as np
 from ...geometry.machine import Machine
 from ..pipeline import PipelineError, RevolutionPipeline
 from . import recovery
+from .keeper import ConnectionKeeper
 from .base import (ACTIVE_JOB_STATES, LoopLag, PrintConfig, PrintError, StopPrint as _Stop, as_dict as _as_dict,
                    block_range, read_settings, wire_job_id)
 from .governor import RateMeter, SpeedGovernor, production_rate
@@ -146,6 +147,7 @@ class PrintController:
 
     def _set_state(self, state: str, message: str = "") -> None:
         self.state = state
+        self._lag.active = state not in ("disconnected", "idle", "error", "estop")    # fast probe only with a job
         self.message = message
         (log.warning if state in ("error", "estop") else log.info)("printer %s%s", state,
                                                                    f": {message}" if message else "")
@@ -186,12 +188,16 @@ class PrintController:
         """Connect to the driver and the drive; recover a print the daemon left behind."""
         self._lag.start()
         self._wake = asyncio.Event()
-        try:
-            await self._connect()
-        except Exception as e:
-            self._set_state("error", f"cannot connect to the machine: {e}")
-            raise PrintError(self.message) from e
-        self._set_state("idle")
+        # not there yet (the PC booted first) or lost while idle: the keeper retries with backoff by itself
+        self.keeper = ConnectionKeeper(self, self._after_connect)
+        if await self.keeper.connect_once():
+            self.keeper.connects += 1
+            self._set_state("idle")
+            await self._after_connect()
+        self.keeper.start()
+
+    async def _after_connect(self) -> None:
+        """Once connected: recover a print the daemon left behind."""
         active = self.store.list_jobs(states=list(ACTIVE_JOB_STATES))
         if active:
             job = active[0]
@@ -215,6 +221,8 @@ class PrintController:
 
     async def close(self) -> None:
         """Stop what runs (a print in progress is paused where possible) and disconnect."""
+        if getattr(self, "keeper", None) is not None:
+            await self.keeper.stop()
         if self._task is not None and not self._task.done():
             self._task.cancel()
             try:
@@ -288,7 +296,8 @@ class PrintController:
                 raise PrintError("emergency stop is active: check the machine, then reset() it before printing")
             if self.link is None or self.drive is None:
                 raise PrintError("not connected to the machine: the daemon could not reach the driver or the "
-                                 "drive; check the inkjet/drive settings and restart")
+                                 "drive; check the inkjet/drive settings (it keeps retrying by itself)"
+                                 + (f"; {self.message}" if self.message else ""))
             if self._task is not None and not self._task.done():
                 raise PrintError(f"job {self.job_id} is {self.state}: pause or abort it first")
             job = self.store.get_job(job_id)

@@ -49,6 +49,7 @@ def status_of(self) -> dict:
         "progress": round(progress, 5), "time_left_s": time_left,
         "loop_lag_ms": self._lag.snapshot(), "message": self.message,
         "codec": self.codec, "tile": dict(self.tile_status),
+        "connection": self.keeper.status() if getattr(self, "keeper", None) is not None else None,
     }
 
 def report_of(self) -> dict:
