@@ -384,6 +384,7 @@ class DriveClient:
         period = 1.0 / self.poll_hz if self.poll_hz else 0.0
         nxt = loop.time()
         while not self._closing:
+            period = 1.0 / self.poll_hz if self.poll_hz else 0.0     # poll_hz may change (slower while idle)
             if self.connected:
                 try:
                     await self._poll_once()

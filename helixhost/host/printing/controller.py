@@ -78,6 +78,7 @@ class PrintController:
     MONITOR_PERIOD_S = 0.05
     JOURNAL_PERIOD_S = 0.1
     DRIVER_QUIET_S = 0.5
+    IDLE_POLL_HZ = 5.0                   # drive polls per second while no job is in hand
 
     def __init__(self, settings, store, machine, *, record_dir=None, worker_delay_s: float = 0.0,
                  mp_context: str = "spawn"):
@@ -148,6 +149,8 @@ class PrintController:
     def _set_state(self, state: str, message: str = "") -> None:
         self.state = state
         self._lag.active = state not in ("disconnected", "idle", "error", "estop")    # fast probe only with a job
+        if self.drive is not None:       # idle: a slow drive poll, well inside its 1 s comm watchdog
+            self.drive.poll_hz = self.cfg.poll_hz if self._lag.active else min(self.cfg.poll_hz, self.IDLE_POLL_HZ)
         self.message = message
         (log.warning if state in ("error", "estop") else log.info)("printer %s%s", state,
                                                                    f": {message}" if message else "")
