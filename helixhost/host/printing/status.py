@@ -50,6 +50,7 @@ def status_of(self) -> dict:
         "loop_lag_ms": self._lag.snapshot(), "message": self.message,
         "codec": self.codec, "tile": dict(self.tile_status),
         "parts": parts_of(self),
+        "connection": self.keeper.status() if getattr(self, "keeper", None) is not None else None,
     }
 
 
