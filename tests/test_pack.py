@@ -111,6 +111,11 @@ def test_bad_arguments_are_named(tmp_path, capsys):
     assert "nothere.stl" in capsys.readouterr().err
     assert main(["pack", "builtin:propeller", "--gap", "-1", "--out", str(tmp_path / "a.yaml")]) == 2
     assert "gap -1" in capsys.readouterr().err
+    # a gap wider than the annulus (helix-mini: 20..80 mm) is named at once, not a MemoryError in the dilation
+    assert main(["pack", "builtin:propeller", "--machine", "helix-mini", "--gap", "100",
+                 "--out", str(tmp_path / "a.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert "gap 100 mm" in err and "annulus" in err and not (tmp_path / "a.yaml").exists()
     assert main(["pack", "builtin:propeller", "--out", str(tmp_path / "a.png")]) == 2
     assert "must end in .yaml" in capsys.readouterr().err
     assert parse_part_arg("builtin:propeller:3") == PartSpec("builtin:propeller", "mm", 3)
