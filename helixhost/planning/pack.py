@@ -415,8 +415,7 @@ def pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float 
     try:
         return _pack(specs, machine, gap_mm, rotate, cell_mm, progress, cancel, name, order, strategy)
     except MemoryError:
-        raise PackError(f"packing with a {gap_mm:g} mm gap and a {cell_mm or 'default'} mm cell needs more "
-                        f"memory than this machine has; use a smaller --gap or a coarser --cell") from None
+        raise PackError(f"packing with a {gap_mm:g} mm gap ran out of memory; use a smaller --gap or a coarser --cell") from None
 
 
 def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float | None = None,
@@ -438,9 +437,8 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
         raise PackError(f"gap {gap_mm} mm is out of range 0..100 mm")
     width = machine.r_max_mm - machine.r_min_mm
     if gap_mm >= width:
-        raise PackError(f"gap {gap_mm:g} mm is not less than the printable annulus' width ({width:g} mm, radii "
-                        f"{machine.r_min_mm:g}..{machine.r_max_mm:g} mm on {machine.name}): two parts that far "
-                        f"apart cannot both fit across it; use a gap of a few mm (depowdering needs 2-5)")
+        raise PackError(f"gap {gap_mm:g} mm is not less than the annulus' width ({width:g} mm on {machine.name}); "
+                        f"use a gap of a few mm (depowdering needs 2-5)")
     cell = _auto_cell(machine) if cell_mm is None else float(cell_mm)
     if not (0.1 <= cell <= 20.0):
         raise PackError(f"cell {cell} mm is out of range 0.1..20 mm")
