@@ -11,9 +11,11 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
+from selenium.common.exceptions import StaleElementReferenceException
 import yaml
 
 from browser_util import chromium, horizontal_overflow, screenshot, text, visible, wait_for
@@ -37,6 +39,17 @@ def stack(tmp_path_factory):
         yield s
     finally:
         s.stop()
+
+
+def _on_row(d, sel: str, step):
+    """Run ``step(row)`` on the element ``sel`` found afresh: the pack list is re-rendered (keeping what is
+    ticked) when the role or the file list arrives, so a row held across steps may be replaced under it."""
+    for _ in range(10):
+        try:
+            return step(d.find_element("css selector", sel))
+        except StaleElementReferenceException:
+            time.sleep(0.2)
+    raise AssertionError(f"{sel} kept being replaced")
 
 
 def _key(stack, name, role) -> str:
@@ -153,12 +166,11 @@ def test_pack_queue_and_estimate(stack, tmp_path):
             d.find_element("id", "btn-upload").click()
             wait_for(lambda: "Queued job" in (text(d, "upload-status") or ""), timeout=30, what="uploaded")
             d.find_element("id", "btn-pack-files").click()
-            li = wait_for(lambda: d.find_elements("css selector", '#pack-files li[data-file="plan_box.stl"]'),
-                          what="uploaded part listed")[0]
-            li.find_element("css selector", "input[type=checkbox]").click()
-            n = li.find_element("css selector", "input[type=number]")
-            n.clear()
-            n.send_keys("3")
+            sel = '#pack-files li[data-file="plan_box.stl"]'
+            wait_for(lambda: d.find_elements("css selector", sel), what="uploaded part listed")
+            _on_row(d, sel, lambda li: li.find_element("css selector", "input[type=checkbox]").click())
+            _on_row(d, sel, lambda li: li.find_element("css selector", "input[type=number]").clear())
+            _on_row(d, sel, lambda li: li.find_element("css selector", "input[type=number]").send_keys("3"))
             gap = d.find_element("id", "pack-gap")
             gap.clear()
             gap.send_keys("2")
@@ -243,17 +255,25 @@ def test_pack_that_does_not_fit_names_the_parts(stack):
     with chromium() as d:
         _ready(d, stack)
         d.find_element("id", "btn-pack-files").click()
-        li = wait_for(lambda: d.find_elements("css selector", '#pack-files li[data-file="builtin:propeller"]'),
-                      what="propeller listed")[0]
-        d.execute_script("arguments[0].scrollIntoView({block: 'center'})", li)
+        # the list is re-rendered (keeping what is ticked) when the role or the files arrive, so every step
+        # finds the propeller's row afresh instead of holding an element that may be replaced under it
+        sel = '#pack-files li[data-file="builtin:propeller"]'
+        wait_for(lambda: d.find_elements("css selector", sel), what="propeller listed")
+
+        def fresh(step):
+            return _on_row(d, sel, step)
+
+        fresh(lambda li: d.execute_script("arguments[0].scrollIntoView({block: 'center'})", li))
         for box in d.find_elements("css selector", "#pack-files input[type=checkbox]"):
             assert not box.is_selected()
         d.find_element("id", "btn-pack").click()
         wait_for(lambda: "tick at least one part" in text(d, "pack-status"), what="nothing ticked")
-        li.find_element("css selector", "input[type=checkbox]").click()
-        n = li.find_element("css selector", "input[type=number]")
-        n.clear()
-        n.send_keys("70")
+        fresh(lambda li: li.find_element("css selector", "input[type=checkbox]").click())
+        fresh(lambda li: li.find_element("css selector", "input[type=number]").clear())
+        fresh(lambda li: li.find_element("css selector", "input[type=number]").send_keys("70"))
+        assert fresh(lambda li: (li.find_element("css selector", "input[type=checkbox]").is_selected(),
+                                 li.find_element("css selector", "input[type=number]").get_attribute("value"))) \
+            == (True, "70")
         d.find_element("id", "btn-pack").click()
         msg = wait_for(lambda: d.execute_script("const p = document.getElementById('pack-status');"
                                                 "return p.classList.contains('bad') && /fit/.test(p.textContent) ? "
