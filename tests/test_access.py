@@ -70,7 +70,7 @@ def test_keys_are_stored_hashed_and_legacy_is_imported(tmp_path):
         add_key(store, "legacy", "viewer")
     store.close()
     raw = b"".join(p.read_bytes() for p in tmp_path.glob("db.sqlite*"))
-    assert secret.encode() not in raw and secret.split("_")[2].encode() not in raw
+    assert secret.encode() not in raw and secret.split("_", 2)[2].encode() not in raw
     assert b"old-single-key-123" not in raw and b"a-changed-key-456" not in raw and b"anna" in raw
 
 
