@@ -333,12 +333,9 @@ def _read_count(data, pos: int, field_val: int, end: int, what: str):
     return v, pos
 
 
-def decode_line_block(block_payload, nozzles: int, bits_per_pixel: int) -> np.ndarray:
-    """Reference decoder: a LINES payload (block header + codes, or a LineBlock) -> uint8 (count, nozzles).
-
-    Raises :class:`ProtocolError` naming the byte offset when the block is inconsistent (wrong N/bpp,
-    a command past the end of the line, missing or extra lines, non-zero pad bits, REPEAT/DELTA first).
-    """
+def _block_header(block_payload, nozzles: int, bits_per_pixel: int, want: int, wrong_codec: str):
+    """The checks every line-block decoder makes of the 12-byte block header (both codecs):
+    -> (data bytes, bpp, first, count); ``wrong_codec`` is formatted with ``codec`` and ``want``."""
     if isinstance(block_payload, LineBlock):
         block_payload = block_payload.payload
     data = bytes(block_payload)
@@ -349,10 +346,21 @@ def decode_line_block(block_payload, nozzles: int, bits_per_pixel: int) -> np.nd
     if n != nozzles or b != bpp:
         raise ProtocolError(f"line block at line {first}: coded for {n} nozzles at {b} bpp, the job has "
                             f"{nozzles} nozzles at {bpp} bpp")
-    if codec != CODEC_DRLE:
-        raise ProtocolError(f"line block at line {first}: unknown codec {codec} (this decoder knows {CODEC_DRLE})")
+    if codec != want:
+        raise ProtocolError(f"line block at line {first}: " + wrong_codec.format(codec=codec, want=want))
     if count == 0:
         raise ProtocolError(f"line block at line {first}: count is 0 (a block holds at least one line)")
+    return data, bpp, first, count
+
+
+def decode_line_block(block_payload, nozzles: int, bits_per_pixel: int) -> np.ndarray:
+    """Reference decoder: a LINES payload (block header + codes, or a LineBlock) -> uint8 (count, nozzles).
+
+    Raises :class:`ProtocolError` naming the byte offset when the block is inconsistent (wrong N/bpp,
+    a command past the end of the line, missing or extra lines, non-zero pad bits, REPEAT/DELTA first).
+    """
+    data, bpp, first, count = _block_header(block_payload, nozzles, bits_per_pixel, CODEC_DRLE,
+                                            "unknown codec {codec} (this decoder knows {want})")
     W = line_bytes(nozzles, bpp)
     out = np.zeros((count, W), np.uint8)
     cur = bytearray(W)

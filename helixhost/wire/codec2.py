@@ -9,7 +9,7 @@ import numpy as np
 
 from .messages import (BLOCK_HEADER_LEN, BLOCK_MAX_LINES, CODEC_TILE, DEFAULT_PAYLOAD, LineBlock,
     MAX_PAYLOAD, NO_LINE, ProtocolError)
-from .codec1 import decode_line_block, _T_DELTA, _T_LITERAL, _T_REPEAT, _T_ZERO, _check_bpp, _group_items, _split_blocks
+from .codec1 import decode_line_block, _block_header, _T_DELTA, _T_LITERAL, _T_REPEAT, _T_ZERO, _check_bpp, _group_items, _split_blocks
 
 
 # codec-2 line codes (same first-byte layout as codec 1: runs of zero/repeated lines, then coded lines)
@@ -203,20 +203,8 @@ def decode_run_block(block_payload, nozzles: int, bits_per_pixel: int):
     ProtocolError naming the byte when the stream is inconsistent (a run outside 0:N, empty, overlapping
     or out of order, missing or extra lines, REPEAT/DELTA first, reserved codes).
     """
-    if isinstance(block_payload, LineBlock):
-        block_payload = block_payload.payload
-    data = bytes(block_payload)
-    bpp = _check_bpp(bits_per_pixel)
-    if len(data) < BLOCK_HEADER_LEN:
-        raise ProtocolError(f"line block: {len(data)} bytes, shorter than its {BLOCK_HEADER_LEN}-byte header")
-    first, count, n, b, codec, _ = LineBlock.FMT.unpack_from(data, 0)
-    if n != nozzles or b != bpp:
-        raise ProtocolError(f"line block at line {first}: coded for {n} nozzles at {b} bpp, the job has "
-                            f"{nozzles} nozzles at {bpp} bpp")
-    if codec != CODEC_TILE:
-        raise ProtocolError(f"line block at line {first}: codec {codec}, this decoder takes codec {CODEC_TILE}")
-    if count == 0:
-        raise ProtocolError(f"line block at line {first}: count is 0 (a block holds at least one line)")
+    data, bpp, first, count = _block_header(block_payload, nozzles, bits_per_pixel, CODEC_TILE,
+                                            "codec {codec}, this decoder takes codec {want}")
     what = f"line block at line {first}"
     pos, end = BLOCK_HEADER_LEN, len(data)
     offs = [0]
