@@ -6,7 +6,7 @@
 
 The DriveSim is the Encoder of the inkjet driver (``helixsim.inkjet.InkjetSim``, when present).
 When everything listens, one JSON line goes to stdout:
-``{"ready": true, "modbus_port": P | null, "drive_url": "tcp://127.0.0.1:P" | "rtu:///dev/pts/M?baudrate=B", "inkjet_url": "socket://127.0.0.1:P" | "/dev/pts/N" | null,
+``{"ready": true, "modbus_port": P | null, "drive_url": "tcp://127.0.0.1:P" | "rtu:///dev/pts/M?baudrate=B", "inkjet_url": "socket://127.0.0.1:P" | "/dev/pts/N" | null, "inkjet_link": PATH | null,
 "control_port": P | null, "pid": N, "drive_map": NAME, "time_scale": X}``.  SIGTERM / SIGINT (or the
 control port's shutdown) stop it cleanly with exit status 0.
 """
@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--inkjet-port", type=_port, help="inkjet driver on TCP 127.0.0.1:P (socket:// url)")
     g.add_argument("--inkjet-pty", action="store_true", help="inkjet driver on a pseudo-terminal")
+    p.add_argument("--inkjet-link", metavar="PATH",
+                   help="with --inkjet-pty: keep PATH a symlink to the pty's slave, also across an unplug/replug "
+                        "(control op unplug), as a udev rule keeps /dev/serial/by-id/...; the ready line's inkjet_link")
     p.add_argument("--record", metavar="DIR", help="the inkjet driver records fired lines into DIR")
     p.add_argument("--control-port", type=_port, help="JSON-lines control port on 127.0.0.1 (0 = any)")
     p.add_argument("--buffer-lines", type=int, default=None, help="inkjet driver line buffer size")
@@ -129,6 +132,10 @@ async def run(args) -> int:
             drive_url = f"tcp://127.0.0.1:{modbus_port}"
         inkjet = None
         inkjet_url = None
+        cable = None
+        if args.inkjet_link and not args.inkjet_pty:
+            print("helixhost-sim: --inkjet-link needs --inkjet-pty (it names the pty's slave)", file=sys.stderr)
+            return 2
         if args.inkjet_port is not None or args.inkjet_pty:
             cls, why = _load_inkjet()
             if cls is None:
@@ -151,19 +158,25 @@ async def run(args) -> int:
                     inkjet_url = inkjet.open_pty()
                     if inspect.isawaitable(inkjet_url):
                         inkjet_url = await inkjet_url
+                    from .cable import PtyCable
+                    cable = PtyCable(inkjet, args.inkjet_link)
                 else:
                     r = await inkjet.serve_tcp("127.0.0.1", args.inkjet_port)
                     port = r if isinstance(r, int) and r > 0 else args.inkjet_port
                     inkjet_url = f"socket://127.0.0.1:{port}"
                 if hasattr(inkjet, "close"):
                     closers.append(inkjet.close)
+                if cable is not None:
+                    closers.append(cable.close)
         control_port = None
         if args.control_port is not None:
             ctl = ControlServer(drive, inkjet, on_shutdown=stop.set)
             ctl.rtu = rtu_line
+            ctl.cable = cable
             control_port = await ctl.serve("127.0.0.1", args.control_port)
             closers.append(ctl.close)
         print(json.dumps({"ready": True, "modbus_port": modbus_port, "inkjet_url": inkjet_url,
+                          "inkjet_link": cable.link if cable is not None else None,
                           "control_port": control_port, "drive_url": drive_url,
                           "rtu": rtu_line.status() if rtu_line is not None else None, "pid": os.getpid(), "drive_map": drive.map.name,
                           "time_scale": clock.time_scale, "breaks": sorted(args.breaks)}), flush=True)

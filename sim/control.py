@@ -4,6 +4,9 @@ Requests (one JSON object per line; each gets exactly one JSON line back):
 
 - ``{"op": "status"}`` -> ``{"ok": true, "drive": {...}, "inkjet": {...} | null}``
 - ``{"op": "inject", "target": "drive" | "inkjet", "fault": NAME, ...params}`` -> ``{"ok": true, "result": {...}}``
+- ``{"op": "unplug", "seconds": T, "new_path": false, "wait": false}`` -> ``{"ok": true, "result": {"old_path",
+  ...}}``: pull the inkjet pty's cable for T wall seconds (``helixsim.cable``); with ``wait`` the answer comes
+  after the replug and names the new ``path``; the status's ``inkjet_cable`` says where it is now
 - ``{"op": "clear"}`` -> undo injected link/encoder faults on both devices
 - ``{"op": "shutdown"}`` -> ``{"ok": true}``, then the simulator stops
 
@@ -90,7 +93,13 @@ class ControlServer:
             if op == "status":
                 return {"ok": True, "drive": self.drive.status(),
                         "rtu": self.rtu.status() if getattr(self, "rtu", None) is not None else None,
-                        "inkjet": self.inkjet.status() if self.inkjet is not None else None}, False
+                        "inkjet": self.inkjet.status() if self.inkjet is not None else None,
+                        "inkjet_cable": self.cable.status() if getattr(self, "cable", None) is not None else None}, False
+            if op == "unplug":
+                if getattr(self, "cable", None) is None:
+                    return {"ok": False, "error": "unplug needs the inkjet driver on a pty (start the simulator with "
+                                                  "--inkjet-pty)"}, False
+                return {"ok": True, "result": await self.cable.unplug(**req)}, False
             if op == "inject":
                 target = req.pop("target", None)
                 fault = req.pop("fault", None)
@@ -123,7 +132,7 @@ class ControlServer:
                 return {"ok": True}, False
             if op == "shutdown":
                 return {"ok": True}, True
-            return {"ok": False, "error": f"unknown op {op!r}; known: status, inject, clear, shutdown"}, False
+            return {"ok": False, "error": f"unknown op {op!r}; known: status, inject, unplug, clear, shutdown"}, False
         except (ValueError, TypeError, KeyError) as e:
             return {"ok": False, "error": f"{op}: {e}"}, False
         except Exception as e:  # the sim must survive any request

@@ -34,6 +34,7 @@ import threading
 import time
 
 from .. import wire as P
+from .serialreopen import ReopenMixin
 
 log = logging.getLogger("helixhost.link")
 SEQ_MOD = 1 << 16
@@ -85,7 +86,7 @@ class _Tx:
         self.nbytes = msg.nbytes if isinstance(msg, P.LineBlock) else 0
 
 
-class InkjetLink:
+class InkjetLink(ReopenMixin):
     """Host side of the inkjet link (see module docstring). All coroutines run on one event loop."""
 
     TICK_LATE_S = 0.05      # the 10 ms ticker ran this much later than due: the host itself was starved
@@ -333,6 +334,7 @@ class InkjetLink:
                  unacked=len(self._unacked), pending=len(self._pending), connected=self._connected,
                  driver_crc_errors=self._status.crc_errors if self._status else 0,
                  retransmit_log=list(self._retx_log))
+        d.update(self.reopen_stats())
         return d
 
     @property
@@ -364,6 +366,8 @@ class InkjetLink:
 
     async def close(self) -> None:
         self._closing.set()
+        if self._rehello_task is not None:
+            self._rehello_task.cancel()
         if self._tick_task is not None:
             self._tick_task.cancel()
             try:
@@ -411,8 +415,8 @@ class InkjetLink:
                     continue
                 try:
                     new = self._open_port()
-                except Exception:
-                    time.sleep(0.2)
+                except Exception as e:
+                    self._reopen_failed(e)           # backoff (serialreopen), the reason kept for port_problem
                     continue
                 with self._port_lock:
                     if self._closing.is_set():
@@ -420,6 +424,7 @@ class InkjetLink:
                         return
                     self._ser = new
                     self._port_ok = True
+                    self._reopen_reset()
                 loop.call_soon_threadsafe(self._on_reconnected)
                 continue
             try:
@@ -459,8 +464,7 @@ class InkjetLink:
                 self._ser = None
                 try:
                     self._loop.call_soon_threadsafe(self._emit, {"type": "port_error",
-                                                                 "message": f"inkjet port {self.url} failed: {e}; "
-                                                                            f"reopening"})
+                                                                 "message": self._port_failed_text(e)})
                     self._loop.call_soon_threadsafe(self._stats.__setitem__, "port_errors",
                                                     self._stats["port_errors"] + 1)
                 except RuntimeError:
@@ -547,7 +551,7 @@ class InkjetLink:
 
     def _pump(self):
         """Send pending frames while the window and the credits allow."""
-        if not self._connected or not self._port_ok:
+        if not self._connected or not self._port_ok or self._rehello_task is not None:
             return
         while self._pending:
             tx = self._pending[0]
@@ -610,6 +614,9 @@ class InkjetLink:
 
     def _on_reconnected(self):
         self._stats["reconnects"] += 1
+        if self.info is not None:            # a device that came back: who is there now? (serialreopen)
+            self._start_rehello()
+            return
         self._emit({"type": "reconnected", "message": f"inkjet port {self.url} reopened"})
         if self._unacked:
             self._retransmit("port reopened")

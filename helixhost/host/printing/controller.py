@@ -508,6 +508,8 @@ class PrintController:
                 if result == "done":
                     break
                 # paused: wait for resume() or a stop request
+                if self._stop_reason is not None and self._stop_reason.state == "paused":
+                    self._stop_reason = None     # a second interruption (driver_lost after port_error) while pausing
                 self._resume_fut = loop.create_future()
                 self._wake.clear()
                 if self._stop_reason is not None:     # an abort that came in as the pause completed
@@ -776,7 +778,8 @@ class PrintController:
             # freshness of the driver's report (it counts uptime_ms in every report)
             status_age = seg.status_age(ls.get("uptime_ms"), now)
             if status_age > self.DRIVER_QUIET_S and seg.stop_line is None:
-                raise _Stop(f"the inkjet driver has sent no report for {status_age:.2f} s (link down?)",
+                why = getattr(self.link, "port_problem", None)      # the serial device itself failed: say which
+                raise _Stop(why or f"the inkjet driver has sent no report for {status_age:.2f} s (link down?)",
                             state="paused")
             last = ls.get("last_fired")
             last = int(last) if isinstance(last, (int, np.integer)) and last >= seg.start_line - 1 else \
