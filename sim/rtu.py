@@ -19,7 +19,11 @@ Line faults (``inject``), each for the next ``count`` frames:
 * ``crc_error``: the drive's reply arrives with its last CRC byte inverted (a noise hit);
 * ``silent``: the request never reaches the drive (a silent slave: no reply at all);
 * ``gap``: the reply stops after its first half for ``gap_s`` wall seconds, then the rest follows
-  (a timing gap inside a frame; spec t1.5 is violated).
+  (a timing gap inside a frame; spec t1.5 is violated);
+* ``late_reply``: the drive's reply comes ``delay_s`` wall seconds late (after the host's response timeout),
+  whole, and the line carries it before anything sent to the drive since: RTU has no transaction id, so a
+  host that sent a new request meanwhile gets this stale reply as the answer to it unless it waited for
+  the line to go quiet and flushed its input after the timeout.
 
 The line's timing is wall time (as a real bus's is), not the simulator's time scale.
 """
@@ -32,7 +36,7 @@ import time
 
 log = logging.getLogger("helixsim.rtu")
 
-FAULTS = ("crc_error", "silent", "gap")
+FAULTS = ("crc_error", "silent", "gap", "late_reply")
 
 
 def char_time_s(baudrate: int, bytesize: int = 8, parity: str = "N", stopbits: int = 1) -> float:
@@ -68,6 +72,7 @@ class RtuPtyLine:
         self.pending = {f: 0 for f in FAULTS}
         self.injected = {f: 0 for f in FAULTS}
         self.gap_s = 0.0
+        self.late_s = 0.0
 
     # -- open / close -------------------------------------------------------------------------
     def open(self) -> tuple[str, str]:
@@ -151,6 +156,10 @@ class RtuPtyLine:
                 end += self.gap_s
                 await self._sleep_until(end)
                 self._write(target, data[half:])
+            elif direction == "to_host" and self._take("late_reply"):
+                end += self.late_s             # the slave answers late; what the host sent since waits behind it
+                await self._sleep_until(end)
+                self._write(target, data)
             else:
                 await self._sleep_until(end)
                 self._write(target, data)
@@ -185,7 +194,7 @@ class RtuPtyLine:
                 return
 
     # -- faults -------------------------------------------------------------------------------
-    def inject(self, fault: str, count: int = 1, gap_s: float = 0.2) -> dict:
+    def inject(self, fault: str, count: int = 1, gap_s: float = 0.2, delay_s: float = 0.3) -> dict:
         if fault not in FAULTS:
             raise ValueError(f"unknown RTU line fault {fault!r}; known: {', '.join(FAULTS)}")
         if not (isinstance(count, int) and 1 <= count <= 100_000):
@@ -194,6 +203,10 @@ class RtuPtyLine:
             if not 0 < float(gap_s) <= 30:
                 raise ValueError(f"gap: gap_s must be > 0 and <= 30 wall seconds, got {gap_s!r}")
             self.gap_s = float(gap_s)
+        if fault == "late_reply":
+            if not 0 < float(delay_s) <= 30:
+                raise ValueError(f"late_reply: delay_s must be > 0 and <= 30 wall seconds, got {delay_s!r}")
+            self.late_s = float(delay_s)
         self.pending[fault] += count
         return {"fault": fault, "count": count, "wall": time.time()}
 

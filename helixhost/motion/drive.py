@@ -39,6 +39,7 @@ from .cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW
 from .errors import (DriveCommError, DriveError, DriveLimitError, DriveStateError, MODBUS_EXCEPTIONS,
     ModbusExceptionError)
 from .maps import DriveMap, Register
+from . import rtuline
 
 log = logging.getLogger("helixhost.motion")   # the logger keeps its name: operators filter on it
 
@@ -152,6 +153,10 @@ class DriveClient:
         self._fault_seen = False
         self._mode: int | None = None
         self._status_blocks = self.map.blocks(["statusword", "position_actual", "velocity_actual"])
+        self._rtu_dirty = False            # rtu: a request failed (or the port reopened): settle before the next
+        self.rtu_settles = 0
+        self._settle_task: asyncio.Future | None = None
+        self.poll_fit: dict | None = None  # rtu: the status poll's line budget (rtuline.fit_poll_hz)
 
     # -- events -------------------------------------------------------------------
     def add_listener(self, cb: Callable[[dict], Any]) -> None:
@@ -215,6 +220,7 @@ class DriveClient:
 
     async def reconnect(self) -> None:
         """Re-open a dropped link now and report it (``reconnected`` event)."""
+        self._rtu_dirty = self.kind == "rtu"       # a reply to a request before the drop may still come
         await self._open()
         was = self.connected
         self.connected = True
@@ -268,15 +274,18 @@ class DriveClient:
         if c is None:
             raise DriveCommError(f"drive {self.url}: not connected; call connect()")
         fn = c.read_holding_registers if table == "holding" else c.read_input_registers
+        await self._rtu_settle()
         try:
             rr = await asyncio.wait_for(fn(address, count=count, device_id=self.device_id),
                                         timeout=self.timeout_s + 0.5)
         except (ModbusException, asyncio.TimeoutError, OSError, AttributeError) as e:
+            self._rtu_dirty = self.kind == "rtu"
             raise DriveCommError(f"drive {self.url}: no answer reading {regs[0].describe()}: "
                                  f"{type(e).__name__}: {e}") from None
         if rr.isError():
             raise self._exc_error("reading", regs, getattr(rr, "exception_code", 0))
         if len(rr.registers) != count:
+            self._rtu_dirty = self.kind == "rtu"       # an answer to another request: the line is out of step
             raise DriveCommError(f"drive {self.url}: asked for {count} registers at {address}, got "
                                  f"{len(rr.registers)}")
         return list(rr.registers)
@@ -302,6 +311,7 @@ class DriveClient:
         if c is None:
             raise DriveCommError(f"drive {self.url}: not connected; call connect()")
         words = self.map.encode(r, raw)
+        await self._rtu_settle()
         try:
             if len(words) == 1:
                 coro = c.write_register(r.address, words[0], device_id=self.device_id)
@@ -309,10 +319,21 @@ class DriveClient:
                 coro = c.write_registers(r.address, words, device_id=self.device_id)
             rr = await asyncio.wait_for(coro, timeout=self.timeout_s + 0.5)
         except (ModbusException, asyncio.TimeoutError, OSError, AttributeError) as e:
+            self._rtu_dirty = self.kind == "rtu"
             raise DriveCommError(f"drive {self.url}: no answer writing {raw} to {r.describe()}: "
                                  f"{type(e).__name__}: {e}") from None
         if rr.isError():
             raise self._exc_error(f"writing {raw} to", [r], getattr(rr, "exception_code", 0))
+
+    async def _rtu_settle(self) -> None:
+        """rtu, after a failed request or a reopen: let a late reply come unasked, flush (:func:`rtuline.settle`)."""
+        t = self._settle_task
+        if (t is None or t.done()) and self._rtu_dirty and self._client is not None:
+            self._rtu_dirty = False
+            self.rtu_settles += 1
+            t = self._settle_task = asyncio.ensure_future(rtuline.settle(self._client, self.timeout_s))
+        if t is not None and not t.done():
+            await asyncio.shield(t)      # every request waits for it: none may go out while the line settles
 
     async def write(self, name: str, value: float) -> None:
         """Write one mapped register from physical units (turns, turns/s, turns/s^2, or raw)."""
@@ -685,4 +706,5 @@ class DriveClient:
                 "state": s.state if s else None, "fault": s.fault if s else None,
                 "turns": s.turns if s else None, "velocity_rps": s.velocity_rps if s else None,
                 "statusword": s.statusword if s else None, "polls": self.polls,
-                "failed_polls": self.failed_polls, "reconnects": self.reconnects}
+                "failed_polls": self.failed_polls, "reconnects": self.reconnects,
+                **({"rtu_settles": self.rtu_settles, "poll_fit": self.poll_fit} if self.kind == "rtu" else {})}
