@@ -41,6 +41,12 @@ class RtuSim:
         return self.control(op="status")["rtu"]["injected"][fault]
 
 
+async def _read_once(c, name):
+    """One read request, no retry (as the status poll sends them)."""
+    r = c.map.registers[name]
+    return c.map.decode(r, await c._raw_read(r.table, r.address, r.words, [r], retries=0))
+
+
 async def _client(sim, **kw):
     c = DriveClient(sim.url, "generic-cia402", poll_hz=0.1, timeout_s=0.1, auto_reconnect=False, **kw)
     await c.connect()
@@ -59,10 +65,14 @@ async def test_a_late_reply_is_not_taken_for_the_next_request(procs):
         for _ in range(3):
             assert sim.control(op="inject", target="rtu", fault="late_reply", count=1, delay_s=0.16)["ok"]
             with pytest.raises(DriveCommError, match="no answer"):
-                await c._read_reg("profile_acceleration")          # its reply comes 0.16 s late
+                await _read_once(c, "profile_acceleration")        # its reply comes 0.16 s late
             # the very next request: without a settle it is queued behind the late reply and gets 0x1234
             assert await c._read_reg("profile_deceleration") == 0x0567
         assert sim.injected("late_reply") == 3 and c.status()["rtu_settles"] >= 3
+        # a command read (retried on rtu): the late reply is settled away, the retry answers it
+        assert sim.control(op="inject", target="rtu", fault="late_reply", count=1, delay_s=0.16)["ok"]
+        assert await c._read_reg("profile_acceleration") == 0x1234 and c.status()["rtu_retries"] == 1
+        assert await c._read_reg("profile_deceleration") == 0x0567
         st = await c.read_status()
         assert st.state == "switch on disabled" and st.turns == 0.0
     finally:
@@ -81,7 +91,7 @@ async def test_reconnect_flushes_a_reply_from_before_it(procs):
         for _ in range(2):
             assert sim.control(op="inject", target="rtu", fault="late_reply", count=1, delay_s=0.16)["ok"]
             with pytest.raises(DriveCommError, match="no answer"):
-                await c._read_reg("position_actual")
+                await _read_once(c, "position_actual")
             await c.reconnect()
             assert c.connected and c.state.state == "switch on disabled"
             assert await c._read_reg("profile_deceleration") == 0x0567
@@ -90,3 +100,98 @@ async def test_reconnect_flushes_a_reply_from_before_it(procs):
         assert not [e for e in events if e["type"] in ("drive_fault", "fault_cleared")], events
     finally:
         await c.close()
+
+
+# ------------------------------------------------------------------ whole prints over RTU with line faults
+def _rtu_print_rig(procs, tmp_path, time_scale=5.0):
+    from test_serial_hil import SerialSim
+    from helixhost.geometry.machine import Machine
+    from helixhost.host.printing import PrintController
+    from helixhost.host.settings import Settings
+    from helixhost.host.store import JobStore
+    mini = Machine.load("helix-mini")
+    sim = SerialSim(procs, tmp_path / "rec", time_scale=time_scale)
+    store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
+    cfg = sim.settings_dict(tmp_path, codec="auto")
+    cfg["inkjet"]["baudrate"] = 1_000_000
+    pc = PrintController(Settings.from_dict(cfg, source="<test>", base_dir=tmp_path), store, mini,
+                         record_dir=tmp_path / "rec")
+    return mini, sim, store, pc
+
+
+async def test_rtu_faults_below_the_threshold_are_retried_and_the_print_is_exact(procs, tmp_path):
+    """A CRC error, a silent slave and a timing gap, each alone (fewer in a row than max_failed_polls):
+    each is counted, retried (by the next poll, or the command's retry), and the print fires every line once.
+    Time scale 2: each fault holds the drive's answers up for a response timeout and a settle (~1 s), which the
+    speed governor must ride out; at 5x the arm outruns the link while it cannot be slowed."""
+    import asyncio
+    from driver_record import assert_fired_exactly
+    from test_printer_hil import small_job, wait_line, wait_state
+    mini, sim, store, pc = _rtu_print_rig(procs, tmp_path, time_scale=2.0)
+    await pc.start()
+    try:
+        job = small_job(store, tmp_path, mini, height_mm=6.0)
+        await pc.start_job(job["id"])
+        await wait_line(pc, pc.info.first_line + mini.lines_per_rev // 2, 60)
+        failed0 = pc.drive.status()["failed_polls"]
+        for fault in ("crc_error", "silent", "gap"):
+            before = RtuSim.injected(sim, fault)
+            kw = {"gap_s": 0.55} if fault == "gap" else {}    # past the 0.5 s response timeout, inside its settle
+            assert sim.control(op="inject", target="rtu", fault=fault, count=1, **kw)["ok"]
+            t_end = asyncio.get_running_loop().time() + 10
+            while RtuSim.injected(sim, fault) == before:
+                assert asyncio.get_running_loop().time() < t_end, f"{fault} never hit a frame"
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(1.0)                           # let the line settle before the next one
+            assert pc.state == "printing", (fault, pc.state, pc.message)
+        ds = pc.drive.status()
+        assert ds["failed_polls"] - failed0 + ds["rtu_retries"] >= 3, ds          # each fault seen, none hidden
+        assert ds["reconnects"] == 0 and ds["connected"], ds                     # never past the threshold
+        await wait_state(pc, ("idle", "error", "paused"), 120)
+        assert pc.state == "idle", pc.message
+        assert store.get_job(job["id"])["state"] == "completed"
+        assert pc.last_report["underruns"] == 0
+        assert_fired_exactly(sim, pc.info.first_line, pc.info.last_line, job_id=job["id"])
+    finally:
+        await pc.close()
+        store.close()
+
+
+async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(procs, tmp_path):
+    """The drive stops answering for many frames (more in a row than max_failed_polls): the job fails with a
+    reason naming the lost drive link and the RTU line's counts; the driver stops firing (a prefix, each line
+    once) and the arm comes to a standstill (the simulated drive's own status)."""
+    import asyncio
+    from driver_record import assert_fired_prefix
+    from test_printer_hil import small_job, wait_line, wait_state
+    mini, sim, store, pc = _rtu_print_rig(procs, tmp_path)
+    await pc.start()
+    try:
+        job = small_job(store, tmp_path, mini, height_mm=3.0)
+        await pc.start_job(job["id"])
+        await wait_line(pc, pc.info.first_line + mini.lines_per_rev // 2, 60)
+        assert sim.control(op="inject", target="rtu", fault="silent", count=40)["ok"]
+        await wait_state(pc, ("error", "idle", "paused"), 30)
+        assert pc.state == "error", pc.message
+        j = store.get_job(job["id"])
+        assert j["state"] == "failed", j
+        for text in (j["message"], pc.message):
+            # the watchdog's link_lost ("N failed polls ...; RTU line: counts") or, when a command hit the silence
+            # first, that command's own error ("3 attempts; on RTU: no reply ..."): both name the line and count
+            assert "drive" in text and (("failed polls" in text and "RTU line" in text)
+                                        or ("attempts; on RTU" in text)), text
+        # safe: the driver fires nothing more (its own record: a prefix, each line once) ...
+        last = assert_fired_prefix(sim, pc.info.first_line, job_id=job["id"])
+        assert last < pc.info.last_line
+        ink = sim.control(op="status")["inkjet"]
+        assert ink["state"] in ("ABORTED", "HOST_LOST", "UNDERRUN", "IDLE"), ink["state"]
+        # ... and the arm stands still (the drive's comm watchdog or the host's quick stop once the line is back)
+        t_end = asyncio.get_running_loop().time() + 20
+        while abs(sim.control(op="status")["drive"]["velocity_rps"]) > 1e-3:
+            assert asyncio.get_running_loop().time() < t_end, sim.control(op="status")["drive"]
+            await asyncio.sleep(0.1)
+        await asyncio.sleep(0.5)
+        assert assert_fired_prefix(sim, pc.info.first_line, job_id=job["id"]) == last   # nothing fired since
+    finally:
+        await pc.close()
+        store.close()

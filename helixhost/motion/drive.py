@@ -107,7 +107,9 @@ class DriveClient:
     the watchdog trips and the link (still, or again) works; ``jump_tolerance_turns`` (None = off)
     reports a ``position_jump`` when the position moves between two polls by more than the
     velocity explains; ``time_scale`` is the drive's seconds per wall second (1 for a real drive,
-    ``--time-scale`` of helixhost-sim), used only by that check.
+    ``--time-scale`` of helixhost-sim), used only by that check. On ``rtu://``: a request without a good
+    answer is settled (:mod:`.rtuline`) and a command sent again up to ``rtu_retries`` times; the status
+    poll is not (the next poll is its retry, and ``max_failed_polls`` in a row is the stated threshold).
     """
 
     def __init__(self, url: str, drive_map: "str | os.PathLike | DriveMap" = "generic-cia402",
@@ -115,7 +117,8 @@ class DriveClient:
                  max_failed_polls: int = 3, link_timeout_s: float | None = None,
                  state_timeout_s: float = 2.0, auto_reconnect: bool = True,
                  reconnect_interval_s: float = 0.25, safety_stop: bool = True,
-                 jump_tolerance_turns: float | None = 0.05, time_scale: float = 1.0):
+                 jump_tolerance_turns: float | None = 0.05, time_scale: float = 1.0, rtu_retries: int = 2,
+                 rtu_settle_s: float | None = None):
         self.url = url
         self.kind, self._opts = parse_url(url)
         self.map = DriveMap.load(drive_map)
@@ -155,6 +158,11 @@ class DriveClient:
         self._status_blocks = self.map.blocks(["statusword", "position_actual", "velocity_actual"])
         self._rtu_dirty = False            # rtu: a request failed (or the port reopened): settle before the next
         self.rtu_settles = 0
+        self.rtu_retry_limit = int(rtu_retries)   # rtu: a command/read without a good answer is sent again this often
+        self.rtu_retries = 0                      # ... and was, so many times
+        # quiet time after a failed request: long enough for a late reply, short against the drive's comm
+        # watchdog (typically 1 s: a response timeout + the settle + the next request must stay inside it)
+        self.rtu_settle_s = float(rtu_settle_s) if rtu_settle_s is not None else min(self.timeout_s, 0.1)
         self._settle_task: asyncio.Future | None = None
         self.poll_fit: dict | None = None  # rtu: the status poll's line budget (rtuline.fit_poll_hz)
 
@@ -268,20 +276,33 @@ class DriveClient:
                f"{meaning}; check {self.map.source}")
         return ModbusExceptionError(msg, code, r.name)
 
-    async def _raw_read(self, table: str, address: int, count: int, regs: list[Register]) -> list[int]:
+    async def _exchange(self, make, what: str, retries: int | None = None):
+        """One request (``make()`` -> its coroutine), settled first on rtu; on rtu a request without a good
+        answer is sent again up to ``retries`` times (default ``rtu_retries``; the status poll passes 0: the
+        next poll is its retry), each counted in ``status()["rtu_retries"]``."""
         from pymodbus.exceptions import ModbusException
+        n = (self.rtu_retry_limit if retries is None else int(retries)) if self.kind == "rtu" else 0
+        for attempt in range(n + 1):
+            await self._rtu_settle()
+            try:
+                return await asyncio.wait_for(make(), timeout=self.timeout_s + 0.5)
+            except (ModbusException, asyncio.TimeoutError, OSError, AttributeError) as e:
+                self._rtu_dirty = self.kind == "rtu"
+                if attempt < n and self._client is not None:
+                    self.rtu_retries += 1
+                    continue
+                how = (f" ({attempt + 1} attempt{'s' if attempt else ''}; on RTU: no reply, or a reply with a bad "
+                       f"CRC that was dropped)") if self.kind == "rtu" else ""
+                raise DriveCommError(f"drive {self.url}: no answer {what}{how}: {type(e).__name__}: {e}") from None
+
+    async def _raw_read(self, table: str, address: int, count: int, regs: list[Register],
+                        retries: int | None = None) -> list[int]:
         c = self._client
         if c is None:
             raise DriveCommError(f"drive {self.url}: not connected; call connect()")
         fn = c.read_holding_registers if table == "holding" else c.read_input_registers
-        await self._rtu_settle()
-        try:
-            rr = await asyncio.wait_for(fn(address, count=count, device_id=self.device_id),
-                                        timeout=self.timeout_s + 0.5)
-        except (ModbusException, asyncio.TimeoutError, OSError, AttributeError) as e:
-            self._rtu_dirty = self.kind == "rtu"
-            raise DriveCommError(f"drive {self.url}: no answer reading {regs[0].describe()}: "
-                                 f"{type(e).__name__}: {e}") from None
+        rr = await self._exchange(lambda: fn(address, count=count, device_id=self.device_id),
+                                  f"reading {regs[0].describe()}", retries)
         if rr.isError():
             raise self._exc_error("reading", regs, getattr(rr, "exception_code", 0))
         if len(rr.registers) != count:
@@ -303,7 +324,6 @@ class DriveClient:
         return self.map.from_raw(name, await self._read_reg(name))
 
     async def _write_raw(self, name: str, raw: int) -> None:
-        from pymodbus.exceptions import ModbusException
         r = self.map.registers.get(name)
         if r is None:
             raise DriveError(f"drive map {self.map.name} ({self.map.source}) has no register {name!r}")
@@ -311,17 +331,12 @@ class DriveClient:
         if c is None:
             raise DriveCommError(f"drive {self.url}: not connected; call connect()")
         words = self.map.encode(r, raw)
-        await self._rtu_settle()
-        try:
+
+        def make():
             if len(words) == 1:
-                coro = c.write_register(r.address, words[0], device_id=self.device_id)
-            else:
-                coro = c.write_registers(r.address, words, device_id=self.device_id)
-            rr = await asyncio.wait_for(coro, timeout=self.timeout_s + 0.5)
-        except (ModbusException, asyncio.TimeoutError, OSError, AttributeError) as e:
-            self._rtu_dirty = self.kind == "rtu"
-            raise DriveCommError(f"drive {self.url}: no answer writing {raw} to {r.describe()}: "
-                                 f"{type(e).__name__}: {e}") from None
+                return c.write_register(r.address, words[0], device_id=self.device_id)
+            return c.write_registers(r.address, words, device_id=self.device_id)
+        rr = await self._exchange(make, f"writing {raw} to {r.describe()}")
         if rr.isError():
             raise self._exc_error(f"writing {raw} to", [r], getattr(rr, "exception_code", 0))
 
@@ -331,7 +346,7 @@ class DriveClient:
         if (t is None or t.done()) and self._rtu_dirty and self._client is not None:
             self._rtu_dirty = False
             self.rtu_settles += 1
-            t = self._settle_task = asyncio.ensure_future(rtuline.settle(self._client, self.timeout_s))
+            t = self._settle_task = asyncio.ensure_future(rtuline.settle(self._client, self.rtu_settle_s))
         if t is not None and not t.done():
             await asyncio.shield(t)      # every request waits for it: none may go out while the line settles
 
@@ -344,7 +359,7 @@ class DriveClient:
         """One read of the status block (statusword, position, velocity) -> DriveState."""
         vals: dict[str, int] = {}
         for table, addr, count, regs in self._status_blocks:
-            words = await self._raw_read(table, addr, count, regs)
+            words = await self._raw_read(table, addr, count, regs, retries=0)
             for r in regs:
                 o = r.address - addr
                 vals[r.name] = self.map.decode(r, words[o:o + r.words])
@@ -431,8 +446,10 @@ class DriveClient:
             s = self.state
             if s is not None:
                 self.state = dataclasses.replace(s, connected=False)
+            rtu = (f"; RTU line: {self.failed_polls} failed polls, {self.rtu_retries} commands retried, "
+                   f"{self.rtu_settles} settles since connect") if self.kind == "rtu" else ""
             self._emit("link_lost", f"lost the link to the drive at {self.url}: {self._consecutive_fail} failed "
-                       f"polls, no good answer for {silent:.2f} s ({why}); the print must stop; "
+                       f"polls, no good answer for {silent:.2f} s ({why}){rtu}; the print must stop; "
                        f"{'reconnecting' if self.auto_reconnect else 'call reconnect()'}",
                        last_state=s.state if s else None, moving=bool(s and abs(s.velocity_rps) > self.map.standstill_rps))
             if self._client is not None:
@@ -707,4 +724,5 @@ class DriveClient:
                 "turns": s.turns if s else None, "velocity_rps": s.velocity_rps if s else None,
                 "statusword": s.statusword if s else None, "polls": self.polls,
                 "failed_polls": self.failed_polls, "reconnects": self.reconnects,
-                **({"rtu_settles": self.rtu_settles, "poll_fit": self.poll_fit} if self.kind == "rtu" else {})}
+                **({"rtu_settles": self.rtu_settles, "rtu_retries": self.rtu_retries, "poll_fit": self.poll_fit}
+                   if self.kind == "rtu" else {})}
