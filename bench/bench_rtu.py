@@ -84,9 +84,14 @@ async def one_baud(baud: int, seconds: float, poll_hz: float, repeats: int) -> d
         per_poll_bytes = nbytes / max(1, frames) * 3
         floor_s = per_poll_bytes * st1["char_s"] + 6 * st1["t35_s"]
         asked = await rate(url, poll_hz, seconds)
+        # what the client itself says of the line at connect (absent in trees before rtuline.fit_poll_hz)
+        c = DriveClient(url, "generic-cia402", poll_hz=poll_hz, timeout_s=0.5)
+        await c.connect()
+        fit = c.status().get("poll_fit")
+        await c.close()
         return {"baud": baud, "max_polls_per_s": statistics.median(fast), "runs": fast,
                 "wire_floor_polls_per_s": 1.0 / floor_s, "asked_hz": poll_hz, "reached_at_asked_hz": asked,
-                "fits": asked >= 0.95 * poll_hz}
+                "fits": asked >= 0.95 * poll_hz, "poll_fit": fit}
     finally:
         p.terminate()
         p.wait(10)
@@ -109,6 +114,12 @@ async def main() -> None:
         out[f"rtu_{baud}_wire_floor_polls_per_s"] = round(r["wire_floor_polls_per_s"], 1)
         out[f"rtu_{baud}_reached_hz"] = round(r["reached_at_asked_hz"], 1)
         out[f"rtu_{baud}_fits_{a.poll_hz:g}hz"] = r["fits"]
+        fit = r["poll_fit"]
+        if fit:
+            print(f"{'':>13}client's line budget: {fit['poll_ms']} ms a poll, line max {fit['line_max_hz']} Hz, "
+                  f"polls at {fit['polling_hz']:.1f} Hz ({'clamped, warned' if fit['clamped'] else 'fits'})")
+            out[f"rtu_{baud}_model_max_hz"] = fit["line_max_hz"]
+            out[f"rtu_{baud}_clamped_to_hz"] = round(fit["polling_hz"], 1) if fit["clamped"] else None
     print(json.dumps(out))
 
 

@@ -195,3 +195,33 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
     finally:
         await pc.close()
         store.close()
+
+
+async def test_a_poll_rate_the_line_cannot_carry_is_clamped_with_a_warning(procs, caplog):
+    """poll_hz 50 at 19200 baud (three requests a poll on the generic map): the client says at connect that it
+    does not fit, and polls at the rate that does; the line's own frame count says what it really sent."""
+    import asyncio
+    import logging
+    import time
+    sim = RtuSim(procs, baud=19200)
+    caplog.set_level(logging.WARNING, logger="helixhost.motion")
+    c = DriveClient(sim.url, "generic-cia402", poll_hz=50, timeout_s=0.5)
+    await c.connect()
+    try:
+        fit = c.status()["poll_fit"]
+        assert fit["clamped"] and fit["requests_per_poll"] == 3 and fit["polling_hz"] < 50, fit
+        assert any("19200 baud" in r.getMessage() and "polling at" in r.getMessage() for r in caplog.records)
+        f0, t0 = sim.control(op="status")["rtu"]["frames"]["to_drive"], time.monotonic()
+        await asyncio.sleep(3.0)
+        f1, t1 = sim.control(op="status")["rtu"]["frames"]["to_drive"], time.monotonic()
+        polls_per_s = (f1 - f0) / 3 / (t1 - t0)
+        assert polls_per_s <= fit["polling_hz"] * 1.1, (polls_per_s, fit)     # the clamp holds on the wire
+        assert c.poll_hz == 50                                                # the setting itself is kept
+    finally:
+        await c.close()
+    c = DriveClient(sim.url, "generic-cia402", poll_hz=10, timeout_s=0.5)
+    await c.connect()
+    try:
+        assert c.status()["poll_fit"]["clamped"] is False
+    finally:
+        await c.close()

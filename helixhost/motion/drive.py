@@ -222,9 +222,32 @@ class DriveClient:
         self.connected = True
         self._last_good = time.monotonic()
         self._consecutive_fail = 0
+        self._fit_poll()
         await self._poll_once()
         if self._poll_task is None or self._poll_task.done():
             self._poll_task = asyncio.create_task(self._poll_loop(), name="drive-poll")
+
+    def _fit_poll(self) -> None:
+        """rtu: does ``poll_hz`` fit the line at its baud rate (:func:`rtuline.fit_poll_hz`)? If not, say so
+        (log + ``status()["poll_fit"]``) and poll at the rate that fits (``poll_hz`` itself is left as set)."""
+        if self.kind != "rtu":
+            return
+        hz, b, msg = rtuline.fit_poll_hz(self.poll_hz, self._status_blocks, self._opts, self.url)
+        self._poll_cap = None if msg is None else hz
+        self.poll_fit = {"requested_hz": self.poll_hz, "polling_hz": hz, "line_max_hz": round(b["max_hz"], 1),
+                         "fits_hz": round(b["fits_hz"], 1), "requests_per_poll": b["requests"],
+                         "poll_ms": round(b["seconds"] * 1e3, 2), "clamped": msg is not None, "message": msg}
+        if msg is not None:
+            log.warning(msg)
+
+    _poll_cap: float | None = None
+
+    def _poll_period(self) -> float:
+        """Seconds between polls: ``poll_hz`` (re-read each poll), no faster than the line allows on rtu."""
+        hz = self.poll_hz
+        if self._poll_cap is not None and (not hz or hz > self._poll_cap):
+            hz = self._poll_cap
+        return 1.0 / hz if hz else 0.0
 
     async def reconnect(self) -> None:
         """Re-open a dropped link now and report it (``reconnected`` event)."""
@@ -420,7 +443,7 @@ class DriveClient:
         period = 1.0 / self.poll_hz if self.poll_hz else 0.0
         nxt = loop.time()
         while not self._closing:
-            period = 1.0 / self.poll_hz if self.poll_hz else 0.0     # poll_hz may change (slower while idle)
+            period = self._poll_period()     # poll_hz may change (slower while idle); the line's cap on rtu
             if self.connected:
                 try:
                     await self._poll_once()

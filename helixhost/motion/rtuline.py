@@ -24,7 +24,8 @@ log = logging.getLogger("helixhost.motion")
 READ_REQUEST_BYTES = 8            # id, function, start (2), count (2), CRC (2)
 READ_REPLY_OVERHEAD = 5           # id, function, byte count, CRC (2)
 TURNAROUND_S = 0.001              # the drive's answer latency assumed per transaction (a typical servo: <1 ms)
-HEADROOM = 0.9                    # use at most this share of the line for status polls (commands need room)
+HEADROOM = 0.8                    # use at most this share of the line for status polls: commands need room, and
+                                  # the poll loop's own jitter (bench/bench_rtu.py reached 42.5 Hz asking 50 of 59.5)
 
 
 def char_time_s(baudrate: int, bytesize: int = 8, parity: str = "N", stopbits: int = 1) -> float:
@@ -56,12 +57,11 @@ def fit_poll_hz(poll_hz: float, blocks, opts: dict, url: str = "") -> tuple[floa
                     str(opts.get("parity", "N")), int(opts.get("stopbits", 1)))
     fits = HEADROOM * b["max_hz"]
     b["fits_hz"] = fits
-    if poll_hz and poll_hz <= fits:
-        return poll_hz, b, None
-    want = "as fast as possible (poll_hz 0)" if not poll_hz else f"{poll_hz:g} Hz"
+    if not poll_hz or poll_hz <= fits:
+        return poll_hz, b, None          # fits; 0 = as fast as the line answers, asked for (benchmarks)
     msg = (f"drive {url}: the status poll ({b['requests']} request(s), {b['chars']} characters, "
            f"{b['seconds'] * 1e3:.1f} ms a poll at {int(opts.get('baudrate', 19200))} baud with 3.5-character "
-           f"gaps) fits {b['max_hz']:.1f} polls/s on this line; configured {want}: polling at {fits:.1f} Hz "
+           f"gaps) fits {b['max_hz']:.1f} polls/s on this line; configured {poll_hz:g} Hz: polling at {fits:.1f} Hz "
            f"({HEADROOM:.0%} of the line). Raise the drive's baud rate, or put statusword, position and velocity "
            f"in adjacent registers (one read), or lower drive.poll_hz")
     return fits, b, msg

@@ -45,7 +45,8 @@ def status_of(self) -> dict:
                  "underruns": int(ls.get("underruns", 0) or 0), "driver_state": ls.get("state")},
         "drive": {"state": st.state if st is not None else None, "fault": bool(st.fault) if st else False,
                   "connected": bool(self.drive is not None and self.drive.connected),
-                  "turns": round(turns, 6)},
+                  "turns": round(turns, 6),
+                  "poll_fit": getattr(self.drive, "poll_fit", None)},     # rtu: does poll_hz fit the line
         "progress": round(progress, 5), "time_left_s": time_left,
         "loop_lag_ms": self._lag.snapshot(), "message": self.message,
         "codec": self.codec, "tile": dict(self.tile_status),
