@@ -53,6 +53,10 @@ print:
   speed_margin: 0.8        # print at this fraction of the speed the host can sustain (0 .. 1]
   record_dir:              # if set, write every sent revolution as a PNG here (relative to data_dir)
   auto_resume: true        # after a crash or power loss, resume an interrupted print when it is safe
+  auto_resume_after_s: 5   # a print paused by a link loss (or an underrun) resumes by itself once the
+  #                        # link has been healthy this many seconds without a break (0 = off; 0 .. 3600)
+  auto_resume_max: 3       # at most this many automatic resumes per job, each one in the job's history;
+  #                        # after that a loss waits for the operator (0 = off; 0 .. 100)
   codec: auto              # line data on the link: auto = 2 when the driver supports it, else 1;
   #                        # 1 = drop levels (works with every driver, up to ~67 % of a 3 Mbaud link);
   #                        # 2 = coverage runs on the driver's drop tile (protocol 1.1, < 1.1 % of the

@@ -58,6 +58,11 @@ def test_overrides_and_env(tmp_path, monkeypatch):
     ({"server": {"cors_origins": ["example.com"]}}, "server.cors_origins[0]"),
     ({"server": {"api_key": "short"}}, "server.api_key"),
     ({"print": {"auto_resume": "yes"}}, "print.auto_resume"),
+    ({"print": {"auto_resume_after_s": -1}}, "print.auto_resume_after_s"),
+    ({"print": {"auto_resume_after_s": 7200}}, "print.auto_resume_after_s"),
+    ({"print": {"auto_resume_max": 101}}, "print.auto_resume_max"),
+    ({"print": {"auto_resume_max": 1.5}}, "print.auto_resume_max"),
+    ({"print": {"auto_resume_maxx": 1}}, "auto_resume_maxx"),
     ({"print": {"codec": 3}}, "print.codec"),
     ({"print": {"codec": "tile"}}, "print.codec"),
 ])
@@ -149,3 +154,10 @@ def test_systemd_unit():
         bad = [l for l in (r.stdout + r.stderr).splitlines()
                if "helixhost.service" in l and ("Unknown" in l or "Invalid" in l or "Failed to parse" in l)]
         assert not bad, bad
+
+
+def test_auto_resume_settings_defaults_and_off(tmp_path):
+    pr = Settings.load().print                                          # the shipped file
+    assert (pr.auto_resume_after_s, pr.auto_resume_max) == (5.0, 3)
+    pr = Settings.load(write(tmp_path, {"print": {"auto_resume_after_s": 0, "auto_resume_max": 0}})).print
+    assert (pr.auto_resume_after_s, pr.auto_resume_max) == (0.0, 0)

@@ -105,6 +105,8 @@ class PrintSettings:
     speed_margin: float = 0.8
     record_dir: Path | None = None
     auto_resume: bool = True
+    auto_resume_after_s: float = 5.0    # a job paused by a link loss resumes once the link was healthy this long (0: off)
+    auto_resume_max: int = 3            # at most this many automatic resumes per job (0: off)
     codec: str | int = "auto"           # "auto", 1 (drop levels) or 2 (coverage runs on the driver's tile)
 
 
@@ -219,6 +221,8 @@ class Settings:
             speed_margin=pr.getfloat("speed_margin", 0.8, above=0.0, maxval=1.0),
             record_dir=path_of(pr, "record_dir", None, data_dir),
             auto_resume=pr.getbool("auto_resume", True),
+            auto_resume_after_s=pr.getfloat("auto_resume_after_s", 5.0, minval=0.0, maxval=3600.0),
+            auto_resume_max=pr.getint("auto_resume_max", 3, minval=0, maxval=100),
             codec=_codec(pr, "codec", "auto"))
 
         top.check_unused()

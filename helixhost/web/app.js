@@ -395,6 +395,14 @@
     const msg = st.message ? String(st.message) : '';
     $('status-message').hidden = !msg;
     setText('status-message', msg);
+    // self-healing: a job paused by a link loss resumes by itself (status.auto_resume, helixhost/host/printing/heal.py)
+    const ar = st.auto_resume || {};
+    let arText = '';
+    if (ar.pending) arText = `Automatic resume: ${ar.link_healthy ? `in ${fmt(ar.resume_in_s, 1, ' s')}` : 'waiting for the link'}` +
+      ` (${num(ar.used) === null ? 0 : ar.used} of ${ar.max} used for this job)`;
+    else if (num(ar.used) && st.job_id !== null && st.job_id !== undefined) arText = `Automatic resumes of this job: ${ar.used} of ${ar.max}` + (ar.message ? ` — ${ar.message}` : '');
+    $('auto-resume').hidden = !arText;
+    setText('auto-resume', arText);
 
     // errors go to the banner, in the daemon's words (which say what to do)
     let problem = '';

@@ -51,6 +51,8 @@ class PrintConfig:
     record_dir: str | None
     auto_resume: bool
     codec: str | int                 # auto: 2 when the driver reports it, else 1
+    auto_resume_after_s: float = 5.0     # self-healing (:mod:`.heal`): link healthy this long, then resume
+    auto_resume_max: int = 3             # at most this many automatic resumes per job
 
 
 def read_settings(settings) -> PrintConfig:
@@ -61,7 +63,8 @@ def read_settings(settings) -> PrintConfig:
                        workers=pr.workers, sync_tolerance_lines=pr.sync_tolerance_lines,
                        prefill_lines=pr.prefill_lines, accel_rps2=pr.accel_rps2, speed_margin=pr.speed_margin,
                        record_dir=os.fspath(pr.record_dir) if pr.record_dir else None,
-                       auto_resume=pr.auto_resume, codec=pr.codec)
+                       auto_resume=pr.auto_resume, codec=pr.codec,
+                       auto_resume_after_s=pr.auto_resume_after_s, auto_resume_max=pr.auto_resume_max)
 
 
 # ------------------------------------------------------------------------------------------ helpers
@@ -143,6 +146,7 @@ class StopPrint(Exception):
     """Internal to the print controller: the current segment must stop (reason in args[0], job state in
     .state: "paused" for a recoverable interruption, "aborted", or "failed")."""
 
-    def __init__(self, reason: str, state: str = "failed"):
+    def __init__(self, reason: str, state: str = "failed", cause: str | None = None):
         super().__init__(reason)
         self.state = state
+        self.cause = cause               # what interrupted a pause (heal.RESUMABLE_CAUSES may resume by itself)

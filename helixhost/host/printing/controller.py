@@ -49,6 +49,7 @@ from .. import exclusion
 from .keeper import ConnectionKeeper
 from .base import (ACTIVE_JOB_STATES, LoopLag, PrintConfig, PrintError, StopPrint as _Stop, as_dict as _as_dict,
                    block_range, read_settings, wire_job_id)
+from .heal import AutoResumer
 from .governor import RateMeter, SpeedGovernor, production_rate
 from .pictures import LivePictures
 from .segment import Segment
@@ -119,6 +120,7 @@ class PrintController:
         self.codec: int | None = None    # codec of the job in hand (1 drop levels, 2 coverage runs on the tile)
         self.tiles = TileManager(self.machine, self.cfg.baudrate, self._publish, self._set_state,
                                  lambda: self.state, lambda: self._stop_reason)
+        self.healer = AutoResumer(self)  # a job paused by a link loss resumes by itself (.heal)
 
     @property
     def tile_status(self) -> dict:
@@ -227,6 +229,7 @@ class PrintController:
         """Stop what runs (a print in progress is paused where possible) and disconnect."""
         if getattr(self, "keeper", None) is not None:
             await self.keeper.stop()
+        await self.healer.stop()
         if self._task is not None and not self._task.done():
             self._task.cancel()
             try:
@@ -266,7 +269,7 @@ class PrintController:
             return
         if kind in self.LINK_PAUSE_EVENTS:
             self._fault("inkjet", msg)
-            self._request_stop(_Stop(f"inkjet driver: {msg}", state="paused"))
+            self._request_stop(_Stop(f"inkjet driver: {msg}", state="paused", cause=kind))
         elif kind in self.LINK_FAIL_EVENTS:
             self._fault("inkjet", msg)
             self._request_stop(_Stop(f"inkjet driver: {msg}"))
@@ -504,6 +507,10 @@ class PrintController:
                         ready.set_result(None)
                 else:
                     result, value = await self._segment(start_line, new_job, ready)
+                if result == "paused" and ready is not None and not ready.done():
+                    ready.set_result(None)     # paused again before streaming: the resume() waiting returns
+                if result == "paused" and self._stop_reason is not None and self._stop_reason.state == "paused":
+                    self._stop_reason = None   # a second interruption reported while pausing for the first one
                 ready, new_job = None, False
                 if result == "done":
                     break
@@ -777,7 +784,7 @@ class PrintController:
             status_age = seg.status_age(ls.get("uptime_ms"), now)
             if status_age > self.DRIVER_QUIET_S and seg.stop_line is None:
                 raise _Stop(f"the inkjet driver has sent no report for {status_age:.2f} s (link down?)",
-                            state="paused")
+                            state="paused", cause="quiet")
             last = ls.get("last_fired")
             last = int(last) if isinstance(last, (int, np.integer)) and last >= seg.start_line - 1 else \
                 seg.start_line - 1
@@ -879,6 +886,7 @@ class PrintController:
             log.warning("driver abort after %s failed: %s", stop, e)
         self._pause_req = self._pause_req or asyncio.get_running_loop().create_future()
         seg.pause_reason = str(stop)
+        seg.pause_cause = stop.cause
         return await self._finish_pause(seg)
 
     async def _finish_pause(self, seg: Segment):
@@ -897,6 +905,7 @@ class PrintController:
         self._journal(last, force=True)
         why = seg.pause_reason
         msg = f"paused after line {last}" + (f": {why}; resume when the cause is fixed" if why else "")
+        msg += self.healer.paused(seg.pause_cause, last)
         self._job_state("paused", msg, last_line=last, progress=self._progress_of(last))
         fut, self._pause_req = self._pause_req, None
         self._set_state("paused", msg)

@@ -51,6 +51,7 @@ def status_of(self) -> dict:
         "codec": self.codec, "tile": dict(self.tile_status),
         "parts": parts_of(self),
         "connection": self.keeper.status() if getattr(self, "keeper", None) is not None else None,
+        "auto_resume": self.healer.status() if getattr(self, "healer", None) is not None else None,
     }
 
 

@@ -1,0 +1,107 @@
+"""Hardware in the loop: self-healing where it is safe (helixhost/host/printing/heal.py).
+
+A print paused by a transient inkjet link loss (the simulator drops the TCP link and stays mute for 1.5 s) resumes by itself once
+the link has been healthy for ``print.auto_resume_after_s``, at most ``print.auto_resume_max`` times per
+job; every line fires exactly once by the simulated driver's own record, and each automatic resume is in
+the job's history in the store."""
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+
+from driver_record import assert_fired_exactly, assert_fired_prefix
+from test_printer_hil import Rig, mini, small_job, wait_line, wait_state  # noqa: F401  (mini: fixture)
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def auto_events(store, job_id) -> list:
+    return [e for e in reversed(store.events(job_id, limit=1000)) if e["kind"] == "auto_resume"]
+
+
+async def wait_paused_by_link(pc, timeout=30.0):
+    await wait_state(pc, ("paused", "error", "idle"), timeout)
+    assert pc.state == "paused", f"{pc.state}: {pc.message}"
+    return pc.message
+
+
+async def test_paused_by_a_link_loss_resumes_by_itself_once(procs, tmp_path, mini):
+    async with Rig(procs, tmp_path, mini, time_scale=5.0, auto_resume_after_s=1.0, auto_resume_max=3) as r:
+        job = small_job(r.store, tmp_path, mini, height_mm=3.0)
+        q = r.pc.subscribe()
+        await r.pc.start_job(job["id"])
+        await wait_line(r.pc, r.pc.info.first_line + mini.lines_per_rev)
+        # the cable pulled: the TCP link dropped, and nothing heard from the driver for 1.5 s
+        r.sim.control(op="inject", target="inkjet", fault="drop_link", duration_s=2.0)
+        r.sim.control(op="inject", target="inkjet", fault="mute", duration_s=1.5)
+        msg = await wait_paused_by_link(r.pc)
+        assert "resumes by itself once the link has been healthy for 1 s (automatic resume 1 of 3)" in msg, msg
+        st = r.pc.status()["auto_resume"]
+        assert st["pending"] is True and st["enabled"] is True and st["max"] == 3 and st["used"] == 0, st
+        paused_at = time.monotonic()
+        # no operator: it must print to the end by itself
+        await wait_state(r.pc, ("idle", "error"), 90)
+        assert r.pc.state == "idle", r.pc.message
+        assert r.store.get_job(job["id"])["state"] == "completed"
+        # not before the link was healthy for the set time
+        ev = auto_events(r.store, job["id"])
+        assert len(ev) >= 1, r.store.events(job["id"])
+        assert ev[0]["message"].startswith("resumed automatically after line ") and "1 of 3" in ev[0]["message"], ev
+        healthy_s = float(ev[0]["message"].rsplit("healthy for ", 1)[1].split(" s")[0])
+        assert healthy_s >= 1.0 and time.monotonic() - paused_at >= 1.0
+        # more than one only if the loaded machine paused it again for a resumable cause (each one counted)
+        pauses = [e for e in r.store.events(job["id"], limit=1000) if e["kind"] == "fault"]
+        assert len(ev) <= len(pauses), (ev, pauses)
+        events = []
+        while not q.empty():
+            events.append(q.get_nowait())
+        assert any(e["type"] == "auto_resume" and e.get("state") == "resumed" for e in events)
+        # the driver's own record: every line exactly once, none twice
+        assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
+        eq = r.identical()
+        assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
+
+
+async def test_after_k_automatic_resumes_the_next_loss_waits_for_the_operator(procs, tmp_path, mini):
+    async with Rig(procs, tmp_path, mini, time_scale=3.0, auto_resume_after_s=0.5, auto_resume_max=1) as r:
+        job = small_job(r.store, tmp_path, mini, height_mm=4.0)
+        await r.pc.start_job(job["id"])
+        L = mini.lines_per_rev
+        await wait_line(r.pc, r.pc.info.first_line + L // 2)
+        r.sim.control(op="inject", target="inkjet", fault="drop_link", duration_s=1.0)
+        r.sim.control(op="inject", target="inkjet", fault="mute", duration_s=1.5)
+        msg = await wait_paused_by_link(r.pc)
+        assert "automatic resume 1 of 1" in msg, msg
+        # it resumes by itself (1 of 1) ...
+        await wait_state(r.pc, ("printing", "error", "idle"), 30)
+        assert r.pc.state == "printing", r.pc.message
+        assert len(auto_events(r.store, job["id"])) == 1
+        here = r.pc.status()["last_fired"]
+        await wait_line(r.pc, here + L // 4)
+        # ... and the next loss waits for the operator, saying why
+        r.sim.control(op="inject", target="inkjet", fault="drop_link", duration_s=1.0)
+        r.sim.control(op="inject", target="inkjet", fault="mute", duration_s=1.5)
+        msg = await wait_paused_by_link(r.pc)
+        assert "not resuming by itself: this job already resumed automatically 1 times" in msg, msg
+        assert "print.auto_resume_max 1" in msg and "the operator decides" in msg, msg
+        assert r.store.get_job(job["id"])["message"] == msg
+        st = r.pc.status()["auto_resume"]
+        assert st["pending"] is False and st["used"] == 1, st
+        await asyncio.sleep(3.0)                 # far longer than auto_resume_after_s: still waiting
+        assert r.pc.state == "paused", r.pc.message
+        assert len(auto_events(r.store, job["id"])) == 1
+        last = assert_fired_prefix(r.sim, r.pc.info.first_line, job_id=job["id"])
+        assert last < r.pc.info.last_line
+        # the operator resumes: the print completes, every line once
+        await r.pc.resume()
+        while True:
+            await wait_state(r.pc, ("idle", "error", "paused"), 90)
+            if r.pc.state != "paused":
+                break
+            assert "not resuming by itself" in r.pc.message, r.pc.message   # a loaded machine's underrun
+            await r.pc.resume()
+        assert r.pc.state == "idle", r.pc.message
+        assert len(auto_events(r.store, job["id"])) == 1
+        assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
