@@ -5,6 +5,8 @@ Requests (one JSON object per line; each gets exactly one JSON line back):
 - ``{"op": "status"}`` -> ``{"ok": true, "drive": {...}, "inkjet": {...} | null}``
 - ``{"op": "inject", "target": "drive" | "inkjet", "fault": NAME, ...params}`` -> ``{"ok": true, "result": {...}}``
 - ``{"op": "clear"}`` -> undo injected link/encoder faults on both devices
+- ``{"op": "reboot", "notice": true}`` -> the inkjet driver board resets: buffer, tile and job lost, a new
+  boot id (``{"ok": true, "result": {"boot_id": ..., "previous_boot_id": ..., "reboots": N}}``)
 - ``{"op": "shutdown"}`` -> ``{"ok": true}``, then the simulator stops
 
 A bad request gets ``{"ok": false, "error": "..."}`` and never stops the simulator.
@@ -121,9 +123,13 @@ class ControlServer:
                     if inspect.isawaitable(r):
                         await r
                 return {"ok": True}, False
+            if op == "reboot":                 # the inkjet driver board resets (PROTOCOL.md 3, Reboot)
+                if self.inkjet is None or not hasattr(self.inkjet, "reboot"):
+                    return {"ok": False, "error": "no inkjet driver in this simulator to reboot"}, False
+                return {"ok": True, "result": self.inkjet.reboot(notice=bool(req.get("notice", True)))}, False
             if op == "shutdown":
                 return {"ok": True}, True
-            return {"ok": False, "error": f"unknown op {op!r}; known: status, inject, clear, shutdown"}, False
+            return {"ok": False, "error": f"unknown op {op!r}; known: status, inject, clear, reboot, shutdown"}, False
         except (ValueError, TypeError, KeyError) as e:
             return {"ok": False, "error": f"{op}: {e}"}, False
         except Exception as e:  # the sim must survive any request

@@ -262,6 +262,11 @@ class InkjetSim:
         self._rec_twice = 0                # of them, lines fired again in this job
         self.pngs_written = []
         self._png_tasks = set()
+        # reboots (``reboot()``): a new boot id each power-up; the record says which boot fired what
+        self.boot_id = random.getrandbits(32)
+        self.reboots = 0
+        self._boot_sections: list[dict] = []     # one per reboot: the boot that ended, what it fired of the job
+        self._boot_firings0 = 0                  # _rec_firings when this boot began
 
     # ------------------------------------------------------------------ transports
     async def serve_tcp(self, host: str = "127.0.0.1", port: int = 0) -> int:
@@ -376,6 +381,44 @@ class InkjetSim:
     def clear(self) -> None:
         self._corrupt = {"rx": 0, "tx": 0}
         self._stall_until = self._mute_until = self._pty_drop_until = 0.0
+
+    def reboot(self, notice: bool = True) -> dict:
+        """The board resets (PROTOCOL.md 3, Reboot): with ``notice`` it first sends one STATUS (its last word
+        on what it fired, as a watchdog or brown-out handler does), then loses its line buffer, its tile and
+        its job, counts uptime and sequence numbers from 0 again and takes a new boot id; a TCP host
+        connection is closed (a USB board re-enumerates). The record (the simulator's witness, not the
+        board's memory) goes on, a section per boot: ``status()["record"]["boots"]``."""
+        if notice:
+            self._send(self._status_msg())
+        self._finish_record()
+        old, fired = self.boot_id, self._rec_firings - self._boot_firings0
+        self._boot_sections.append({"key": self._rec_key, "boot_id": old, "firings": int(fired),
+                                    "last_fired": None if self.last_fired == P.NO_LINE else int(self.last_fired)})
+        self._boot_firings0 = self._rec_firings
+        self.boot_id = random.getrandbits(32)
+        while self.boot_id == old:
+            self.boot_id = random.getrandbits(32)
+        self.reboots += 1
+        self.job = None
+        self.state = P.State.IDLE
+        self.faults = 0
+        self.next_line = self.buffered_end = self.stop_line = self.last_fired = P.NO_LINE
+        self._segs.clear()
+        self._buf_lines = self._buf_bytes = 0
+        self.tile = self.tile_info = self._tile_load = None
+        self._expected = 0
+        self._discard_before = None
+        self._nak = False
+        self._t_boot = time.monotonic()
+        self.underruns = self.lines_fired = 0
+        self._last_host_wall = None
+        self._host_max_payload = P.MAX_PAYLOAD
+        self._rx.clear()
+        self._dec = P.FrameDecoder(max_payload=self._dec_max)
+        if isinstance(self._conn, _TcpConn):
+            self._conn.close()
+        log.warning("inkjet driver rebooted: boot id %#010x -> %#010x (buffer, tile and job lost)", old, self.boot_id)
+        return {"rebooted": True, "boot_id": self.boot_id, "previous_boot_id": old, "reboots": self.reboots}
 
     # ------------------------------------------------------------------ main loop
     async def _run(self):
@@ -908,7 +951,8 @@ class InkjetSim:
                   expected_seq=self._expected, pngs_written=len(self.pngs_written),
                   pngs_pending=len(self._png_tasks) + len(self._rev_parts),
                   lines_fired_twice=self.lines_fired_twice, record=self.record_summary(),
-                  tile=self._tile_status().as_dict(), version=f"{self.version[0]}.{self.version[1]}")
+                  tile=self._tile_status().as_dict(), version=f"{self.version[0]}.{self.version[1]}",
+                  boot_id=self.boot_id, reboots=self.reboots)
         return st
 
     def record_summary(self, max_ranges: int = 64) -> dict:
@@ -919,7 +963,11 @@ class InkjetSim:
                 "codec": int(job.codec) if job is not None else None,
                 "lines": int(sum(b - a + 1 for a, b in R)), "firings": int(self._rec_firings),
                 "fired_twice": int(self._rec_twice), "ranges": [[int(a), int(b)] for a, b in R[:max_ranges]],
-                "ranges_count": len(R)}
+                "ranges_count": len(R), "boot_id": self.boot_id,
+                "boots": [{k: v for k, v in b.items() if k != "key"} for b in self._boot_sections
+                          if b["key"] == self._rec_key and self._rec_key is not None]
+                + [{"boot_id": self.boot_id, "firings": int(self._rec_firings - self._boot_firings0),
+                    "last_fired": None if self.last_fired == P.NO_LINE else int(self.last_fired)}]}
 
     def _write_status_file(self) -> None:
         if self.record_dir is None:

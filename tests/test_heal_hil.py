@@ -105,3 +105,32 @@ async def test_after_k_automatic_resumes_the_next_loss_waits_for_the_operator(pr
         assert r.pc.state == "idle", r.pc.message
         assert len(auto_events(r.store, job["id"])) == 1
         assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
+
+
+async def test_driver_reboot_mid_print_reuploads_the_tile_and_resumes_exactly_once(procs, tmp_path, mini):
+    async with Rig(procs, tmp_path, mini, time_scale=5.0, auto_resume_after_s=0.5, auto_resume_max=3) as r:
+        job = small_job(r.store, tmp_path, mini, height_mm=3.0)
+        await r.pc.start_job(job["id"])
+        assert r.pc.codec == 2 and r.pc.status()["tile"]["uploads"] == 1
+        await wait_line(r.pc, r.pc.info.first_line + mini.lines_per_rev)
+        boot0 = r.sim.control(op="status")["inkjet"]["boot_id"]
+        res = r.sim.control(op="reboot")["result"]
+        assert res["previous_boot_id"] == boot0 and res["boot_id"] != boot0
+        # the host pauses, sees the reboot, re-uploads the tile and resumes by itself at last fired + 1
+        await wait_state(r.pc, ("idle", "error"), 120)
+        assert r.pc.state == "idle", r.pc.message
+        assert r.store.get_job(job["id"])["state"] == "completed"
+        kinds = [e["kind"] for e in reversed(r.store.events(job["id"], limit=1000))]
+        assert "driver_reboot" in kinds and "auto_resume" in kinds, kinds
+        reb = [e["message"] for e in r.store.events(job["id"], limit=1000) if e["kind"] == "driver_reboot"]
+        assert any("the tile is uploaded again" in m for m in reb), reb
+        assert r.pc.status()["tile"]["uploads"] == 2, r.pc.status()["tile"]
+        # the driver's records before and after the reboot together: every line once, none twice
+        st = assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
+        boots = st["record"]["boots"]
+        assert [b["boot_id"] for b in boots] == [boot0, res["boot_id"]], boots
+        assert all(b["firings"] > 0 for b in boots), boots
+        assert sum(b["firings"] for b in boots) == r.pc.info.total_lines, boots
+        assert st["reboots"] == 1
+        eq = r.identical()
+        assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"

@@ -175,6 +175,13 @@ class InkjetLink:
         self._tick_task = self._loop.create_task(self._ticker(), name="inkjet-link-tick")
         return self.info
 
+    async def hello(self, timeout_s: float = 5.0) -> dict:
+        """Shake hands again on the open link (after a driver reboot, PROTOCOL.md 3: its limits, next_seq and
+        TILE_STATUS afresh); returns the driver's info. Nothing may be in flight (a desync cleared it)."""
+        self._check_open()
+        await self._handshake(timeout_s)
+        return self.info
+
     async def configure(self, job_id: int, nozzles: int, bits_per_pixel: int, lines_per_rev: int,
                         start_line: int, end_line: int, codec: int = P.CODEC_DRLE, tile_id: int | None = None) -> None:
         """Configure a job (absolute lines start_line..end_line inclusive); flushes the driver's buffer.

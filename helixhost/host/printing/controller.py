@@ -265,11 +265,14 @@ class PrintController:
         kind = str(ev.get("type", ""))
         msg = str(ev.get("message", kind))
         self._publish("link", event=kind, message=msg)
+        self.healer.on_link_event(kind)      # keeps the driver's last report of the job (a reboot loses it)
         if self.state not in ("printing", "pausing", "starting"):
             return
         if kind in self.LINK_PAUSE_EVENTS:
             self._fault("inkjet", msg)
             self._request_stop(_Stop(f"inkjet driver: {msg}", state="paused", cause=kind))
+        elif kind in self.LINK_FAIL_EVENTS and kind == "driver_error" and self.healer.reboot_seen:
+            self._publish("warning", source="inkjet", message=f"after the driver's reboot: {msg}")   # a consequence
         elif kind in self.LINK_FAIL_EVENTS:
             self._fault("inkjet", msg)
             self._request_stop(_Stop(f"inkjet driver: {msg}"))
@@ -533,6 +536,7 @@ class PrintController:
                 fresh = self._read_last_fired()
                 if fresh is not None and ls.get("job_id") == wire_job_id(self.job_id) and fresh > value:
                     value = fresh
+                value = await self.healer.before_resume(value)     # a rebooted driver: hello, position check
                 start_line = value + 1
                 if start_line > self.info.last_line:
                     break
@@ -691,6 +695,7 @@ class PrintController:
         except _Stop as stop:
             if stop.state != "paused":
                 raise
+            sender.cancel()                  # nothing more for a driver that is gone or rebooted
             return await self._interrupted(seg, stop)
         except Exception as e:
             lf = self._read_last_fired()
@@ -899,7 +904,7 @@ class PrintController:
                 break
             prev = v
             await asyncio.sleep(0.1)
-        last = self._read_last_fired()
+        last = self.healer.last_fired(self._read_last_fired())     # a rebooted driver: its last report before
         if last is None or last < seg.start_line - 1:
             last = seg.start_line - 1
         self._journal(last, force=True)

@@ -25,17 +25,24 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 
-from .base import PrintError, as_dict, wire_job_id
+from .base import PrintError, StopPrint, as_dict, wire_job_id
 
 log = logging.getLogger("helixhost.printer")
 
 #: StopPrint causes after which a job may resume by itself (link events by their type, "quiet": the
 #: controller heard no driver report, "underrun": the driver's buffer ran dry)
-RESUMABLE_CAUSES = ("host_lost", "driver_lost", "quiet", "underrun")
+RESUMABLE_CAUSES = ("host_lost", "driver_lost", "quiet", "underrun", "desync")
 #: the store's event kind of an automatic resume (the per-job count is read back from these)
 EVENT_KIND = "auto_resume"
+#: the store's event kind of a driver reboot seen while a job was in hand
+REBOOT_KIND = "driver_reboot"
+#: link events at which the driver's latest report is kept as the witness of what it fired (the report
+#: before a loss or a reboot: a rebooted driver reports nothing of the job any more)
+WITNESS_EVENTS = ("port_error", "driver_lost", "host_lost", "desync", "underrun", "reconnected")
+UPTIME_WRAP_MARGIN_MS = 60_000
 
 
 class AutoResumer:
@@ -55,6 +62,11 @@ class AutoResumer:
         self.resumes = 0                             # automatic resumes done by this daemon (all jobs)
         self._uptime = None
         self._t_uptime: float | None = None
+        # driver reboot (PROTOCOL.md 3, Reboot): the last report of the job in hand before a loss, and whether
+        # the driver was seen to reboot since
+        self.witness: dict | None = None            # {"job_id", "last_fired", "uptime_ms", "t"}
+        self.reboot_seen: str | None = None          # how the reboot was seen (None: not seen)
+        self.reboots_seen = 0
 
     @property
     def enabled(self) -> bool:
@@ -139,6 +151,112 @@ class AutoResumer:
             self._cache = (job_id, n, now)
         return n
 
+    # ---------------------------------------------------------------- driver reboot
+    def on_link_event(self, kind: str) -> None:
+        """Every inkjet link event (the controller's listener; never per line). Keeps the driver's report of
+        the job in hand as the witness, before a rebooted driver's first report replaces it."""
+        ctl = self.ctl
+        if ctl.job_id is None or ctl.link is None:
+            return
+        ls = as_dict(ctl.link.status)
+        wid = wire_job_id(ctl.job_id)
+        if kind == "desync":
+            self._saw_reboot("the driver's sequence numbers restarted (desync)")
+        if kind in WITNESS_EVENTS and ls.get("job_id") == wid:
+            lf = ls.get("last_fired")
+            w = self.witness
+            if isinstance(lf, int) and lf >= 0 and (w is None or w["job_id"] != wid or lf >= w["last_fired"]):
+                self.witness = {"job_id": wid, "last_fired": int(lf), "uptime_ms": ls.get("uptime_ms"),
+                                "t": time.monotonic()}
+
+    def _saw_reboot(self, how: str) -> None:
+        if self.reboot_seen is None:
+            self.reboot_seen = how
+            self.reboots_seen += 1
+            log.warning("inkjet driver rebooted while job %s was in hand: %s", self.ctl.job_id, how)
+
+    def driver_rebooted(self) -> str | None:
+        """How the driver was seen to reboot since the job's last report (None: it did not): the desync event,
+        its uptime lower than the witness's, or it reports no job (job 0, nothing fired) while the job's lines
+        fired."""
+        ctl = self.ctl
+        if ctl.job_id is None or ctl.link is None:
+            return self.reboot_seen
+        ls = as_dict(ctl.link.status)
+        w = self.witness
+        up = ls.get("uptime_ms")
+        if w is not None and isinstance(up, int) and isinstance(w.get("uptime_ms"), int) and \
+                up < w["uptime_ms"] < 2 ** 32 - UPTIME_WRAP_MARGIN_MS:
+            self._saw_reboot(f"its uptime went back from {w['uptime_ms']} ms to {up} ms")
+        elif ls and ls.get("job_id") in (0, None) and (w is not None or ctl.store.journal_read(ctl.job_id) is not None):
+            self._saw_reboot("it reports no job any more (job 0) though lines of this job fired")
+        return self.reboot_seen
+
+    def last_fired(self, reported: int | None) -> int | None:
+        """What fired of the job in hand: the driver's report while it holds the job, else (it rebooted) the
+        last report before the reboot (the witness), never less than the journal."""
+        ctl = self.ctl
+        if ctl.job_id is None:
+            return reported
+        wid = wire_job_id(ctl.job_id)
+        held = as_dict(ctl.link.status).get("job_id") == wid if ctl.link is not None else False
+        if held and reported is not None:
+            return reported
+        cands = [v for v in (reported if held else None,
+                             self.witness["last_fired"] if self.witness and self.witness["job_id"] == wid else None,
+                             ctl.store.journal_read(ctl.job_id)) if v is not None]
+        return max(cands) if cands else reported
+
+    async def before_resume(self, last: int) -> int:
+        """Before a segment resumes after ``last`` (the job's last fired line): after a driver reboot, shake
+        hands again (the tile is then uploaded afresh by the segment) and check the drive's position against
+        the journal; a disagreement stops the job (StopPrint, state ``interrupted``, with the reason).
+        Returns the line after which to resume."""
+        ctl = self.ctl
+        how = self.driver_rebooted()
+        if how is None:
+            return last
+        jid, L, tol = ctl.job_id, ctl.machine.lines_per_rev, int(ctl.cfg.sync_tolerance_lines)
+        w = self.last_fired(None)
+        if w is not None and w > last:
+            last = w
+        msg = f"the inkjet driver rebooted ({how}): it lost its buffer, its drop tile and the job"
+        try:
+            await ctl.link.hello(5.0)
+            t_end = time.monotonic() + 1.0           # its TILE_STATUS follows the HELLO_REPLY
+            while ctl.codec == 2 and (ctl.link.tile or {}).get("tile_state") == "READY" and time.monotonic() < t_end:
+                await asyncio.sleep(0.05)
+        except Exception as e:
+            raise StopPrint(f"{msg}; and the handshake after it failed: {type(e).__name__}: {e}; check the driver, "
+                            f"then start the job again (it continues from line {last + 1})", state="interrupted") from e
+        if (ctl.link.tile or {}).get("tile_state") != "READY":
+            ctl.tiles.status.update(state="none", message=f"the driver lost drop tile after its reboot")
+        drive = ctl.drive
+        st = drive.state or await drive.next_sample()
+        journal = ctl.store.journal_read(jid)
+        arm = math.floor(st.turns * L)
+        if st.fault:
+            why = f"the drive reports a fault (state {st.state})"
+        elif arm < last - tol:
+            why = (f"the arm is at line {arm} (turn {st.turns:.4f}), behind the last fired line {last} by "
+                   f"{last - arm} lines (tolerance {tol}): the drive lost its position too")
+        elif journal is not None and last < journal:
+            why = f"the last fired line {last} is before the journal's {journal}"
+        else:
+            why = None
+        if why is not None:
+            ctl.store.add_event(jid, REBOOT_KIND, f"{msg}; not resumed: {why}")
+            raise StopPrint(f"{msg}; the drive's position and the journal disagree: {why}; home the machine, "
+                            f"then start the job again", state="interrupted")
+        note = (f"{msg}; handshake again, the drive (line {arm}) and the journal ({journal}) agree: resuming from "
+                f"line {last + 1}, the tile is uploaded again")
+        ctl.store.add_event(jid, REBOOT_KIND, note)
+        ctl._publish(REBOOT_KIND, message=note, last_fired=last, boot=how)
+        log.warning("job %s: %s", jid, note)
+        self.reboot_seen = None
+        self.witness = None
+        return last
+
     # ---------------------------------------------------------------- the wait
     def _healthy(self, job_id, now: float) -> str | None:
         """None when the link and the drive are fit to print again, else what is wrong."""
@@ -154,7 +272,7 @@ class AutoResumer:
             self._uptime, self._t_uptime = up, now
         if self._t_uptime is None or now - self._t_uptime > self.REPORT_FRESH_S:
             return "the inkjet driver's reports stopped"
-        if ls.get("job_id") != wire_job_id(job_id):
+        if ls.get("job_id") != wire_job_id(job_id) and not (ls.get("job_id") in (0, None) and self.driver_rebooted()):
             return (f"the inkjet driver no longer holds this job (it reports job {ls.get('job_id')}): it was "
                     f"restarted or reconfigured")
         if drive is None or not drive.connected:
