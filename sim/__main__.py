@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="DIR", help="the inkjet driver records fired lines into DIR")
     p.add_argument("--control-port", type=_port, help="JSON-lines control port on 127.0.0.1 (0 = any)")
     p.add_argument("--buffer-lines", type=int, default=None, help="inkjet driver line buffer size")
+    p.add_argument("--drive-turns", type=float, default=0.0, metavar="T",
+                   help="the drive's position at power-up, turns (an absolute multi-turn encoder that kept it "
+                        "across a power cycle; default 0)")
     p.add_argument("--comm-timeout", type=float, default=1.0,
                    help="drive's Modbus comm watchdog in wall seconds (0 = off); default 1.0")
     p.add_argument("--protocol-version", choices=["1.0", "1.1"], default=None,
@@ -88,6 +91,8 @@ async def run(args) -> int:
     clock = SimClock(args.time_scale)
     try:
         drive = DriveSim(clock, args.drive_map, comm_timeout_s=args.comm_timeout)
+        if args.drive_turns:
+            drive.motor.shift(args.drive_turns)
     except ConfigError as e:
         print(f"helixhost-sim: {e}", file=sys.stderr)
         return 2

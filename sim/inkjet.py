@@ -35,6 +35,8 @@
   ``version=(1, 0)`` behaves as 1.0 firmware: tile messages and extended CONFIGUREs are BAD_MESSAGE.
 * Faults: ``inject("drop_link")``, ``inject("corrupt", bytes=N, direction="rx"|"tx")``,
   ``inject("stall", duration_s=...)``, ``inject("mute", duration_s=...)``; ``clear()``.
+* Reboot (``reboot()``, control ``{"op": "reboot"}``): a last STATUS, then the buffer, tile, job, sequence and
+  uptime are lost and the board takes a new ``boot_id``; the record goes on, a section per boot (``record.boots``).
 """
 from __future__ import annotations
 

@@ -7,12 +7,19 @@ the job's history in the store."""
 from __future__ import annotations
 
 import asyncio
+import json
+import signal
+import subprocess
 import time
+from pathlib import Path
 
 import pytest
 
+from conftest import PYTHON, free_port
 from driver_record import assert_fired_exactly, assert_fired_prefix
-from test_printer_hil import Rig, mini, small_job, wait_line, wait_state  # noqa: F401  (mini: fixture)
+from helixhost.host.printing.controller import PrintController
+from helixhost.host.store import JobStore
+from test_printer_hil import Rig, Sim, mini, small_job, wait_line, wait_state  # noqa: F401  (mini: fixture)
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -134,3 +141,90 @@ async def test_driver_reboot_mid_print_reuploads_the_tile_and_resumes_exactly_on
         assert st["reboots"] == 1
         eq = r.identical()
         assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
+
+
+# ---------------------------------------------------------------------------- a power cycle while paused
+class SimAt(Sim):
+    """``helixhost-sim`` on fixed ports (the machine's addresses), with extra options."""
+
+    def __init__(self, procs, record, ports: tuple[int, int, int], time_scale: float = 5.0, extra=()):
+        self.record, self.time_scale = Path(record), time_scale
+        self.modbus_port, self.inkjet_port, self.control_port = ports
+        self.proc = procs.start([PYTHON, "-m", "helixsim", "--modbus-port", str(ports[0]), "--inkjet-port",
+                                 str(ports[1]), "--control-port", str(ports[2]), "--time-scale", str(time_scale),
+                                 "--record", str(record), *extra], stdout=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"helixhost-sim exited ({self.proc.wait()}) before it was ready")
+        self.ready = json.loads(line)
+        assert self.ready["ready"] is True
+
+
+async def wait_for(pred, timeout: float, what):
+    t_end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < t_end, f"{what()} after {timeout} s"
+        await asyncio.sleep(0.05)
+
+
+@pytest.mark.parametrize("encoder", ["absolute", "lost"])
+async def test_power_cycle_while_paused_keeps_the_job(procs, tmp_path, mini, encoder):
+    """Both devices SIGKILLed while the job is paused and started again on the same ports: the paused job
+    survives; the controller reconnects, shakes hands, uploads the tile again and checks the drive against
+    the journal. An absolute encoder (the position kept): it waits for the operator's resume, and the two
+    drivers' records together fire every line once. The position lost (the drive starts at 0): the job is
+    interrupted with the reason, never printed from a wrong place."""
+    ports = (free_port(), free_port(), free_port())
+    sim = SimAt(procs, tmp_path / "rec1", ports)
+    store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
+    pc = PrintController(sim.settings(tmp_path, auto_resume_after_s=0.5), store, mini, record_dir=tmp_path / "sliced")
+    try:
+        await pc.start()
+        job = small_job(store, tmp_path, mini, height_mm=3.0)
+        await pc.start_job(job["id"])
+        assert pc.codec == 2
+        first = pc.info.first_line
+        await wait_line(pc, first + mini.lines_per_rev)
+        last = await pc.pause()
+        assert pc.state == "paused"
+        before = assert_fired_prefix(sim, first, job_id=job["id"])       # the first driver's record, final
+        assert before == last
+        turns = sim.control(op="status")["drive"]["turns"]             # where the arm stands
+        # the power cycle: both devices gone ...
+        procs.stop(sim.proc, sig=signal.SIGKILL)
+        await asyncio.sleep(1.5)
+        assert pc.state == "paused" and store.get_job(job["id"])["state"] == "paused", pc.message
+        # ... and back, on the same addresses
+        extra = ("--drive-turns", repr(turns)) if encoder == "absolute" else ()
+        sim2 = SimAt(procs, tmp_path / "rec2", ports, extra=extra)
+        if encoder == "lost":
+            await wait_for(lambda: pc.state == "error", 60, lambda: f"still {pc.state}: {pc.message}")
+            j = store.get_job(job["id"])
+            assert j["state"] == "interrupted", j
+            assert "rebooted" in j["message"] and "the drive lost its position" in j["message"], j["message"]
+            assert "home the machine" in j["message"], j["message"]
+            assert store.journal_read(job["id"]) == last
+            rec = assert_fired_prefix(sim2, first, may_be_empty=True)
+            assert rec == first - 1                                      # nothing fired on the new driver
+            return
+        await wait_for(lambda: "shook hands again" in pc.message, 60, lambda: f"{pc.state}: {pc.message}")
+        assert pc.state == "paused", pc.message
+        assert "the tile was uploaded again" in pc.message and f"from line {last + 1}" in pc.message, pc.message
+        assert pc.status()["tile"]["uploads"] == 2, pc.status()["tile"]
+        assert sim2.control(op="status")["inkjet"]["tile"]["tile_state"] == "READY"
+        assert [e["kind"] for e in store.events(job["id"], limit=1000)].count("driver_reboot") == 1
+        await asyncio.sleep(1.5)                 # paused by the operator: no automatic resume
+        assert pc.state == "paused" and store.get_job(job["id"])["state"] == "paused"
+        await pc.resume()
+        while True:
+            await wait_state(pc, ("idle", "error", "paused"), 120)
+            if pc.state != "paused":
+                break
+            assert "underrun" in pc.message, pc.message                  # a loaded machine: the record judges
+            await pc.resume()
+        assert pc.state == "idle", pc.message
+        # the two drivers' records together: the first fired first..last, the second last+1..the end, once each
+        assert_fired_exactly(sim2, last + 1, pc.info.last_line, job_id=job["id"])
+    finally:
+        await pc.close()
+        store.close()

@@ -522,9 +522,14 @@ class PrintController:
                 self._wake.clear()
                 if self._stop_reason is not None:     # an abort that came in as the pause completed
                     self._wake.set()
-                waiter = loop.create_task(self._wake.wait())
-                await asyncio.wait({self._resume_fut, waiter}, return_when=asyncio.FIRST_COMPLETED)
-                waiter.cancel()
+                while True:
+                    waiter = loop.create_task(self._wake.wait())
+                    await asyncio.wait({self._resume_fut, waiter}, return_when=asyncio.FIRST_COMPLETED)
+                    waiter.cancel()
+                    if self._stop_reason is None or self._stop_reason.state != "paused" or self._resume_fut.done():
+                        break
+                    self._stop_reason = None      # interrupted while already paused (a tile re-upload after a
+                    self._wake.clear()            # driver reboot shows as "starting"): it just stays paused
                 if self._stop_reason is not None:
                     if self._resume_fut.done():
                         self._resume_fut.result().set_exception(PrintError(str(self._stop_reason)))

@@ -67,6 +67,7 @@ class AutoResumer:
         self.witness: dict | None = None            # {"job_id", "last_fired", "uptime_ms", "t"}
         self.reboot_seen: str | None = None          # how the reboot was seen (None: not seen)
         self.reboots_seen = 0
+        self._heal_task: asyncio.Task | None = None
 
     @property
     def enabled(self) -> bool:
@@ -119,6 +120,13 @@ class AutoResumer:
     async def stop(self) -> None:
         t = self._task
         self.cancel()
+        h, self._heal_task = self._heal_task, None
+        if h is not None and not h.done():
+            h.cancel()
+            try:
+                await h
+            except (asyncio.CancelledError, Exception):
+                pass
         if t is not None:
             try:
                 await t
@@ -162,6 +170,8 @@ class AutoResumer:
         wid = wire_job_id(ctl.job_id)
         if kind == "desync":
             self._saw_reboot("the driver's sequence numbers restarted (desync)")
+        if kind in ("desync", "driver_back") and ctl.state == "paused":
+            self._maybe_heal_paused()
         if kind in WITNESS_EVENTS and ls.get("job_id") == wid:
             lf = ls.get("last_fired")
             w = self.witness
@@ -208,14 +218,57 @@ class AutoResumer:
         return max(cands) if cands else reported
 
     async def before_resume(self, last: int) -> int:
-        """Before a segment resumes after ``last`` (the job's last fired line): after a driver reboot, shake
-        hands again (the tile is then uploaded afresh by the segment) and check the drive's position against
-        the journal; a disagreement stops the job (StopPrint, state ``interrupted``, with the reason).
-        Returns the line after which to resume."""
-        ctl = self.ctl
+        """Before a segment resumes after ``last`` (the job's last fired line): after a driver reboot not healed
+        yet (:meth:`_heal_reboot`), heal it now. Returns the line after which to resume; raises StopPrint
+        (state ``interrupted``, with the reason) where resuming is not safe."""
         how = self.driver_rebooted()
         if how is None:
             return last
+        return await self._heal_reboot(last, how, resuming=True)
+
+    def _maybe_heal_paused(self) -> None:
+        """The machine came back while a job is paused: if the driver rebooted (a power cycle), heal it now, so
+        the job waits for its resume with the tile on the driver and the position checked."""
+        ctl = self.ctl
+        if ctl.state != "paused" or ctl.job_id is None or (self._heal_task and not self._heal_task.done()):
+            return
+        if self.driver_rebooted() is None:
+            return
+        self._heal_task = asyncio.get_running_loop().create_task(self._heal_paused(ctl.job_id), name="heal-paused")
+
+    async def _heal_paused(self, job_id) -> None:
+        ctl = self.ctl
+        t_end = time.monotonic() + 60.0
+        try:
+            while not (ctl.link is not None and ctl.link.connected and ctl.drive is not None and ctl.drive.connected):
+                await asyncio.sleep(0.2)
+                if ctl.state != "paused" or ctl.job_id != job_id or time.monotonic() > t_end:
+                    return                  # resumed, aborted, or still down: the resume checks it then
+            how = self.driver_rebooted()
+            if how is None:
+                return
+            last = self.last_fired(None)
+            last = (ctl.info.first_line - 1) if last is None and ctl.info is not None else last
+            try:
+                note = await self._heal_reboot(last, how, resuming=False)
+            except StopPrint as stop:
+                ctl._request_stop(stop)     # the job task's pause wait ends the job with the reason
+                return
+            if ctl.state == "paused" and ctl.job_id == job_id:
+                msg = f"paused after line {last}: {self.last}; resume to continue"
+                ctl._job_state("paused", msg)
+                ctl._set_state("paused", msg)
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            log.exception("healing job %s after the driver's reboot", job_id)
+
+    async def _heal_reboot(self, last: int, how: str, resuming: bool) -> int:
+        """The driver rebooted (``how``) while the job was in hand, paused after ``last``: shake hands again
+        (limits, sequence, TILE_STATUS afresh), then check the drive's position against the last fired line
+        and the journal; a disagreement raises StopPrint (state ``interrupted``) with the reason. While paused
+        (not ``resuming``) the tile is uploaded again at once, else by the resuming segment."""
+        ctl = self.ctl
         jid, L, tol = ctl.job_id, ctl.machine.lines_per_rev, int(ctl.cfg.sync_tolerance_lines)
         w = self.last_fired(None)
         if w is not None and w > last:
@@ -230,31 +283,44 @@ class AutoResumer:
             raise StopPrint(f"{msg}; and the handshake after it failed: {type(e).__name__}: {e}; check the driver, "
                             f"then start the job again (it continues from line {last + 1})", state="interrupted") from e
         if (ctl.link.tile or {}).get("tile_state") != "READY":
-            ctl.tiles.status.update(state="none", message=f"the driver lost drop tile after its reboot")
+            ctl.tiles.status.update(state="none", message="the driver lost the drop tile in its reboot")
         drive = ctl.drive
-        st = drive.state or await drive.next_sample()
+        try:
+            st = await asyncio.wait_for(drive.next_sample(), 5.0)      # a reading of now, not of before
+        except Exception as e:
+            raise StopPrint(f"{msg}; and the drive gives no reading ({type(e).__name__}: {e}): check the drive, then "
+                            f"start the job again", state="interrupted") from e
         journal = ctl.store.journal_read(jid)
         arm = math.floor(st.turns * L)
         if st.fault:
             why = f"the drive reports a fault (state {st.state})"
         elif arm < last - tol:
             why = (f"the arm is at line {arm} (turn {st.turns:.4f}), behind the last fired line {last} by "
-                   f"{last - arm} lines (tolerance {tol}): the drive lost its position too")
+                   f"{last - arm} lines (tolerance {tol}): the drive lost its position too (power cycled?)")
         elif journal is not None and last < journal:
             why = f"the last fired line {last} is before the journal's {journal}"
         else:
             why = None
         if why is not None:
             ctl.store.add_event(jid, REBOOT_KIND, f"{msg}; not resumed: {why}")
+            self.reboot_seen = None
             raise StopPrint(f"{msg}; the drive's position and the journal disagree: {why}; home the machine, "
                             f"then start the job again", state="interrupted")
-        note = (f"{msg}; handshake again, the drive (line {arm}) and the journal ({journal}) agree: resuming from "
-                f"line {last + 1}, the tile is uploaded again")
+        tile = "the tile is uploaded again"
+        if not resuming and ctl.codec == 2:
+            try:
+                await ctl._ensure_tile()
+                tile = "the tile was uploaded again"
+            except Exception as e:                   # the resuming segment tries again
+                tile = f"the tile upload failed ({e}): it is tried again at the resume"
+        note = (f"{msg}; shook hands again, the drive (line {arm}) and the journal ({journal}) agree: "
+                f"{'resuming' if resuming else 'it resumes'} from line {last + 1}, {tile}")
         ctl.store.add_event(jid, REBOOT_KIND, note)
         ctl._publish(REBOOT_KIND, message=note, last_fired=last, boot=how)
         log.warning("job %s: %s", jid, note)
+        self.last = note
         self.reboot_seen = None
-        self.witness = None
+        self.witness = {"job_id": wire_job_id(jid), "last_fired": int(last), "uptime_ms": None, "t": time.monotonic()}
         return last
 
     # ---------------------------------------------------------------- the wait
@@ -304,7 +370,8 @@ class AutoResumer:
                     continue
                 if self.healthy_since is None:
                     self.healthy_since = now
-                if now - self.healthy_since < self.after_s or ctl._resume_fut is None or ctl._resume_fut.done():
+                if now - self.healthy_since < self.after_s or ctl._resume_fut is None or ctl._resume_fut.done() \
+                        or (self._heal_task is not None and not self._heal_task.done()):
                     continue
                 break
             msg = (f"resumed automatically after line {last} (automatic resume {n + 1} of {self.max}): the link "
