@@ -81,6 +81,7 @@ errors:
   BAD_TILE: 8
 status_flags:
   NAK: '0x01'
+  RESET: '0x02'   # reset notice: the board resets after this STATUS (its final last_fired); hosts before it ignore it
 line_codes:
   REPEAT: '0x00-0x3F: previous line again (H&0x3F)+1 times'
   ZERO: '0x40-0x7F: (H&0x3F)+1 empty lines'

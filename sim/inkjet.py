@@ -390,8 +390,10 @@ class InkjetSim:
         its job, counts uptime and sequence numbers from 0 again and takes a new boot id; a TCP host
         connection is closed (a USB board re-enumerates). The record (the simulator's witness, not the
         board's memory) goes on, a section per boot: ``status()["record"]["boots"]``."""
-        if notice:
-            self._send(self._status_msg())
+        if notice:                               # the reset notice: flags bit1 RESET, its final last_fired
+            import dataclasses
+            st = self._status_msg()
+            self._send(dataclasses.replace(st, flags=st.flags | P.Status.FLAG_RESET))
         self._finish_record()
         old, fired = self.boot_id, self._rec_firings - self._boot_firings0
         self._boot_sections.append({"key": self._rec_key, "boot_id": old, "firings": int(fired),
@@ -418,7 +420,15 @@ class InkjetSim:
         self._rx.clear()
         self._dec = P.FrameDecoder(max_payload=self._dec_max)
         if isinstance(self._conn, _TcpConn):
-            self._conn.close()
+            conn, t = self._conn, self._conn.transport
+            self._conn = None                    # the board is gone from this connection
+            if notice and t is not None and not t.is_closing() and t.can_write_eof():
+                # end it after the notice (FIN), close later: a close with the host's bytes still unread
+                # would reset the connection and the host would lose the notice
+                t.write_eof()
+                asyncio.get_running_loop().call_later(0.2, conn.close)
+            else:
+                conn.close()
         log.warning("inkjet driver rebooted: boot id %#010x -> %#010x (buffer, tile and job lost)", old, self.boot_id)
         return {"rebooted": True, "boot_id": self.boot_id, "previous_boot_id": old, "reboots": self.reboots}
 

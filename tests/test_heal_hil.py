@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import signal
 import subprocess
 import time
@@ -16,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from conftest import PYTHON, free_port
-from driver_record import assert_fired_exactly, assert_fired_prefix
+from driver_record import assert_fired_exactly, assert_fired_prefix, driver_status
 from helixhost.host.printing.controller import PrintController
 from helixhost.host.store import JobStore
 from test_printer_hil import Rig, Sim, mini, small_job, wait_line, wait_state  # noqa: F401  (mini: fixture)
@@ -112,6 +113,35 @@ async def test_after_k_automatic_resumes_the_next_loss_waits_for_the_operator(pr
         assert r.pc.state == "idle", r.pc.message
         assert len(auto_events(r.store, job["id"])) == 1
         assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
+
+
+async def test_driver_reboot_without_a_last_report_waits_for_the_operator_naming_the_lines(procs, tmp_path, mini):
+    """A power cut of the driver while firing (no reset notice): what fired after its last report is unknown.
+    The host does not resume by itself; it names the lines at risk; the operator's resume prints the rest, and
+    the driver's record shows every line fired, any line fired twice within the range the host named."""
+    async with Rig(procs, tmp_path, mini, time_scale=5.0, auto_resume_after_s=0.5, auto_resume_max=3) as r:
+        job = small_job(r.store, tmp_path, mini, height_mm=3.0)
+        await r.pc.start_job(job["id"])
+        await wait_line(r.pc, r.pc.info.first_line + mini.lines_per_rev)
+        r.sim.control(op="reboot", notice=False)
+        await wait_for(lambda: r.pc.state == "paused" and "may print those lines twice" in r.pc.message, 60,
+                       lambda: f"{r.pc.state}: {r.pc.message}")
+        m = re.search(r"lines (\d+)\.\.(\d+) may have fired after its last report \(line (\d+)\)", r.pc.message)
+        assert m, r.pc.message
+        lo, hi, rep = int(m.group(1)), int(m.group(2)), int(m.group(3))
+        assert lo == rep + 1 <= hi, r.pc.message
+        before = r.sim.control(op="status")["inkjet"]["record"]["boots"][0]
+        assert rep <= before["last_fired"] <= hi, (before, lo, hi)      # the truth lies in the named range
+        await asyncio.sleep(1.5)
+        assert r.pc.state == "paused" and not auto_events(r.store, job["id"])
+        await r.pc.resume()
+        await wait_state(r.pc, ("idle", "error"), 120)
+        assert r.pc.state == "idle", r.pc.message
+        st = driver_status(r.sim)
+        rec = st["record"]
+        assert rec["ranges"] == [[r.pc.info.first_line, r.pc.info.last_line]], rec
+        assert rec["lines"] == r.pc.info.total_lines
+        assert rec["fired_twice"] == before["last_fired"] - rep <= hi - lo + 1, (rec, before, lo, hi)
 
 
 async def test_driver_reboot_mid_print_reuploads_the_tile_and_resumes_exactly_once(procs, tmp_path, mini):

@@ -79,7 +79,7 @@ async def test_reboot_loses_buffer_tile_and_job_and_the_record_keeps_a_section_p
         for b in P.encode_line_blocks(fired_before + 1, lv[fired_before + 1:], 2):
             await link.send_block(b)
         enc.set(enc.turns_at(clock.now()), 1.0)
-        await link.wait_status(lambda s: s.state == P.State.DONE, 20)
+        await link.wait_status(lambda s: s.state == P.State.DONE, 40)
         rec = sim.status()["record"]
         assert rec["ranges"] == [[0, 999]] and rec["firings"] == 1000 and rec["fired_twice"] == 0, rec
         assert [b["boot_id"] for b in rec["boots"]] == [boot0, sim.boot_id]

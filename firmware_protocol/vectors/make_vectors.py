@@ -86,6 +86,11 @@ def messages() -> dict:
                                          free_bytes=8 << 20, underruns=1, lines_fired=3000, crc_errors=0,
                                          uptime_ms=0), 0, 30,
          "NAK flag: a frame arrived out of order; host retransmits from ack"),
+        ("status_reset_notice", P.Status(state=1, flags=2, faults=0, job_id=42, last_fired=2499, next_line=2500,
+                                         buffered_end=4000, stop_line=43815, encoder_line=2499, free_lines=14884,
+                                         free_bytes=8300000, underruns=0, lines_fired=2500, crc_errors=0,
+                                         uptime_ms=654321), 0, 13,
+         "RESET flag (1.1): the board resets after this report; last_fired is final (PROTOCOL.md 3, Reboot)"),
         ("error", P.Error(code=4, ref_seq=17, ref_type=3, text="block ends at line 50000, after the job last line "
                                                                 "43815"), 0, 0, ""),
         ("lines", lines_block, 3, 0, ""),

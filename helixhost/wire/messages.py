@@ -305,6 +305,7 @@ class Status(Message):
                                "buffered_end", "stop_line", "encoder_line", "free_lines", "free_bytes",
                                "underruns", "lines_fired", "crc_errors", "uptime_ms")
     FLAG_NAK: ClassVar[int] = 0x01       # sent because a sequenced frame arrived out of order
+    FLAG_RESET: ClassVar[int] = 0x02     # the board resets after this report: its last word (PROTOCOL.md 3, Reboot)
     state: int = State.IDLE
     flags: int = 0
     faults: int = 0

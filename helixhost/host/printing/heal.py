@@ -28,6 +28,7 @@ import logging
 import math
 import time
 
+from ... import wire as P
 from .base import PrintError, StopPrint, as_dict, wire_job_id
 
 log = logging.getLogger("helixhost.printer")
@@ -177,7 +178,8 @@ class AutoResumer:
             w = self.witness
             if isinstance(lf, int) and lf >= 0 and (w is None or w["job_id"] != wid or lf >= w["last_fired"]):
                 self.witness = {"job_id": wid, "last_fired": int(lf), "uptime_ms": ls.get("uptime_ms"),
-                                "t": time.monotonic()}
+                                "flags": int(ls.get("flags") or 0), "state": ls.get("state"),
+                                "buffered_end": ls.get("buffered_end"), "t": time.monotonic()}
 
     def _saw_reboot(self, how: str) -> None:
         if self.reboot_seen is None:
@@ -198,7 +200,8 @@ class AutoResumer:
         if w is not None and isinstance(up, int) and isinstance(w.get("uptime_ms"), int) and \
                 up < w["uptime_ms"] < 2 ** 32 - UPTIME_WRAP_MARGIN_MS:
             self._saw_reboot(f"its uptime went back from {w['uptime_ms']} ms to {up} ms")
-        elif ls and ls.get("job_id") in (0, None) and (w is not None or ctl.store.journal_read(ctl.job_id) is not None):
+        elif ls and ls.get("job_id") in (0, None) and not (w is not None and w.get("healed")) and \
+                (w is not None or ctl.store.journal_read(ctl.job_id) is not None):
             self._saw_reboot("it reports no job any more (job 0) though lines of this job fired")
         return self.reboot_seen
 
@@ -216,6 +219,27 @@ class AutoResumer:
                              self.witness["last_fired"] if self.witness and self.witness["job_id"] == wid else None,
                              ctl.store.journal_read(ctl.job_id)) if v is not None]
         return max(cands) if cands else reported
+
+    def reboot_uncertain(self) -> str | None:
+        """After a driver reboot: None when its last report says exactly what fired (a reset notice, or it was
+        not firing then), else which lines may have fired unreported (a power cut while firing)."""
+        if self.driver_rebooted() is None:
+            return None
+        ctl, w = self.ctl, self.witness
+        if w is None or ctl.job_id is None or w["job_id"] != wire_job_id(ctl.job_id):
+            j = ctl.store.journal_read(ctl.job_id) if ctl.job_id is not None else None
+            return f"rebooted and none of its reports before it was kept: lines after the journal's {j} may have fired"
+        if w.get("flags", 0) & P.Status.FLAG_RESET or w.get("state") != "ACTIVE":
+            return None
+        st = ctl.drive.state if ctl.drive is not None else None
+        arm = math.floor(st.turns * ctl.machine.lines_per_rev) if st is not None else None
+        be = w.get("buffered_end")
+        his = [v for v in (arm, int(be) - 1 if isinstance(be, int) else None) if v is not None]
+        lo, hi = w["last_fired"] + 1, (min(his) if his else None)
+        if hi is not None and hi < lo:
+            return None
+        return (f"rebooted while firing, without a last report: lines {lo}..{hi if hi is not None else '?'} may "
+                f"have fired after its last report (line {lo - 1})")
 
     async def before_resume(self, last: int) -> int:
         """Before a segment resumes after ``last`` (the job's last fired line): after a driver reboot not healed
@@ -274,6 +298,9 @@ class AutoResumer:
         if w is not None and w > last:
             last = w
         msg = f"the inkjet driver rebooted ({how}): it lost its buffer, its drop tile and the job"
+        doubt = self.reboot_uncertain()
+        if doubt is not None:
+            msg += f"; it {doubt}, they may print twice"
         try:
             await ctl.link.hello(5.0)
             t_end = time.monotonic() + 1.0           # its TILE_STATUS follows the HELLO_REPLY
@@ -320,7 +347,10 @@ class AutoResumer:
         log.warning("job %s: %s", jid, note)
         self.last = note
         self.reboot_seen = None
-        self.witness = {"job_id": wire_job_id(jid), "last_fired": int(last), "uptime_ms": None, "t": time.monotonic()}
+        # healed for this boot: what fired is settled (the driver holds no job until the resume configures it)
+        self.witness = {"job_id": wire_job_id(jid), "last_fired": int(last), "flags": P.Status.FLAG_RESET,
+                        "uptime_ms": as_dict(ctl.link.status).get("uptime_ms"), "state": None, "buffered_end": None,
+                        "t": time.monotonic(), "healed": True}
         return last
 
     # ---------------------------------------------------------------- the wait
@@ -374,6 +404,16 @@ class AutoResumer:
                         or (self._heal_task is not None and not self._heal_task.done()):
                     continue
                 break
+            doubt = self.reboot_uncertain()
+            if doubt is not None:               # the operator decides: reprint (maybe twice) or abort
+                self.last = (f"job {job_id}: not resuming by itself: the inkjet driver {doubt}; a resume "
+                             f"continues from line {last + 1} and may print those lines twice: resume, or abort")
+                log.warning("%s", self.last)
+                ctl._publish(EVENT_KIND, state="refused", used=n, max=self.max, message=self.last)
+                msg = f"paused after line {last}: {self.last}"
+                ctl._job_state("paused", msg)
+                ctl._set_state("paused", msg)
+                return
             msg = (f"resumed automatically after line {last} (automatic resume {n + 1} of {self.max}): the link "
                    f"was healthy for {now - self.healthy_since:.1f} s")
             ctl.store.add_event(job_id, EVENT_KIND, msg)         # recorded before it acts: counted even if it fails
