@@ -19,7 +19,18 @@ line journalled. Resuming it is what the operator would do once the cable is bac
 Every automatic resume is an ``auto_resume`` event in the job's history, a controller event of that type,
 and is shown in ``status()["auto_resume"]`` (the dashboard's status card). The resume itself is
 :meth:`PrintController.resume`: the same path as the operator's, from the driver's last fired line + 1.
-Nothing here runs while printing: a task exists only while a job waits to be resumed.
+
+A driver reboot (PROTOCOL.md 3, Reboot: buffer, tile and job lost) is seen by the sequence reset (link event
+``desync``), its ``uptime_ms`` going back, or its reporting no job while lines of the job fired. The driver's
+last report of the job is kept at every link event (:meth:`AutoResumer.on_link_event`, never per line), as a
+rebooted driver reports nothing of it any more. Before the job resumes (or at once, if the machine comes back
+while the job is paused: a power cycle) the host shakes hands again, checks the drive's position against the
+last fired line and the journal (a disagreement: the job is ``interrupted`` with the reason), uploads the tile
+again and continues from that line + 1; each a ``driver_reboot`` event in the job's history. It resumes by
+itself only when what fired is known exactly (the driver's reset notice, or it was not firing); else the
+pause names the lines that may have fired unreported and waits for the operator.
+
+Nothing here runs while printing: a task exists only while a job waits to be resumed or healed.
 """
 from __future__ import annotations
 
@@ -65,7 +76,8 @@ class AutoResumer:
         self._t_uptime: float | None = None
         # driver reboot (PROTOCOL.md 3, Reboot): the last report of the job in hand before a loss, and whether
         # the driver was seen to reboot since
-        self.witness: dict | None = None            # {"job_id", "last_fired", "uptime_ms", "t"}
+        # {"job_id", "last_fired", "uptime_ms", "flags", "state", "buffered_end", "t"[, "healed"]}
+        self.witness: dict | None = None
         self.reboot_seen: str | None = None          # how the reboot was seen (None: not seen)
         self.reboots_seen = 0
         self._heal_task: asyncio.Task | None = None
