@@ -49,6 +49,7 @@ from .. import exclusion
 from .keeper import ConnectionKeeper
 from .base import (ACTIVE_JOB_STATES, LoopLag, PrintConfig, PrintError, StopPrint as _Stop, as_dict as _as_dict,
                    block_range, read_settings, wire_job_id)
+from .heal import AutoResumer
 from .governor import RateMeter, SpeedGovernor, production_rate
 from .pictures import LivePictures
 from .segment import Segment
@@ -119,6 +120,7 @@ class PrintController:
         self.codec: int | None = None    # codec of the job in hand (1 drop levels, 2 coverage runs on the tile)
         self.tiles = TileManager(self.machine, self.cfg.baudrate, self._publish, self._set_state,
                                  lambda: self.state, lambda: self._stop_reason)
+        self.healer = AutoResumer(self)  # a job paused by a link loss resumes by itself (.heal)
 
     @property
     def tile_status(self) -> dict:
@@ -227,6 +229,7 @@ class PrintController:
         """Stop what runs (a print in progress is paused where possible) and disconnect."""
         if getattr(self, "keeper", None) is not None:
             await self.keeper.stop()
+        await self.healer.stop()
         if self._task is not None and not self._task.done():
             self._task.cancel()
             try:
@@ -262,11 +265,14 @@ class PrintController:
         kind = str(ev.get("type", ""))
         msg = str(ev.get("message", kind))
         self._publish("link", event=kind, message=msg)
+        self.healer.on_link_event(kind)      # keeps the driver's last report of the job (a reboot loses it)
         if self.state not in ("printing", "pausing", "starting"):
             return
         if kind in self.LINK_PAUSE_EVENTS:
             self._fault("inkjet", msg)
-            self._request_stop(_Stop(f"inkjet driver: {msg}", state="paused"))
+            self._request_stop(_Stop(f"inkjet driver: {msg}", state="paused", cause=kind))
+        elif kind in self.LINK_FAIL_EVENTS and kind == "driver_error" and self.healer.reboot_seen:
+            self._publish("warning", source="inkjet", message=f"after the driver's reboot: {msg}")   # a consequence
         elif kind in self.LINK_FAIL_EVENTS:
             self._fault("inkjet", msg)
             self._request_stop(_Stop(f"inkjet driver: {msg}"))
@@ -504,19 +510,26 @@ class PrintController:
                         ready.set_result(None)
                 else:
                     result, value = await self._segment(start_line, new_job, ready)
+                if result == "paused" and ready is not None and not ready.done():
+                    ready.set_result(None)     # paused again before streaming: the resume() waiting returns
+                if result == "paused" and self._stop_reason is not None and self._stop_reason.state == "paused":
+                    self._stop_reason = None   # a second interruption (e.g. driver_lost after a port error) while pausing
                 ready, new_job = None, False
                 if result == "done":
                     break
                 # paused: wait for resume() or a stop request
-                if self._stop_reason is not None and self._stop_reason.state == "paused":
-                    self._stop_reason = None     # a second interruption (driver_lost after port_error) while pausing
                 self._resume_fut = loop.create_future()
                 self._wake.clear()
                 if self._stop_reason is not None:     # an abort that came in as the pause completed
                     self._wake.set()
-                waiter = loop.create_task(self._wake.wait())
-                await asyncio.wait({self._resume_fut, waiter}, return_when=asyncio.FIRST_COMPLETED)
-                waiter.cancel()
+                while True:
+                    waiter = loop.create_task(self._wake.wait())
+                    await asyncio.wait({self._resume_fut, waiter}, return_when=asyncio.FIRST_COMPLETED)
+                    waiter.cancel()
+                    if self._stop_reason is None or self._stop_reason.state != "paused" or self._resume_fut.done():
+                        break
+                    self._stop_reason = None      # interrupted while already paused (a tile re-upload after a
+                    self._wake.clear()            # driver reboot shows as "starting"): it just stays paused
                 if self._stop_reason is not None:
                     if self._resume_fut.done():
                         self._resume_fut.result().set_exception(PrintError(str(self._stop_reason)))
@@ -528,6 +541,7 @@ class PrintController:
                 fresh = self._read_last_fired()
                 if fresh is not None and ls.get("job_id") == wire_job_id(self.job_id) and fresh > value:
                     value = fresh
+                value = await self.healer.before_resume(value)     # a rebooted driver: hello, position check
                 start_line = value + 1
                 if start_line > self.info.last_line:
                     break
@@ -686,6 +700,7 @@ class PrintController:
         except _Stop as stop:
             if stop.state != "paused":
                 raise
+            sender.cancel()                  # nothing more for a driver that is gone or rebooted
             return await self._interrupted(seg, stop)
         except Exception as e:
             lf = self._read_last_fired()
@@ -780,7 +795,7 @@ class PrintController:
             if status_age > self.DRIVER_QUIET_S and seg.stop_line is None:
                 why = getattr(self.link, "port_problem", None)      # the serial device itself failed: say which
                 raise _Stop(why or f"the inkjet driver has sent no report for {status_age:.2f} s (link down?)",
-                            state="paused")
+                            state="paused", cause="quiet")
             last = ls.get("last_fired")
             last = int(last) if isinstance(last, (int, np.integer)) and last >= seg.start_line - 1 else \
                 seg.start_line - 1
@@ -882,6 +897,7 @@ class PrintController:
             log.warning("driver abort after %s failed: %s", stop, e)
         self._pause_req = self._pause_req or asyncio.get_running_loop().create_future()
         seg.pause_reason = str(stop)
+        seg.pause_cause = stop.cause
         return await self._finish_pause(seg)
 
     async def _finish_pause(self, seg: Segment):
@@ -894,12 +910,13 @@ class PrintController:
                 break
             prev = v
             await asyncio.sleep(0.1)
-        last = self._read_last_fired()
+        last = self.healer.last_fired(self._read_last_fired())     # a rebooted driver: its last report before
         if last is None or last < seg.start_line - 1:
             last = seg.start_line - 1
         self._journal(last, force=True)
         why = seg.pause_reason
         msg = f"paused after line {last}" + (f": {why}; resume when the cause is fixed" if why else "")
+        msg += self.healer.paused(seg.pause_cause, last)
         self._job_state("paused", msg, last_line=last, progress=self._progress_of(last))
         fut, self._pause_req = self._pause_req, None
         self._set_state("paused", msg)
