@@ -8,9 +8,11 @@ The packed build is kept as a height map ``H`` (top of the material in each colu
 
 Each part, in each candidate orientation, becomes a *column model*: for every grid column its
 lowest and highest point ``zlo/zhi`` (relative to its bottom).  It is built from points on the
-surface no further than ``cell`` from any surface point (the vertices of the mesh subdivided to
-edges <= ``cell``), widened by one column to each side and by ``cell`` up and down, so the true
-part lies inside its column model: the model is conservative, never optimistic.
+surface no further than ``cell`` from any surface point of the same triangle (each triangle
+subdivided to edges <= ``cell``), widened by one column to each side and, in z, by ``cell`` times
+the sine of the sample's triangle's tilt, clamped to that triangle's own z range (so flat tops and
+bottoms are exact; see pack_columns), so the true part lies inside its column model: the model is
+conservative, never optimistic.
 
 ``H`` is dilated by a ball of radius ``gap``: column ``p`` gets the highest ``H[q] + sqrt(gap^2 -
 rho^2)`` over columns ``q`` whose squares are at least ``rho`` apart (``rho`` = centre distance -
@@ -22,8 +24,11 @@ band's footprint into blocks of rows with the same runs, each block a 2-D window
 (two ``scipy.ndimage.maximum_filter1d`` passes), so the cost does not grow with the part's area.
 
 Each part goes where the build height ``max(target, its top)`` is lowest (target: the current top,
-at least the tallest part and volume / annulus area), then its own top (``strategy="low"``, the
-default; ``"stack"``: the highest bottom, which keeps the floor for tall parts), then nearest the axis (a compact, inner sweep), over all offsets (any angle around the axis, any
+at least the tallest part and volume / annulus area), then (``strategy="waste"``, the default) the
+least empty space it leaves under itself (sum over its footprint of its bottom minus the dilated
+map: one FFT correlation per orientation), then the highest bottom (it keeps the floor for the tall
+parts: thin plates go over other parts, in the powder, rather than beside them); ``"low"``: its own
+top instead; ``"stack"``: the highest bottom alone; then nearest the axis (a compact, inner sweep), over all offsets (any angle around the axis, any
 radius) and all its candidate orientations: ``none`` keeps the file's orientation, ``z`` adds
 turns about the vertical (its minimal-area rectangle and quarter turns), ``free`` also lays the
 part on each face of its oriented bounding box and its most stable resting poses
@@ -45,6 +50,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 from scipy import ndimage
+
+from .pack_columns import column_bounds, footprint_sums, surface_samples
 
 __all__ = ["PartSpec", "Placement", "PackResult", "PackError", "PackCancelled", "pack", "write_job",
            "pack_picture", "parse_part_arg", "ROTATE_MODES"]
@@ -163,6 +170,7 @@ class _Column:
     zhi: np.ndarray             # (fy, fx) float32, -inf outside the footprint
     bands: list                 # [(level, [(y0, h, [(x0, w), ...]), ...]), ...]
     area_cells: int
+    fft: dict = field(default_factory=dict)     # the footprint's transforms (pack_columns.footprint_sums)
 
     @property
     def shape(self):
@@ -190,24 +198,9 @@ def _row_blocks(mask: np.ndarray) -> list:
     return blocks
 
 
-def _column_model(samples: np.ndarray, R: np.ndarray, cell: float) -> _Column:
-    """Conservative column model of the surface points ``samples`` (spacing <= cell) rotated by R."""
-    q = samples @ R.T
-    q = q - q.min(axis=0)
-    ext = q.max(axis=0)
-    ix = np.floor(q[:, 0] / cell).astype(np.int64) + 1
-    iy = np.floor(q[:, 1] / cell).astype(np.int64) + 1
-    fx, fy = int(ix.max()) + 2, int(iy.max()) + 2
-    key = iy * fx + ix
-    order = np.argsort(key, kind="stable")
-    ks, zs = key[order], q[order, 2]
-    first = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-    hi = np.full(fy * fx, -np.inf, dtype=np.float64)
-    lo = np.full(fy * fx, np.inf, dtype=np.float64)
-    hi[ks[first]] = np.maximum.reduceat(zs, first)
-    lo[ks[first]] = np.minimum.reduceat(zs, first)
-    hi = ndimage.maximum_filter(hi.reshape(fy, fx), size=3, mode="constant", cval=-np.inf) + cell
-    lo = ndimage.minimum_filter(lo.reshape(fy, fx), size=3, mode="constant", cval=np.inf) - cell
+def _column_model(samples, R: np.ndarray, cell: float, mesh: trimesh.Trimesh) -> _Column:
+    """Conservative column model of ``mesh`` rotated by R, from its surface samples (pack_columns)."""
+    ext, lo, hi = column_bounds(samples, mesh, R, cell)
     foot = np.isfinite(lo)
     zl = lo[foot]
     zmin, zmax = float(zl.min()), float(zl.max())
@@ -220,26 +213,6 @@ def _column_model(samples: np.ndarray, R: np.ndarray, cell: float) -> _Column:
         bands.append((float(lo[m].min()), _row_blocks(m)))
     return _Column(R=R, ext=ext, zlo=lo.astype(np.float32), zhi=hi.astype(np.float32), bands=bands,
                    area_cells=int(foot.sum()))
-
-
-def _surface_samples(mesh: trimesh.Trimesh, spacing: float) -> np.ndarray:
-    """Points on the surface such that every surface point is within ``spacing`` of one of them:
-    each triangle gets a barycentric grid fine enough that its sub-triangles' edges are <= spacing."""
-    tri = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)]          # (F, 3, 3)
-    edge = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
-    n = np.maximum(1, np.ceil(edge / spacing - 1e-12)).astype(np.int64)
-    out = [np.asarray(mesh.vertices, dtype=np.float64)]
-    for k in np.unique(n):
-        if k == 1:
-            continue
-        i, j = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
-        keep = (i + j) <= k
-        a = i[keep] / k
-        b = j[keep] / k
-        w = np.stack([1.0 - a - b, a, b], axis=1)                                       # (K, 3)
-        t = tri[n == k]
-        out.append(np.einsum("kc,fcd->fkd", w, t).reshape(-1, 3))
-    return np.concatenate(out)
 
 
 def _rot_z(deg: float) -> np.ndarray:
@@ -410,7 +383,7 @@ ORDERS = ("area", "height", "volume")
 
 def pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float | None = None,
          progress=None, cancel: threading.Event | None = None, name: str = "packed build",
-         order: str = "area", strategy: str = "low") -> PackResult:
+         order: str = "area", strategy: str = "waste") -> PackResult:
     """See :func:`_pack`; a packing that runs out of memory is a PackError that says what to change."""
     try:
         return _pack(specs, machine, gap_mm, rotate, cell_mm, progress, cancel, name, order, strategy)
@@ -420,7 +393,7 @@ def pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float 
 
 def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float | None = None,
           progress=None, cancel: threading.Event | None = None, name: str = "packed build",
-          order: str = "area", strategy: str = "low") -> PackResult:
+          order: str = "area", strategy: str = "waste") -> PackResult:
     """Pack ``specs`` (PartSpec list) into ``machine``; copies that do not fit are in ``unplaced``.
 
     progress: optional callable(done, total, label) after each copy; cancel: a threading.Event that
@@ -452,7 +425,7 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
         if cancel is not None and cancel.is_set():
             raise PackCancelled("packing cancelled")
         mesh = _load(s)
-        samples = _surface_samples(mesh, cell)
+        samples = surface_samples(mesh, cell)
         cols, seen = [], set()
         for T in _tilts(mesh, rotate):
             yaws = [0.0]
@@ -461,7 +434,7 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
                 y0 = _min_rect_yaw(v[:, :2])
                 yaws = sorted({round((y0 + 90.0 * k) % 360.0, 6) for k in range(4)} | {0.0})
             for yaw in yaws:
-                col = _column_model(samples, _rot_z(yaw) @ T, cell)
+                col = _column_model(samples, _rot_z(yaw) @ T, cell, mesh)
                 sig = (col.shape, col.zlo.tobytes(), col.zhi.tobytes())
                 if sig not in seen:          # symmetric parts: the same model from several yaws
                     seen.add(sig)
@@ -484,6 +457,8 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
     area = math.pi * (machine.r_max_mm ** 2 - machine.r_min_mm ** 2)
     target = machine.z0_mm + max(max(float(t[0].columns[0].ext[2]) for t in todo), vol / area)
     stack = strategy == "stack"
+    from scipy.fft import next_fast_len
+    fft_n = next_fast_len(grid.n + max(max(c.shape) for t in todo for c in t[0].columns))
     total = len(todo)
     for i, (u, copy, copies) in enumerate(todo):
         if cancel is not None and cancel.is_set():
@@ -507,6 +482,16 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
             if stack:       # under the target height: the highest bottom (keeps the floor for tall parts)
                 sec = -float(Z[cand].max())
                 cand &= Z >= -sec - 0.25 * cell
+            elif strategy == "waste":     # the least empty space left under it, then the highest bottom
+                wy, wx = np.nonzero(cand)
+                fs = footprint_sums(grid.D, machine.z0_mm, np.isfinite(col.zlo), fft_n, grid._cache, col.fft)
+                w = (col.area_cells * Z[wy, wx].astype(np.float64) + float(col.zlo[np.isfinite(col.zlo)].sum())
+                     - fs[wy, wx]) * cell * cell
+                keep = w <= float(w.min()) + 0.5 * cell * cell * cell * max(1.0, 0.02 * col.area_cells)
+                cand[wy[~keep], wx[~keep]] = False
+                hb = float(Z[cand].max())
+                cand &= Z >= hb - 0.25 * cell
+                sec = float(w.min()) / (100.0 * cell * cell) - 1e-3 * hb
             else:           # the lowest top
                 sec = float(top[cand].min())
                 cand &= top <= sec + 0.25 * cell
