@@ -1,6 +1,7 @@
 """The packer's column model (helixhost.planning.pack_columns): conservative (every surface point of
 the part, sampled here independently by trimesh, lies within its column's [lo, hi]) and exact on
-flat faces, so thin parts stack exactly ``gap`` apart (checked by the independent distance oracle)."""
+flat faces, so thin parts stack exactly ``gap`` apart (checked by the independent distance oracle);
+and the default placement rule keeps the floor for the tall parts."""
 from __future__ import annotations
 
 import numpy as np
@@ -64,3 +65,22 @@ def test_thin_plates_stack_gap_apart(tmp_path):
     assert steps.min() <= 2.0 + 2.0 + 0.5           # the old model added 2 cells (1 mm on helix-mini) more
     worst = min(min_distance(a, b, limit=7.0) for i, a in enumerate(meshes) for b in meshes[i + 1:])
     assert worst >= 2.0 - 1e-6
+
+
+def test_thin_parts_go_over_the_tall_ones(tmp_path):
+    """Six 40 x 30 x 2 mm plates and thirty 14 mm cubes on helix-mini: side by side on the floor the
+    plates leave too little floor for the cubes (the 'low' rule: two layers); the default rule
+    stacks the plates and puts them over the cubes, so the build is one cube high, and is still gap
+    apart, inside, and removable (the independent checks of test_pack)."""
+    from test_pack import check_build
+    trimesh.creation.box([40, 30, 2]).export(tmp_path / "plate.stl")
+    trimesh.creation.box([14, 14, 14]).export(tmp_path / "cube.stl")
+    m = Machine.load("helix-mini")
+    specs = [PartSpec(str(tmp_path / "plate.stl"), copies=6), PartSpec(str(tmp_path / "cube.stl"), copies=30)]
+    low = pack(specs, m, gap_mm=2.0, rotate="z", strategy="low")
+    assert not low.unplaced and low.height_mm > 20.0          # the scenario does need the floor kept
+    res = pack(specs, m, gap_mm=2.0, rotate="z")
+    assert not res.unplaced
+    meshes, _ = check_build(write_job(res, tmp_path / "job.yaml"), m, 2.0)
+    top = max(float(x.bounds[1][2]) for x in meshes) - m.z0_mm
+    assert top <= 14.0 + 1e-6, f"the build is {top:.2f} mm high; one 14 mm cube is the least possible"

@@ -463,6 +463,9 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
     for i, (u, copy, copies) in enumerate(todo):
         if cancel is not None and cancel.is_set():
             raise PackCancelled("packing cancelled")
+        if i and todo[i - 1][0] is not u:      # the footprints' transforms (~4 MB each): one part's at a time
+            for c in todo[i - 1][0].columns:
+                c.fft.clear()
         label = Path(u.spec.file).name + (f" copy {copy}" if copies > 1 else "")
         best = None
         for col in u.columns:
