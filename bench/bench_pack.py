@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import resource
 import sys
 import time
 import warnings
@@ -140,6 +141,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="only the 30-part scenario")
     ap.add_argument("--rotate", default="free", choices=["none", "z", "free"])
     ap.add_argument("--gap", type=float, default=3.0)
+    ap.add_argument("--strategy", default="waste", choices=["waste", "low", "stack"],
+                    help="the packer's placement rule (waste: the default; low: the rule before it)")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     m = Machine.load("helix-ref")
@@ -147,18 +150,18 @@ def main() -> None:
     print(f"machine: {info}")
     print(f"printer: {m.summary()}; annulus {math.pi * (m.r_max_mm ** 2 - m.r_min_mm ** 2):.0f} mm^2")
     print(f"left out of the corpus: {LEFT_OUT}")
-    fig = {"machine": info, "rotate": args.rotate, "gap_mm": args.gap}
+    fig = {"machine": info, "rotate": args.rotate, "gap_mm": args.gap, "strategy": args.strategy}
     for n in ([30] if args.quick else [30, 100]):
         specs = specs_for(n)
         base = shelf_baseline(specs, m, args.gap)
         base_file = shelf_baseline(specs, m, args.gap, lay_flat=False)
         t0, c0 = time.perf_counter(), time.process_time()
-        res = pack(specs, m, gap_mm=args.gap, rotate=args.rotate)
+        res = pack(specs, m, gap_mm=args.gap, rotate=args.rotate, strategy=args.strategy)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         s = res.summary()
         ratio = s["density"] / base["density"] if base["density"] else float("inf")
         print(f"{n} parts ({', '.join(f'{Path(x.file).name} x{x.copies}' for x in specs)}):")
-        print(f"  packer ({args.rotate}): height {s['height_mm']:.1f} mm vs volume lower bound "
+        print(f"  packer ({args.rotate}, {args.strategy}): height {s['height_mm']:.1f} mm vs volume lower bound "
               f"{s['volume_lower_bound_mm']:.1f} mm ({s['height_mm'] / s['volume_lower_bound_mm']:.2f}x), "
               f"density {s['density']:.4f}, {s['parts']} placed, unplaced {s['unplaced']}, "
               f"{wall:.1f} s wall, {cpu:.1f} s CPU")
@@ -183,7 +186,8 @@ def main() -> None:
                              "baseline_file_height_mm": base_file["height_mm"],
                              "baseline_file_density": base_file["density"],
                              "density_ratio_file": round(ratio_file, 3),
-                             "wall_s": round(wall, 2), "cpu_s": round(cpu, 2)}
+                             "wall_s": round(wall, 2), "cpu_s": round(cpu, 2),
+                             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
     print(json.dumps(fig))
 
 

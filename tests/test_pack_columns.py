@@ -28,7 +28,10 @@ def test_column_model_holds_every_surface_point(name, cell):
     mesh = _meshes()[name]
     rng = np.random.default_rng(7)
     R = trimesh.transformations.random_rotation_matrix(rng.random(3))[:3, :3]
-    ext, lo, hi = column_bounds(surface_samples(mesh, cell), mesh, R, cell)
+    samples, cache = surface_samples(mesh, cell), {}
+    column_bounds(samples, mesh, trimesh.transformations.rotation_matrix(0.7, [0, 0, 1])[:3, :3] @ R, cell, cache)
+    ext, lo, hi = column_bounds(samples, mesh, R, cell, cache)      # the z bounds of the same tilt, cached
+    assert len(cache) == 1
     # an independent dense sample of the same surface, put in the same frame (bounding-box corner at 0)
     pts = trimesh.sample.sample_surface_even(mesh, 20000, seed=3)[0] @ R.T
     v = np.asarray(mesh.vertices) @ R.T

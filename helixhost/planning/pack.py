@@ -198,9 +198,9 @@ def _row_blocks(mask: np.ndarray) -> list:
     return blocks
 
 
-def _column_model(samples, R: np.ndarray, cell: float, mesh: trimesh.Trimesh) -> _Column:
+def _column_model(samples, R: np.ndarray, cell: float, mesh: trimesh.Trimesh, cache: dict | None = None) -> _Column:
     """Conservative column model of ``mesh`` rotated by R, from its surface samples (pack_columns)."""
-    ext, lo, hi = column_bounds(samples, mesh, R, cell)
+    ext, lo, hi = column_bounds(samples, mesh, R, cell, cache)
     foot = np.isfinite(lo)
     zl = lo[foot]
     zmin, zmax = float(zl.min()), float(zl.max())
@@ -426,7 +426,7 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
             raise PackCancelled("packing cancelled")
         mesh = _load(s)
         samples = surface_samples(mesh, cell)
-        cols, seen = [], set()
+        cols, seen, zcache = [], set(), {}
         for T in _tilts(mesh, rotate):
             yaws = [0.0]
             if rotate != "none":
@@ -434,7 +434,7 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
                 y0 = _min_rect_yaw(v[:, :2])
                 yaws = sorted({round((y0 + 90.0 * k) % 360.0, 6) for k in range(4)} | {0.0})
             for yaw in yaws:
-                col = _column_model(samples, _rot_z(yaw) @ T, cell, mesh)
+                col = _column_model(samples, _rot_z(yaw) @ T, cell, mesh, zcache)
                 sig = (col.shape, col.zlo.tobytes(), col.zhi.tobytes())
                 if sig not in seen:          # symmetric parts: the same model from several yaws
                     seen.add(sig)
@@ -457,6 +457,7 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
     area = math.pi * (machine.r_max_mm ** 2 - machine.r_min_mm ** 2)
     target = machine.z0_mm + max(max(float(t[0].columns[0].ext[2]) for t in todo), vol / area)
     stack = strategy == "stack"
+    hq = 0.05 * cell            # build heights compare to 1/20 cell: the build height comes first
     from scipy.fft import next_fast_len
     fft_n = next_fast_len(grid.n + max(max(c.shape) for t in todo for c in t[0].columns))
     total = len(todo)
@@ -470,7 +471,7 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
         best = None
         for col in u.columns:
             ez = float(col.ext[2])
-            if best is not None and round(max(target, machine.z0_mm + ez) / cell) > best[0][0]:
+            if best is not None and round(max(target, machine.z0_mm + ez) / hq) > best[0][0]:
                 continue            # cannot beat the best orientation so far: its top can only be higher
             Z = grid.bottoms(col)
             if Z is None:
@@ -481,7 +482,7 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
                 continue
             prim = np.where(ok, np.maximum(top, np.float32(target)), np.inf)
             pmin = float(prim.min())
-            cand = prim <= pmin + 0.25 * cell
+            cand = prim <= pmin + hq
             if stack:       # under the target height: the highest bottom (keeps the floor for tall parts)
                 sec = -float(Z[cand].max())
                 cand &= Z >= -sec - 0.25 * cell
@@ -503,7 +504,7 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
             cy = grid.x0 + (oys + 1) * cell + 0.5 * col.ext[1]
             r = np.hypot(cx, cy)
             j = int(np.argmin(r))
-            key = (round(pmin / cell), round(sec / cell), float(r[j]))
+            key = (round(pmin / hq), round(sec / cell), float(r[j]))
             if best is None or key < best[0]:
                 best = (key, col, int(oys[j]), int(oxs[j]), float(Z[oys[j], oxs[j]]))
         if best is None:

@@ -49,25 +49,35 @@ def tilt_sines(tri: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(0.0, 1.0 - nz * nz))
 
 
-def column_bounds(samples, mesh: trimesh.Trimesh, R: np.ndarray, cell: float) -> tuple:
+def column_bounds(samples, mesh: trimesh.Trimesh, R: np.ndarray, cell: float, cache: dict | None = None) -> tuple:
     """For the part rotated by R and moved to the origin corner: (ext, lo, hi) with lo/hi (fy, fx)
-    float64 grids (+inf / -inf outside the footprint) bounding every surface point's z per column."""
+    float64 grids (+inf / -inf outside the footprint) bounding every surface point's z per column.
+    ``cache``: a dict kept across calls for the same samples; the per-sample z bounds depend only on
+    R's last row (a turn about z does not change them), so they are computed once per tilt."""
     pts, tix = samples
-    q = pts @ R.T
-    shift = q.min(axis=0)
-    q = q - shift
-    ext = q.max(axis=0)
-    tri = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)] @ R.T    # (F, 3, 3)
-    tz = tri[:, :, 2] - shift[2]
-    pad = (cell * tilt_sines(tri))[tix]
-    z = q[:, 2]
-    zhi = np.minimum(z + pad, tz.max(axis=1)[tix])
-    zlo = np.maximum(z - pad, tz.min(axis=1)[tix])
-    ix = np.floor(q[:, 0] / cell).astype(np.int64) + 1
-    iy = np.floor(q[:, 1] / cell).astype(np.int64) + 1
+    key = ("z", np.asarray(R[2], dtype=np.float64).tobytes())
+    zb = cache.get(key) if cache is not None else None
+    if zb is None:
+        tri = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)]             # (F, 3, 3)
+        z = pts @ R[2]
+        z0 = float(z.min())
+        z = z - z0
+        tz = tri @ R[2] - z0                                                                   # (F, 3)
+        pad = (cell * tilt_sines(tri @ R.T))[tix]
+        zb = (np.maximum(z - pad, tz.min(axis=1)[tix]), np.minimum(z + pad, tz.max(axis=1)[tix]), float(z.max()))
+        if cache is not None:
+            cache[key] = zb
+    zlo, zhi, zext = zb
+    x = pts @ R[0]
+    y = pts @ R[1]
+    x = x - x.min()
+    y = y - y.min()
+    ext = np.array([x.max(), y.max(), zext])
+    ix = np.floor(x / cell).astype(np.int64) + 1
+    iy = np.floor(y / cell).astype(np.int64) + 1
     fx, fy = int(ix.max()) + 2, int(iy.max()) + 2
     key = iy * fx + ix
-    order = np.argsort(key, kind="stable")
+    order = np.argsort(key)
     ks = key[order]
     first = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
     hi = np.full(fy * fx, -np.inf, dtype=np.float64)
@@ -89,10 +99,10 @@ def footprint_sums(D: np.ndarray, z0: float, mask: np.ndarray, fft_n: int, cache
     fy, fx = mask.shape
     F = cache.get(("fft", fft_n))
     if F is None:
-        Dc = np.where(np.isfinite(D), D, z0).astype(np.float64) - z0
+        Dc = (np.where(np.isfinite(D), D, z0) - z0).astype(np.float32)     # float32: a heuristic's sums
         F = cache[("fft", fft_n)] = sfft.rfft2(Dc, s=(fft_n, fft_n), workers=1)
     M = col_cache.get(fft_n)
     if M is None:
-        M = col_cache[fft_n] = sfft.rfft2(mask[::-1, ::-1].astype(np.float64), s=(fft_n, fft_n), workers=1)
+        M = col_cache[fft_n] = sfft.rfft2(mask[::-1, ::-1].astype(np.float32), s=(fft_n, fft_n), workers=1)
     full = sfft.irfft2(F * M, s=(fft_n, fft_n), workers=1)
-    return full[fy - 1:n, fx - 1:n] + z0 * float(mask.sum())
+    return full[fy - 1:n, fx - 1:n].astype(np.float64) + z0 * float(mask.sum())
