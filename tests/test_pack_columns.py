@@ -87,3 +87,9 @@ def test_thin_parts_go_over_the_tall_ones(tmp_path):
     meshes, _ = check_build(write_job(res, tmp_path / "job.yaml"), m, 2.0)
     top = max(float(x.bounds[1][2]) for x in meshes) - m.z0_mm
     assert top <= 14.0 + 1e-6, f"the build is {top:.2f} mm high; one 14 mm cube is the least possible"
+
+
+def test_an_unknown_rule_is_named():
+    from helixhost.planning.pack import PackError
+    with pytest.raises(PackError, match="strategy 'tightest'.*waste"):
+        pack([PartSpec("builtin:propeller")], "helix-mini", strategy="tightest")

@@ -379,6 +379,7 @@ def _order_key(u: "_Unique", order: str, cell: float):
 
 
 ORDERS = ("area", "height", "volume")
+STRATEGIES = ("waste", "low", "stack")
 
 
 def pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float | None = None,
@@ -406,6 +407,8 @@ def _pack(specs, machine, gap_mm: float = 3.0, rotate: str = "z", cell_mm: float
         machine = Machine.load(machine)
     if rotate not in ROTATE_MODES:
         raise PackError(f"rotate {rotate!r}: use one of {', '.join(ROTATE_MODES)}")
+    if strategy not in STRATEGIES or order not in ORDERS:
+        raise PackError(f"strategy {strategy!r} / order {order!r}: use one of {', '.join(STRATEGIES)} / {', '.join(ORDERS)}")
     if not (0.0 <= gap_mm <= 100.0):
         raise PackError(f"gap {gap_mm} mm is out of range 0..100 mm")
     width = machine.r_max_mm - machine.r_min_mm
