@@ -479,6 +479,7 @@ class DriveSim:
             await asyncio.sleep(0.02)
             self._update()
             wall = time.monotonic()
+            self._watch_silence(wall)
             if self.link_restore_at is not None and wall >= self.link_restore_at:
                 await self._restore_link()
             if (self.comm_timeout_s > 0 and self.state == OPERATION_ENABLED
@@ -509,6 +510,16 @@ class DriveSim:
             self._silence_over.set()
         self.last_request_wall = time.monotonic()
         self._event("restore_link", "link restored")
+
+    def _watch_silence(self, wall: float) -> None:
+        """The drive's own record for "the arm stops when the host goes quiet" (bench/chaos.py checks it):
+        the longest wall time the motor was still moving since the last Modbus request, whatever the state
+        machine thought; ``status()["silence"]``. Judged against comm_timeout_s + the quick-stop ramp."""
+        rec = self.__dict__.setdefault("silence", {"max_moving_silent_s": 0.0, "at_wall": None, "samples": 0})
+        rec["samples"] += 1
+        gap = wall - self.last_request_wall
+        if gap > rec["max_moving_silent_s"] and abs(self.velocity_at(self.clock.now())) > 1e-4:
+            rec["max_moving_silent_s"], rec["at_wall"] = gap, wall
 
     # -- faults -----------------------------------------------------------------------------
     async def inject_async(self, fault: str, **kw) -> dict:
@@ -575,4 +586,5 @@ class DriveSim:
                 "fault": self.state in (FAULT, FAULT_REACTION_ACTIVE), "error_code": self.error_code,
                 "fault_reason": self.fault_reason, "link_up": self.link_up, "requests": self.requests,
                 "glitch_counts": self.glitch_counts, "sim_time_s": now, "time_scale": self.clock.time_scale,
-                "comm_timeout_s": self.comm_timeout_s, "events": self.events[-10:]}
+                "comm_timeout_s": self.comm_timeout_s, "events": self.events[-10:],
+                "quick_stop_decel_rps2": self.qs_decel, "silence": dict(getattr(self, "silence", {}))}
