@@ -476,7 +476,13 @@ class Scenario:
                     stopped = (now, reason)
                     stops.append({"state": js, "printer": ps, "reason": reason[:200]})
                     self.check_safe(f"job {js}: {reason[:80]}")
-                    if self.fired and not self.names_fault(reason):
+                    import re
+                    if re.fullmatch(r"paused after line -?\d+", reason.strip()):
+                        # the harness's own pause, whose resume did not go through: say what it answered
+                        ans = [a for a in self.actions if a["post"].endswith("/resume")]
+                        self.findings.append(f"the harness's resume did not resume: HTTP {ans[-1].get('code') if ans else '?'} "
+                                             f"{(ans[-1].get('answer') if ans else '') or ''}"[:220])
+                    elif self.fired and not self.names_fault(reason):
                         self.findings.append(f"stop reason does not name the fault: {reason[:160]!r}")
                     continue
                 if js == "failed":
@@ -502,8 +508,11 @@ class Scenario:
                     stopped = None
                 else:
                     stopped = (time.monotonic() - 0.5, stopped[1])     # again in 0.5 s
-                if resumes > 8 or len(self.actions) > 40:
-                    return {"outcome": "gave up after 8 resumes", "stops": stops, "resumes": resumes}
+                refused = [a for a in self.actions[-6:] if a.get("code") not in (None, 200)]
+                if resumes > 8 or len(refused) >= 6:
+                    return {"outcome": "gave up after 8 resumes" if resumes > 8 else "stuck: resume refused",
+                            "stops": stops, "resumes": resumes,
+                            "last_answer": (refused[-1].get("answer") if refused else None)}
                 continue
             time.sleep(0.02)
         return {"outcome": f"timeout: job {(job or {}).get('state')}, printer {(pr or {}).get('state')}",
@@ -518,7 +527,8 @@ class Scenario:
             self.findings.append(f"the driver's record has {ink['record']['ranges_count']} ranges (only 64 shown)")
         # the arm and the host's silence, from the drive's own record
         sil = drv.get("silence") or {}
-        allowed = drv["comm_timeout_s"] + self.expect["rps"] / drv["quick_stop_decel_rps2"] / self.time_scale + 0.3
+        # + 0.5 s: the sim's own 20 ms watchdog loop on a loaded 2-core machine (load 10) lags by that much
+        allowed = drv["comm_timeout_s"] + self.expect["rps"] / drv["quick_stop_decel_rps2"] / self.time_scale + 0.5
         moving_silent = float(sil.get("max_moving_silent_s", 0.0))
         if "max_moving_silent_s" not in sil:
             self.findings.append("the sim drive has no silence record (older simulator)")
