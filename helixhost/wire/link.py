@@ -28,10 +28,15 @@ import asyncio
 import collections
 import inspect
 import logging
+import os
 import queue
 import random
+import select
 import threading
 import time
+
+import serial
+from serial.urlhandler.protocol_socket import Serial as _SocketSerial
 
 from .. import wire as P
 
@@ -89,6 +94,8 @@ class InkjetLink:
     """Host side of the inkjet link (see module docstring). All coroutines run on one event loop."""
 
     TICK_LATE_S = 0.05      # the 10 ms ticker ran this much later than due: the host itself was starved
+    TICK_S = 0.01           # ticker period while frames are in flight or a job runs (slower when idle)
+    READ_TIMEOUT_S = 0.1    # the reader thread's port timeout (a read returns as soon as a byte arrives)
     PROBE_S = 0.02          # heartbeat this soon after the last frame while frames are unacked (tail-loss probe)
 
     def __init__(self, url: str, baudrate: int = 3_000_000, *, open_timeout_s: float = 3.0,
@@ -119,6 +126,7 @@ class InkjetLink:
         self._closing = threading.Event()
         self._port_lock = threading.Lock()
         self._tick_task = None
+        self._tick_waiter: asyncio.Future | None = None
         self._listeners: list = []
         self._status: P.Status | None = None
         self._tile: P.TileStatus | None = None
@@ -146,7 +154,7 @@ class InkjetLink:
         self._stats = {"retransmits": 0, "retransmit_events": 0, "naks": 0, "frames_tx": 0, "frames_rx": 0,
                        "bytes_tx": 0, "bytes_rx": 0, "lines_tx": 0, "line_bytes_tx": 0, "driver_errors": 0,
                        "reconnects": 0, "port_errors": 0, "credit_waits": 0,
-                       "error_retransmits": 0, "late_ticks": 0}
+                       "error_retransmits": 0, "late_ticks": 0, "ticks": 0, "rx_reads": 0}
 
     # ------------------------------------------------------------------ public API
     async def open(self) -> dict:
@@ -396,7 +404,7 @@ class InkjetLink:
     # ------------------------------------------------------------------ port threads
     def _open_port(self):
         import serial
-        ser = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=0.02, write_timeout=None,
+        ser = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=self.READ_TIMEOUT_S, write_timeout=None,
                                     do_not_open=True)
         ser.open()
         return ser
@@ -423,8 +431,7 @@ class InkjetLink:
                 loop.call_soon_threadsafe(self._on_reconnected)
                 continue
             try:
-                n = ser.in_waiting
-                data = ser.read(n if n > 0 else 1)
+                data = self._read_some(ser)
             except Exception as e:
                 if self._closing.is_set():
                     return
@@ -432,6 +439,23 @@ class InkjetLink:
                 continue
             if data:
                 loop.call_soon_threadsafe(self._on_bytes, data)
+
+    def _read_some(self, ser) -> bytes:
+        """What the port holds, waiting up to its timeout for a first byte. A ``socket://`` port's ``in_waiting``
+        is only 0 or 1 (readable or not), so pyserial reads it byte by byte: every status frame cost ~50 loop
+        wake-ups. Its socket is non-blocking: wait until it is readable, then take what has arrived at once."""
+        if not isinstance(ser, _SocketSerial):
+            n = ser.in_waiting
+            return ser.read(n if n > 0 else 1)
+        if not select.select([ser], [], [], self.READ_TIMEOUT_S)[0]:
+            return b""
+        try:
+            data = os.read(ser.fileno(), 65536)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        if not data:
+            raise serial.SerialException("socket disconnected")
+        return data
 
     def _writer(self):
         while True:
@@ -532,6 +556,7 @@ class InkjetLink:
         acked = self._loop.create_future() if wait_ack else None
         tx = _Tx(msg, fut, acked)
         self._pending.append(tx)
+        self._wake_ticker()            # back to the fast tick: the RTO, the tail-loss probe, credit
         self._pump()
         await fut
         if acked is not None:
@@ -604,6 +629,7 @@ class InkjetLink:
         self.rto = min(self.rto_max_s, max(self.rto_min_s, self.srtt + max(0.001, 4 * self.rttvar)))
 
     def _on_bytes(self, data: bytes):
+        self._stats["rx_reads"] += 1
         self._stats["bytes_rx"] += len(data)
         for m in self._dec.feed(data):
             self._on_message(m)
@@ -743,15 +769,48 @@ class InkjetLink:
         finally:
             self._status_waiters.remove(w)
 
+    def _tick_delay(self, now: float) -> float:
+        """How long the ticker may sleep: TICK_S while frames are unacked or waiting (RTO, tail-loss probe,
+        credit) or the driver holds a running or stopped job; otherwise until the next heartbeat or the
+        driver-lost check is due (idle: ~10 wake-ups a second instead of 100). A frame to send wakes it at once."""
+        st = self._status
+        if self._unacked or self._pending or (st is not None and st.state in (P.State.ACTIVE, P.State.STOPPED)):
+            return self.TICK_S
+        due = self._last_tx + self.heartbeat_s
+        if self._connected:
+            due = min(due, self._last_rx + self.driver_timeout_s)
+        return min(self.heartbeat_s, max(self.TICK_S, due - now + 0.001))
+
+    async def _tick_sleep(self, delay: float) -> float:
+        """Sleep ``delay`` s (cut short by :meth:`_wake_ticker`); returns when the tick was due."""
+        t0 = time.monotonic()
+        if delay <= self.TICK_S:
+            await asyncio.sleep(delay)
+            return t0 + delay
+        fut = self._loop.create_future()
+        h = self._loop.call_later(delay, lambda: fut.done() or fut.set_result(False))
+        self._tick_waiter = fut
+        try:
+            early = await fut
+        finally:
+            h.cancel()
+            self._tick_waiter = None
+        return time.monotonic() if early else t0 + delay
+
+    def _wake_ticker(self) -> None:
+        w = self._tick_waiter
+        if w is not None and not w.done():
+            w.set_result(True)
+
     async def _ticker(self):
-        self._tick_t = time.monotonic()
         while True:
-            await asyncio.sleep(0.01)
+            due = await self._tick_sleep(self._tick_delay(time.monotonic()))
             now = time.monotonic()
             # a tick that comes late means this process did not run (CPU busy): acks may be waiting unread in
             # the port, so the timer is judged on the next tick, after they were taken
-            late = now - self._tick_t > self.TICK_LATE_S and not self._tick_skipped
+            late = now - due > self.TICK_LATE_S - self.TICK_S and not self._tick_skipped
             self._tick_t, self._tick_skipped = now, late
+            self._stats["ticks"] += 1
             if late:
                 self._stats["late_ticks"] += 1
             if now - self._last_tx >= (self.PROBE_S if self._unacked else self.heartbeat_s):
