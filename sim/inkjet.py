@@ -909,6 +909,7 @@ class InkjetSim:
                   pngs_pending=len(self._png_tasks) + len(self._rev_parts),
                   lines_fired_twice=self.lines_fired_twice, record=self.record_summary(),
                   tile=self._tile_status().as_dict(), version=f"{self.version[0]}.{self.version[1]}")
+        st["tiles_loaded"] = self.tiles_loaded          # uploads this board took (TILE_END accepted)
         return st
 
     def record_summary(self, max_ranges: int = 64) -> dict:

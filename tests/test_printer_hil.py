@@ -200,9 +200,9 @@ async def test_whole_print_bit_identical(procs, tmp_path, mini, codec):
             tev = tile_events(events)
             assert tev[0]["state"] == "uploading" and tev[-1]["state"] == "held"
             assert "uploading drop tile, 0.9 MB" in tev[0]["message"]
-            assert any(e["type"] == "state" and e["message"].startswith("uploading drop tile") for e in events)
             assert s["tile"]["state"] == "held" and s["tile"]["uploads"] == 1 and s["tile"]["bytes"] == 884_736
-            assert rep["tile_uploaded"] and rep["tile_upload_s"] > 0
+            # it went up when the controller connected (tests/test_tile_connect_hil.py): the job found it held
+            assert s["tile"]["preloads"] == 1 and not rep["tile_uploaded"]
             # coverage runs: the line data is a few bytes per line, not ~60 as with drop levels
             assert rep["bytes_sent"] < 3 * rep["lines_total"], rep["bytes_sent"]
         else:

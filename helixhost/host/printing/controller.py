@@ -209,6 +209,8 @@ class PrintController:
                 self.store.set_state(other["id"], "interrupted",
                                      "another print was active at the same time; restart it by hand")
             await self._recover(job)
+        if self._task is None or self._task.done():     # idle: the drop tile now, so the first job need not wait
+            self.tiles.preload(self.link, self.cfg.codec, self.cfg.inkjet_url)
 
     async def _connect(self) -> None:
         from ...wire.link import InkjetLink
@@ -225,6 +227,7 @@ class PrintController:
 
     async def close(self) -> None:
         """Stop what runs (a print in progress is paused where possible) and disconnect."""
+        self.tiles.cancel_preload()
         if getattr(self, "keeper", None) is not None:
             await self.keeper.stop()
         if self._task is not None and not self._task.done():

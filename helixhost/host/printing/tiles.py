@@ -30,7 +30,9 @@ class TileManager:
         self._publish, self._set_state, self._get_state, self._stop_reason = publish, set_state, get_state, stop_reason
         self.tile_of: tuple | None = None    # (tile_id, tile uint8 (P, N)) of this machine, computed once
         self.status = {"state": "none", "tile_id": None, "bytes": 0, "sent_bytes": 0, "uploads": 0,
-                       "skipped": 0, "upload_s": 0.0, "message": ""}
+                       "skipped": 0, "upload_s": 0.0, "message": "", "preloads": 0}
+        self._preload: asyncio.Task | None = None     # the upload started at connect (see preload)
+        self._preload_link = None
 
     def machine_tile(self) -> tuple[int, np.ndarray]:
         """(tile_id, tile) of this machine's drop schedule (FiringPlanner.tile; runs in a thread, once)."""
@@ -39,11 +41,14 @@ class TileManager:
         tile = FiringPlanner(self.machine).tile
         return tile_id_of(tile, self.machine.bits_per_pixel), tile
 
-    async def ensure(self, link, job_id) -> tuple[int, float | None]:
+    async def ensure(self, link, job_id, background: bool = False) -> tuple[int, float | None]:
         """Make the driver on ``link`` hold the tile. Returns (tile id for CONFIGURE, seconds the upload
-        took, or None when nothing was uploaded)."""
+        took, or None when nothing was uploaded). ``background`` (the upload at connect, no job in hand):
+        the printer's state is left alone and no stop request ends it."""
         from ...wire import line_bytes
         loop = asyncio.get_running_loop()
+        if not background:
+            await self._join_preload(link)
         if self.tile_of is None:
             self.tile_of = await loop.run_in_executor(None, self.machine_tile)
         tid, tile = self.tile_of
@@ -62,7 +67,8 @@ class TileManager:
         msg = f"uploading drop tile, {total / 1e6:.1f} MB, ~{est:.0f} s"
         ts.update(state="uploading", sent_bytes=0, message=msg)
         prev_state = self._get_state()
-        self._set_state("starting", msg)
+        if not background:
+            self._set_state("starting", msg)
         self._publish("tile", state="uploading", tile_id=tid, bytes=total, sent_bytes=0, progress=0.0,
                       estimate_s=round(est, 1), message=msg)
 
@@ -74,7 +80,7 @@ class TileManager:
         try:
             while not task.done():
                 await asyncio.wait({task}, timeout=0.5)
-                stop = self._stop_reason()
+                stop = None if background else self._stop_reason()
                 if stop is not None:
                     raise stop
                 sent = min(total, bytes_tx() - tx0)
@@ -97,8 +103,65 @@ class TileManager:
         self._publish("tile", state="held", tile_id=tid, bytes=total, sent_bytes=total, progress=1.0,
                       elapsed_s=round(dt, 2), message=ts["message"])
         log.info("%s", ts["message"])
-        self._set_state(prev_state, f"{ts['message']}; preparing job {job_id}")
+        if not background:
+            self._set_state(prev_state, f"{ts['message']}; preparing job {job_id}")
         return tid, (dt if res.get("uploaded") else None)
+
+
+    # ------------------------------------------------------------ upload at connect
+    def preload(self, link, want_codec, inkjet_url: str = "") -> asyncio.Task | None:
+        """Upload the tile now, in the background, to an idle driver that was just connected (so the first job
+        does not wait ~21 s for it on helix-ref). Nothing when the job would not use codec 2, when the driver
+        runs a job, or when it already holds this tile (a job's :meth:`ensure` checks the tile again and
+        uploads on a mismatch). The printer's state is left alone (it stays idle; the tile's own status and
+        ``tile`` events show the progress). Returns the task, or None."""
+        if self._preload is not None and not self._preload.done():
+            if self._preload_link is link:
+                return self._preload
+            self._preload.cancel()        # started on a link that is gone since
+        try:
+            if choose_codec(want_codec, getattr(link, "info", None), inkjet_url) != 2:
+                return None
+        except PrintError:
+            return None                   # print.codec 2 on a 1.0 driver: the job says so when it starts
+        if as_dict(link.status).get("state") in ("ACTIVE", "STOPPED"):
+            return None                   # a job the daemon left behind: recovery owns the driver
+        self._preload_link = link
+        self._preload = asyncio.get_running_loop().create_task(self._preload_run(link), name="tile-preload")
+        return self._preload
+
+    async def _preload_run(self, link) -> None:
+        try:
+            tid, dt = await self.ensure(link, None, background=True)
+            if dt is not None:
+                self.status["preloads"] += 1
+                log.info("drop tile %#010x uploaded at connect in %.1f s: the next job starts without it", tid, dt)
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:            # the job's ensure() tries again and says what went wrong
+            log.warning("drop tile upload at connect failed (the next job uploads it): %s", e)
+
+    async def _join_preload(self, link) -> None:
+        """A job's ensure(): let an upload started at connect finish (on this link) instead of starting over."""
+        task = self._preload
+        if task is None or task.done() or asyncio.current_task() is task:
+            return
+        if self._preload_link is not link:
+            task.cancel()
+            return
+        while not task.done():
+            ts = self.status
+            self._set_state(self._get_state(), f"finishing the drop tile upload started at connect "
+                                               f"({ts['sent_bytes'] / max(1, ts['bytes']):.0%} of "
+                                               f"{ts['bytes'] / 1e6:.1f} MB)")
+            await asyncio.wait({task}, timeout=0.5)
+            stop = self._stop_reason()
+            if stop is not None:
+                raise stop
+
+    def cancel_preload(self) -> None:
+        if self._preload is not None and not self._preload.done():
+            self._preload.cancel()
 
 
 def choose_codec(want, info: dict | None, inkjet_url: str) -> int:
