@@ -412,7 +412,12 @@ class PrintController:
         """Leave emergency stop / error: reset a drive fault; the printer becomes idle."""
         if self._task is not None and not self._task.done():
             raise PrintError(f"job {self.job_id} is still {self.state}")
-        if self.link is None or self.drive is None:
+        keeper = getattr(self, "keeper", None)
+        if (self.link is None or self.drive is None) and keeper is not None:
+            if not await keeper.connect_once():     # under the keeper's lock: never two connections at once
+                raise PrintError(f"cannot connect to the machine: {keeper.last_error}; check that it is powered "
+                                 f"(the daemon keeps retrying by itself)")
+        elif self.link is None or self.drive is None:
             await self._connect()
         try:
             await self.drive.fault_reset()

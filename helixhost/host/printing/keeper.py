@@ -67,6 +67,10 @@ class ConnectionKeeper:
         self._lost = asyncio.Event()
         self._lost_why = ""
         self._task: asyncio.Task | None = None
+        #: held while the devices are being connected or dropped: the keeper and the operator's reset()
+        #: (which comes through connect_once) never open two links or two drive sessions at once
+        self.lock = asyncio.Lock()
+        self._heard: tuple = ()            # the (link, drive) pair our listeners are on
 
     # ---------------------------------------------------------------- public
     def start(self) -> None:
@@ -89,23 +93,35 @@ class ConnectionKeeper:
                 "retry_in_s": None if self.retry_at is None else round(max(0.0, self.retry_at - time.monotonic()), 2)}
 
     async def connect_once(self) -> bool:
-        """One attempt: connect both devices (closing a half-open pair first). True when connected."""
+        """One attempt: connect both devices (closing a half-open pair first). True when connected.
+        Under :attr:`lock`; when the other caller (the keeper or a reset) connected them meanwhile, True at once."""
         ctl = self.ctl
-        try:
-            await asyncio.wait_for(ctl._connect(), self.CONNECT_TIMEOUT_S)
-        except asyncio.CancelledError:
-            raise
-        except Exception as e:
-            await self._drop()
-            self.attempts += 1
-            self.last_error = f"{type(e).__name__}: {e}" if not str(e) else str(e)
-            return False
+        async with self.lock:
+            if self._connected():
+                self._listen()
+                return True
+            try:
+                await asyncio.wait_for(ctl._connect(), self.CONNECT_TIMEOUT_S)
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:
+                await self._drop()
+                self.attempts += 1
+                self.last_error = f"{type(e).__name__}: {e}" if not str(e) else str(e)
+                return False
+            self._listen()
+            return True
+
+    def _listen(self) -> None:
+        ctl = self.ctl
+        if self._heard == (ctl.link, ctl.drive):
+            return
+        self._heard = (ctl.link, ctl.drive)
         for dev, cb in ((ctl.link, self._on_link_event), (ctl.drive, self._on_drive_event)):
             try:
                 dev.add_listener(cb)
             except Exception:
                 log.exception("machine keeper: cannot listen to %s", dev)
-        return True
 
     # ---------------------------------------------------------------- internals
     def _idle(self) -> bool:
@@ -187,6 +203,7 @@ class ConnectionKeeper:
                     continue
             why = self._lost_why
             log.warning("lost the machine while idle (%s): closing both links and reconnecting", why)
-            await self._drop()
+            async with self.lock:
+                await self._drop()
             lost_before = True
             ctl._set_state("disconnected", f"lost the machine while idle: {why}; reconnecting")
