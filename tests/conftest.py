@@ -63,6 +63,13 @@ class ProcessGroup:
         return p
 
     def stop(self, p: subprocess.Popen, sig=signal.SIGTERM, timeout: float = 10.0) -> None:
+        if p.poll() is not None:
+            # the leader is gone (killed alone by a test): what it left in its group goes too
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+            return
         if p.poll() is None:
             try:
                 os.killpg(p.pid, sig)

@@ -112,8 +112,8 @@ _W: dict = {}
 def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_s: float,
                  units: str | None = None, codec: int = 1) -> None:
     """Runs once in each worker process: build the slicer and the firing planner for the job."""
-    from ..geometry.slicer import HelixSlicer
     _watch_parent()
+    from ..geometry.slicer import HelixSlicer
     machine = Machine.from_dict(machine_dict, source=machine_dict.get("name", "<machine>"))
     _W.clear()
     _W["machine"] = machine
@@ -147,9 +147,15 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
 
 
 def _watch_parent() -> None:
-    """Exit when the host process dies (kill -9 leaves no orphaned workers behind)."""
+    """Exit when the host process dies (kill -9 leaves no orphaned workers behind): on Linux the kernel
+    SIGKILLs the worker when its parent dies (prctl PR_SET_PDEATHSIG; the workers are spawned by the pool's
+    submit() on the daemon's event-loop thread, which lives as long as the daemon); elsewhere, and as a
+    second guard, a thread that polls the parent pid."""
     import threading
-    parent = os.getppid()
+    # the pid the pool spawned us from (not getppid(): a host killed while this worker was still starting
+    # has already left it to init, and the watch would then wait for init to die)
+    parent = getattr(multiprocessing.parent_process(), "pid", None) or os.getppid()
+    _die_with_parent(parent)
 
     def run():
         while True:
@@ -157,6 +163,24 @@ def _watch_parent() -> None:
             if os.getppid() != parent:
                 os._exit(0)
     threading.Thread(target=run, name="parent-watch", daemon=True).start()
+
+
+def _die_with_parent(parent: int) -> bool:
+    """PR_SET_PDEATHSIG = SIGKILL for this process (Linux; False elsewhere or when it cannot be set)."""
+    import sys
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+        import signal
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) != 0:         # 1 = PR_SET_PDEATHSIG
+            return False
+    except (OSError, AttributeError):
+        return False
+    if os.getppid() != parent:              # the parent died before the call: the signal will not come
+        os._exit(0)
+    return True
 
 
 def _slicer():
