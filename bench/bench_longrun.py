@@ -113,6 +113,20 @@ def proc_figures(pid: int, data: Path) -> dict:
             "db_files_kb": round(files / 1024, 1)}
 
 
+def settled_figures(pid: int, data: Path, timeout_s: float = 10.0) -> dict:
+    """proc_figures once fds, threads and children hold still for 0.5 s: the printer reports idle while the
+    job's worker pool may still be winding down (a passing spike is not growth)."""
+    t_end = time.monotonic() + timeout_s
+    f = proc_figures(pid, data)
+    while time.monotonic() < t_end:
+        time.sleep(0.5)
+        g = proc_figures(pid, data)
+        if all(g[k] == f[k] for k in ("fds", "threads", "children")):
+            return g
+        f = g
+    return f
+
+
 def slope(ys: list[float]) -> float:
     """Least-squares growth per step of ys (0 for fewer than 2 points)."""
     n = len(ys)
@@ -170,7 +184,7 @@ class Rig:
                     pass
         return {}
 
-    def one_job(self, fname: str, timeout_s: float) -> dict:
+    def one_job(self, fname: str, timeout_s: float, abort_at_first_line: bool = False) -> dict:
         job = api(self.http, "POST", "/api/jobs", {"file": fname})["job"]
         jid = job["id"]
         t0 = time.monotonic()
@@ -182,6 +196,8 @@ class Rig:
                 rec = (control(self.ctl, op="status").get("inkjet") or {}).get("record") or {}
                 if rec.get("lines", 0) > 0 and rec.get("job_id") == (jid & 0xFFFFFFFF):
                     first = time.monotonic() - t0
+                    if abort_at_first_line:
+                        api(self.http, "POST", f"/api/jobs/{jid}/abort")
             st = api(self.http, "GET", f"/api/jobs/{jid}")["job"]["state"]
             if st in ("completed", "failed", "aborted", "interrupted"):
                 break
@@ -209,15 +225,16 @@ def run(a, src: str | None, tmp: Path, label: str) -> dict:
         pid = rig.daemon.pid
         rows, figs = [], []
         for i in range(a.jobs):
-            r = rig.one_job(fname, a.job_timeout_s)
-            f = proc_figures(pid, rig.data)
+            r = rig.one_job(fname, a.job_timeout_s, a.first_line_only)
+            f = settled_figures(pid, rig.data)
             rows.append(r)
             figs.append(f)
             print(f"  {label} job {i + 1:2d}: {r['state']}, first line {r['first_line_s']} s, {r['wall_s']} s, "
                   f"underruns {r['underruns']}, loop lag p99 {r['loop_lag_p99_ms']} ms, tile uploaded "
                   f"{r['tile_uploaded']} | rss {f['rss_kb'] / 1024:.1f} MB, fds {f['fds']}, threads {f['threads']}, "
                   f"children {f['children']}, sqlite {f['db_kb']:.0f} KB ({f['db_files_kb']:.0f} KB on disk)", flush=True)
-        out = {"jobs": len(rows), "jobs_completed": sum(r["state"] == "completed" for r in rows),
+        out = {"jobs": len(rows), "jobs_completed": sum(r["state"] in ("completed", "aborted" if a.first_line_only
+                                                                       else "completed") for r in rows),
                "first_line_s_first_job": rows[0]["first_line_s"],
                "first_line_s_median": statistics.median(r["first_line_s"] or 0 for r in rows),
                "underruns": sum(r["underruns"] for r in rows)}
@@ -286,6 +303,8 @@ def main(argv=None) -> int:
     ap.add_argument("--job-timeout-s", type=float, default=600.0)
     ap.add_argument("--rss-kb-per-job", type=float, default=512.0, help="bound: RSS growth per job after warm-up")
     ap.add_argument("--db-kb-per-job", type=float, default=64.0, help="bound: SQLite growth per job after warm-up")
+    ap.add_argument("--first-line-only", action="store_true",
+                    help="abort each job at its first line (start-to-first-line on a large machine, e.g. helix-ref)")
     ap.add_argument("--soak-s", type=float, default=0.0, help="then print back to back for this many wall seconds")
     ap.add_argument("--soak-time-scale", type=float, default=20.0, help="the simulator's time scale in the soak")
     ap.add_argument("--baseline-src", default=None, help="source tree of the daemon to compare against (run first)")
