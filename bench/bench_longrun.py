@@ -232,7 +232,8 @@ def run(a, src: str | None, tmp: Path, label: str) -> dict:
             print(f"  {label} job {i + 1:2d}: {r['state']}, first line {r['first_line_s']} s, {r['wall_s']} s, "
                   f"underruns {r['underruns']}, loop lag p99 {r['loop_lag_p99_ms']} ms, tile uploaded "
                   f"{r['tile_uploaded']} | rss {f['rss_kb'] / 1024:.1f} MB, fds {f['fds']}, threads {f['threads']}, "
-                  f"children {f['children']}, sqlite {f['db_kb']:.0f} KB ({f['db_files_kb']:.0f} KB on disk)", flush=True)
+                  f"children {f['children']}, sqlite {f['db_kb']:.0f} KB ({f['db_files_kb']:.0f} KB on disk)",
+                  flush=True)
         out = {"jobs": len(rows), "jobs_completed": sum(r["state"] in ("completed", "aborted" if a.first_line_only
                                                                        else "completed") for r in rows),
                "first_line_s_first_job": rows[0]["first_line_s"],
@@ -324,8 +325,9 @@ def main(argv=None) -> int:
                 figures["ratio_" + k] = round(figures[k] / b, 3) if b and figures.get(k) is not None else None
         if a.soak_s > 0:
             figures.update(soak(a, Path(d)))
-    figures.update(machine=a.machine, time_scale=a.time_scale, soak_time_scale=a.soak_time_scale if a.soak_s else None, warmup=a.warmup, bound_rss_kb_per_job=a.rss_kb_per_job,
-                   bound_db_kb_per_job=a.db_kb_per_job, cpu_count=info["cpu_count"], load_avg=round(os.getloadavg()[0], 2))
+    figures.update(machine=a.machine, time_scale=a.time_scale, soak_time_scale=a.soak_time_scale if a.soak_s else None,
+                   warmup=a.warmup, bound_rss_kb_per_job=a.rss_kb_per_job, bound_db_kb_per_job=a.db_kb_per_job,
+                   cpu_count=info["cpu_count"], load_avg=round(os.getloadavg()[0], 2))
     print(json.dumps(figures, sort_keys=True))
     return 0 if figures.get("bound_ok") else 1
 
