@@ -965,6 +965,7 @@ class InkjetSim:
                   lines_fired_twice=self.lines_fired_twice, record=self.record_summary(),
                   tile=self._tile_status().as_dict(), version=f"{self.version[0]}.{self.version[1]}",
                   boot_id=self.boot_id, reboots=self.reboots)
+        st["tiles_loaded"] = self.tiles_loaded          # uploads this board took (TILE_END accepted)
         return st
 
     def record_summary(self, max_ranges: int = 64) -> dict:

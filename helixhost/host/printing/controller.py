@@ -211,6 +211,8 @@ class PrintController:
                 self.store.set_state(other["id"], "interrupted",
                                      "another print was active at the same time; restart it by hand")
             await self._recover(job)
+        if self._task is None or self._task.done():     # idle: the drop tile now, so the first job need not wait
+            self.tiles.preload(self.link, self.cfg.codec, self.cfg.inkjet_url)
 
     async def _connect(self) -> None:
         from ...wire.link import InkjetLink
@@ -227,6 +229,7 @@ class PrintController:
 
     async def close(self) -> None:
         """Stop what runs (a print in progress is paused where possible) and disconnect."""
+        self.tiles.cancel_preload()
         if getattr(self, "keeper", None) is not None:
             await self.keeper.stop()
         await self.healer.stop()
@@ -415,7 +418,12 @@ class PrintController:
         """Leave emergency stop / error: reset a drive fault; the printer becomes idle."""
         if self._task is not None and not self._task.done():
             raise PrintError(f"job {self.job_id} is still {self.state}")
-        if self.link is None or self.drive is None:
+        keeper = getattr(self, "keeper", None)
+        if (self.link is None or self.drive is None) and keeper is not None:
+            if not await keeper.connect_once():     # under the keeper's lock: never two connections at once
+                raise PrintError(f"cannot connect to the machine: {keeper.last_error}; check that it is powered "
+                                 f"(the daemon keeps retrying by itself)")
+        elif self.link is None or self.drive is None:
             await self._connect()
         try:
             await self.drive.fault_reset()
