@@ -64,6 +64,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from . import sweep
 from .machine import Machine
 
 __all__ = ["HelixSlicer", "SlicerError"]
@@ -152,6 +153,10 @@ class HelixSlicer:
     -> float64 (len(lines), len(nozzles), 3) sample positions.
     """
 
+    #: False: the reference path (per-pair codes, face sectors, lexsort on radii); the default
+    #: path (geometry.sweep) gives the same runs, faster; tests compare the two
+    _sweep = True
+
     def __init__(self, model, machine: Machine | str | os.PathLike = "helix-mini"):
         if not isinstance(machine, Machine):
             machine = Machine.load(machine)
@@ -208,8 +213,10 @@ class HelixSlicer:
         self._edge = np.ascontiguousarray(np.stack([v[elo, 2], inv_dz, v[elo, 0], v[ehi, 0] - v[elo, 0],
                                                      v[elo, 1], v[ehi, 1] - v[elo, 1]], axis=1))
         self._fedge = inv.astype(np.int64).ravel()           # (F*3,) face edge -> edge id
+        self._edge_cols = tuple(np.ascontiguousarray(c) for c in self._edge.T)   # for geometry.sweep
         fz = v[f, 2]                                          # (F, 3)
         self._fz = np.ascontiguousarray(fz)
+        self._f_edges, self._f_zmid = sweep.face_edges(self._fedge, fz, _LUT_FIRST, _LUT_SECOND)
         self._f_zmin = fz.min(axis=1)
         self._f_zmax = fz.max(axis=1)
         vol = np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6.0
@@ -272,6 +279,7 @@ class HelixSlicer:
                                       f"increase along the head")
             self._groups.append(_Group(ph, dz, hs, min(float(r[0]) for r, _ in hs),
                                        np.cos(theta), np.sin(theta)))
+            self._groups[-1].grid = sweep.GroupGrid(hs)
         self._dz_min = min(g.dz for g in self._groups)
         self._dz_max = max(g.dz for g in self._groups)
 
@@ -384,6 +392,10 @@ class HelixSlicer:
                 k, r, sg = self._crossings(g, n)
                 if len(k) == 0:
                     continue
+                if self._sweep:                  # integer winding keys (geometry.sweep)
+                    for x, acc in zip(sweep.group_runs(g.grid, k, r, sg), (lines, starts, stops)):
+                        acc += x
+                    continue
                 lk, rin, rout = self._intervals(k, r, sg)
                 for radii, first in g.heads:
                     a = np.searchsorted(radii, rin, "left")
@@ -438,6 +450,8 @@ class HelixSlicer:
 
     def _crossings(self, g: _Group, n: int):
         """All crossings of group g's rays in revolution n: (line int64, radius f64, sign int8)."""
+        if self._sweep:                          # the same crossings, less work (geometry.sweep)
+            return sweep.crossings(self, g, n)
         m = self.machine
         L = m.lines_per_rev
         zl = m.z0_mm + (n + self._kL) * m.layer_mm + g.dz          # (L,) the contract's z_k
