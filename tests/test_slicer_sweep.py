@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from helixhost.geometry import sweep_jit
 from helixhost.machine import Machine
 from helixhost.slicer import HelixSlicer
 
@@ -27,9 +28,19 @@ def mini() -> Machine:
 
 
 def both(sl: HelixSlicer, n: int):
+    """(compiled or numpy sweep, reference, the sweep's stats); the numpy sweep is compared with the
+    reference here too when the compiled one is in use."""
     sl._sweep = True
     fast = sl._runs_raw(n)
     stats = dict(sl.last_stats)
+    if sweep_jit.available():
+        sweep_jit._JIT = False
+        try:
+            plain = sl._runs_raw(n)
+        finally:
+            sweep_jit._JIT = True
+        for a, b in zip(fast, plain):
+            assert np.array_equal(a, b), n
     sl._sweep = False
     ref = sl._runs_raw(n)
     sl._sweep = True
@@ -127,3 +138,31 @@ def test_dense_packed_revolution_on_helix_ref(shared_models):
     sl = HelixSlicer(trimesh.util.concatenate(parts), m)
     assert_same(sl, [sl.revolutions.start + 3, sl.revolutions.start + 20, sl.revolutions.start + 41],
                 min_runs=10000)
+
+
+def test_runs_faces_name_the_part_of_each_run(mini):
+    """Each run's face lies on the box that holds the run's samples (checked from the geometry
+    contract's sample positions, not from the slicer), for boxes side by side and stacked."""
+    if not sweep_jit.available():
+        pytest.skip("numba is not installed: runs_faces is the compiled sweep's")
+    s = mini.layer_mm
+    specs = [((40, -10, 0.0), (60, 10, 3 * s)), ((62, -10, 0.0), (80, 10, 3 * s)),
+             ((-70, -5, 0.5 * s), (-45, 5, 2.5 * s)), ((40, 20, 1.2 * s), (70, 40, 3.5 * s))]
+    boxes = [trimesh.creation.box(bounds=[lo, hi]) for lo, hi in specs]
+    sl = HelixSlicer(trimesh.util.concatenate(boxes), mini)
+    part_of_face = np.repeat(np.arange(len(boxes)), [len(b.faces) for b in boxes])
+    seen = set()
+    for n in sl.revolutions:
+        offsets, start, stop, face = sl.runs_faces(n)
+        plain = sl.runs(n)
+        assert all(np.array_equal(a, b) for a, b in zip((offsets, start, stop), plain))
+        if not len(start):
+            continue
+        k = np.repeat(np.arange(mini.lines_per_rev), np.diff(offsets))
+        mid = (start + stop - 1) // 2
+        p = samples(mini, n)[k, mid]
+        for i, (lo, hi) in enumerate(specs):
+            inside = np.all((p >= np.array(lo) - 1e-9) & (p <= np.array(hi) + 1e-9), axis=1)
+            assert np.all(part_of_face[face[inside]] == i), (n, i)
+            seen.add(i) if inside.any() else None
+    assert seen == set(range(len(boxes)))

@@ -64,7 +64,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from . import sweep
+from . import sweep, sweep_jit
 from .machine import Machine
 
 __all__ = ["HelixSlicer", "SlicerError"]
@@ -170,6 +170,8 @@ class HelixSlicer:
         #: figures of the last runs()/coverage() call: faces meeting the band, (face, line) pairs
         #: tested and ray crossings found, summed over ray groups (for benchmarks and diagnostics)
         self.last_stats = {"faces": 0, "pairs": 0, "crossings": 0}
+        #: (n, face (R,)) of the last runs(n): the face that closes each run, where known (runs_faces)
+        self.last_faces = None
 
     # ------------------------------------------------------------------ setup
     def _prepare_mesh(self, mesh: trimesh.Trimesh) -> None:
@@ -313,13 +315,16 @@ class HelixSlicer:
         the chunk size and the number of runs, never (L, N).  With a bleed in the machine's
         ``compensation:`` section these are the compensated samples (helixhost.geometry.bleed)."""
         n = self._check_rev(n)
+        self.last_faces = None
         if self._pattern is not None:                   # defined on the grid: printed as it is
             return self._pattern.runs(self.machine, n)
         if self.machine.compensation.bleeds:
             if getattr(self, "_eroder", None) is None:
                 from .bleed import BleedEroder
                 self._eroder = BleedEroder(self)
-            return self._eroder.runs(n)
+            out = self._eroder.runs(n)
+            self.last_faces = None                     # eroded runs: no face labels
+            return out
         return self._runs_raw(n)
 
     def coverage(self, n: int) -> np.ndarray:
@@ -381,13 +386,26 @@ class HelixSlicer:
             return np.empty(0, dtype=np.int64)
         return np.concatenate(parts)
 
+    def runs_faces(self, n: int):
+        """``runs(n)`` plus, per run, the index of the face (of the slicer's merged mesh, in the
+        model's face order) whose crossing closes it: ``(offsets, start, stop, face)``; None where
+        this slicer cannot say (a calibration pattern, bleed compensation, or no compiled sweep).
+        After any ``runs(n)`` the same labels are in ``last_faces`` = (n, face) or None."""
+        out = self.runs(n)
+        lf = self.last_faces
+        return (*out, lf[1]) if lf is not None and lf[0] == n and len(lf[1]) == len(out[1]) else None
+
     def _runs_raw(self, n: int):
         m = self.machine
         L, N = m.lines_per_rev, m.num_nozzles
         lo, hi = self._rev_bounds()
-        lines, starts, stops = [], [], []
+        lines, starts, stops, fids = [], [], [], []
         self.last_stats = {"faces": 0, "pairs": 0, "crossings": 0}
-        if lo <= n < hi:
+        if lo <= n < hi and self._sweep and sweep_jit.available():    # compiled (geometry.sweep_jit)
+            for g in self._groups:
+                for x, acc in zip(sweep_jit.group_runs(self, g, n), (lines, starts, stops, fids)):
+                    acc += x
+        elif lo <= n < hi:
             for g in self._groups:
                 k, r, sg = self._crossings(g, n)
                 if len(k) == 0:
@@ -405,6 +423,7 @@ class HelixSlicer:
                     starts.append(a[keep] + first)
                     stops.append(b[keep] + first)
         if not lines or sum(len(x) for x in lines) == 0:
+            self.last_faces = (n, np.empty(0, np.int64)) if self._labels_ok() else None
             return np.zeros(L + 1, dtype=np.int64), np.empty(0, np.int64), np.empty(0, np.int64)
         line = np.concatenate(lines).astype(np.int64)
         start = np.concatenate(starts).astype(np.int64)
@@ -420,7 +439,12 @@ class HelixSlicer:
         line, start, stop = line[new], start[new], stop[last]
         offsets = np.zeros(L + 1, dtype=np.int64)
         np.cumsum(np.bincount(line, minlength=L), out=offsets[1:])
+        # a merged run keeps its first part's face (compiled sweep only)
+        self.last_faces = (n, np.concatenate(fids)[order][new]) if self._labels_ok() and len(fids) else None
         return offsets, start, stop
+
+    def _labels_ok(self) -> bool:
+        return self._sweep and sweep_jit.available() and bool(getattr(self, "_face_bits", 0))
 
     @staticmethod
     def _intervals(k, r, sg):

@@ -69,19 +69,25 @@ def _hull_sector(xs: np.ndarray, ys: np.ndarray):
     return start, width, full
 
 
-def crossings(sl, g, n: int):
-    """All crossings of group ``g``'s rays in revolution ``n``: (line int64, radius f64, sign int8),
-    the same set as the reference kernel's, in another order."""
+def band(sl, g, n: int):
+    """(z_k (L,), the faces group ``g``'s rays may cut in revolution ``n``), counted in last_stats."""
     m = sl.machine
-    L = m.lines_per_rev
     zl = m.z0_mm + (n + sl._kL) * m.layer_mm + g.dz                # (L,) the contract's z_k
-    empty = (np.empty(0, np.int64), np.empty(0, np.float64), np.empty(0, np.int8))
     faces = sl._band_faces(float(zl[0]), float(zl[-1]))
     if len(faces):
         faces = faces[sl._f_rmax[faces] > g.rmin]
-    if len(faces) == 0:
-        return empty
     sl.last_stats["faces"] += len(faces)
+    return zl, faces
+
+
+def pieces(sl, g, n: int):
+    """Revolution ``n``'s pieces for group ``g``: (z_k (L,), edge a, edge b, first line, line count)
+    per piece, or None when no ray can cut anything."""
+    m = sl.machine
+    L = m.lines_per_rev
+    zl, faces = band(sl, g, n)
+    if len(faces) == 0:
+        return None
     klo = np.searchsorted(zl, sl._f_zmin[faces], "left")
     kmid = np.searchsorted(zl, sl._f_zmid[faces], "left")
     khi = np.searchsorted(zl, sl._f_zmax[faces], "left")
@@ -95,7 +101,7 @@ def crossings(sl, g, n: int):
     keep = e0 > s0
     ea, eb, s0, e0, allf = ea[keep], eb[keep], s0[keep], e0[keep], allf[keep]
     if len(ea) == 0:
-        return empty
+        return None
     # the hull of the segment's ends at the range's first and last lines
     za, zb = zl[s0], zl[e0 - 1]
     x1, y1 = _cut(sl._edge, ea, za)
@@ -122,9 +128,20 @@ def crossings(sl, g, n: int):
     nz = cnt > 0
     pa, pb, start, cnt = pa[nz], pb[nz], start[nz], cnt[nz]
     if len(cnt) == 0:
+        return None
+    sl.last_stats["pairs"] += int(cnt.sum())
+    return zl, pa, pb, start, cnt
+
+
+def crossings(sl, g, n: int):
+    """All crossings of group ``g``'s rays in revolution ``n``: (line int64, radius f64, sign int8),
+    the same set as the reference kernel's, in another order."""
+    empty = (np.empty(0, np.int64), np.empty(0, np.float64), np.empty(0, np.int8))
+    p = pieces(sl, g, n)
+    if p is None:
         return empty
+    zl, pa, pb, start, cnt = p
     cum = np.cumsum(cnt)
-    sl.last_stats["pairs"] += int(cum[-1])
     cols = sl._edge_cols
     out_k, out_r, out_s = [], [], []
     i = 0

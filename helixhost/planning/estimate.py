@@ -225,6 +225,9 @@ def _rev_figures(n: int):
     slicer, planner = _S["slicer"], _S["planner"]
     L, P = planner.L, planner.period
     offsets, start, stop = planner.check_runs(slicer.runs(n), n)
+    lf, face_who = getattr(slicer, "last_faces", None), None
+    if _S.get("face_part") is not None and lf is not None and lf[0] == n and len(lf[1]) == len(start):
+        face_who = _S["face_part"][lf[1]]      # each run's part = the part of the face that closes it
     nparts = len(_S["lo"])
     if len(start) == 0:
         z = np.zeros(nparts)
@@ -235,11 +238,23 @@ def _rev_figures(n: int):
     for v, cum in _S["tables"]:
         vol += v * (cum[p, stop].astype(np.int64) - cum[p, start].astype(np.int64))
     area = _S["cum_area"][stop] - _S["cum_area"][start]
-    who = _attribute(n, k, (start + stop - 1) // 2) if nparts > 1 else np.zeros(len(start), dtype=np.int64)
+    if face_who is not None:
+        who = face_who
+    else:
+        who = _attribute(n, k, (start + stop - 1) // 2) if nparts > 1 else np.zeros(len(start), dtype=np.int64)
     if (who < 0).any():
         who = np.where(who < 0, 0, who)
     return (np.bincount(who, weights=vol, minlength=nparts), np.bincount(who, weights=area, minlength=nparts),
             np.bincount(who, weights=(stop - start).astype(np.float64), minlength=nparts))
+
+
+def _face_part(slicer, meshes):
+    """Part index of each face of the slicer's mesh (the parts' faces in job order), or None when
+    the counts do not match (then runs are attributed by their middle sample)."""
+    counts = [len(m.faces) for m in meshes]
+    if sum(counts) != slicer.num_faces:
+        return None
+    return np.repeat(np.arange(len(meshes), dtype=np.int64), counts)
 
 
 def _work(revs):
@@ -306,7 +321,7 @@ def estimate(job, machine, preflight: bool = True, workers: int = 2, accel_rps2:
     _S.update(machine=machine, slicer=slicer, planner=planner, tables=binder_tables(planner),
               cum_area=np.concatenate([[0.0], np.cumsum(sample_area)]),
               lo=np.array([m.bounds[0] for m in meshes]), hi=np.array([m.bounds[1] for m in meshes]),
-              meshes=meshes, cell=4.0)
+              meshes=meshes, cell=4.0, face_part=_face_part(slicer, meshes))
     chunks = [list(revs[i:i + chunk_revs]) for i in range(0, len(revs), chunk_revs)]
     totals = [np.zeros(len(parts)) for _ in range(3)]
     done = 0
