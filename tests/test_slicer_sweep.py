@@ -18,7 +18,7 @@ from helixhost.geometry import sweep_jit
 from helixhost.machine import Machine
 from helixhost.slicer import HelixSlicer
 
-from test_slicer import check_runs_invariants, revolved, samples, small_machine
+from test_slicer import check_runs_invariants, expand, revolved, samples, small_machine
 from test_slicer_corpus import CORPUS, placed
 
 
@@ -136,8 +136,34 @@ def test_dense_packed_revolution_on_helix_ref(shared_models):
         mesh.apply_translation([r * math.cos(a) - c[0], r * math.sin(a) - c[1], 0.0])
         parts.append(mesh)
     sl = HelixSlicer(trimesh.util.concatenate(parts), m)
-    assert_same(sl, [sl.revolutions.start + 3, sl.revolutions.start + 20, sl.revolutions.start + 41],
-                min_runs=10000)
+    revs = [sl.revolutions.start + 3, sl.revolutions.start + 20, sl.revolutions.start + 41]
+    assert_same(sl, revs, min_runs=10000)
+    if not sweep_jit.available():
+        return
+    # each run's face names the part that holds the run's middle sample (trimesh's own inside test),
+    # also where two parts meet within one gap between nozzles or heads
+    part_of_face = np.repeat(np.arange(len(parts)), [len(p.faces) for p in parts])
+    rng = np.random.default_rng(13)
+    for n in revs:
+        offsets, start, stop, face = sl.runs_faces(n)
+        k = np.repeat(np.arange(m.lines_per_rev), np.diff(offsets))
+        a, b = sl.runs(n), (offsets, start, stop)          # the same samples, per line
+        for x in (a, b):
+            assert int((x[2] - x[1]).sum()) > 0
+        assert int((a[2] - a[1]).sum()) == int((stop - start).sum())
+        cov_a = np.bincount(np.repeat(np.arange(m.lines_per_rev), np.diff(a[0])), weights=a[2] - a[1],
+                            minlength=m.lines_per_rev)
+        cov_b = np.bincount(k, weights=stop - start, minlength=m.lines_per_rev)
+        assert np.array_equal(cov_a, cov_b)
+        pick = rng.choice(len(start), min(1500, len(start)), replace=False)
+        kk, jj = k[pick], (start[pick] + stop[pick] - 1) // 2      # the contract's sample positions
+        ang = m.phi0_rad + 2 * math.pi * kk / m.lines_per_rev + m.nozzle_phase_rad[jj]
+        r = m.nozzle_radius_mm[jj]
+        pts = np.column_stack([r * np.cos(ang), r * np.sin(ang),
+                               m.z0_mm + (n + kk / m.lines_per_rev) * m.layer_mm + m.nozzle_dz_mm[jj]])
+        who = part_of_face[face[pick]]
+        held = np.array([parts[w].contains(p[None])[0] for w, p in zip(who, pts)])
+        assert held.mean() >= 0.999, (n, int((~held).sum()))
 
 
 def test_runs_faces_name_the_part_of_each_run(mini):
@@ -154,8 +180,9 @@ def test_runs_faces_name_the_part_of_each_run(mini):
     seen = set()
     for n in sl.revolutions:
         offsets, start, stop, face = sl.runs_faces(n)
-        plain = sl.runs(n)
-        assert all(np.array_equal(a, b) for a, b in zip((offsets, start, stop), plain))
+        # the same samples as runs(n) (unmerged: a run may be split where heads meet)
+        assert np.array_equal(expand((offsets, start, stop), mini.lines_per_rev, mini.num_nozzles),
+                              sl.coverage(n))
         if not len(start):
             continue
         k = np.repeat(np.arange(mini.lines_per_rev), np.diff(offsets))

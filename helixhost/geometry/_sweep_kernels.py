@@ -150,14 +150,18 @@ def rev_keys(faces, f_zmin, f_zmid, f_zmax, f_edges, f_all, f_a0, f_aw, face_lin
                         J += 1
                     while J > 0 and U[J - 1] >= r:
                         J -= 1
-                    out[m] = ((((k * G1 + J) << FB) | (f & fmask)) << 1) + (1 if pos_b else 0)
+                    out[m] = ((((k * G1 + J) << 1) + (0 if pos_b else 1)) << FB) | (f & fmask)
                     m += 1
     return out[:m], pairs
 
+
 @njit(cache=True, nogil=True)
 def runs(key, G1, FB, tabs, firsts):
-    """Sorted keys ((line, J, face) then leaving) of one group -> runs (line, start, stop, face)
-    by line, unsorted across heads; face = the face of the crossing that closes the run."""
+    """Sorted keys (line, J, entering, face) of one group -> runs (line, start, stop, face) by
+    line, unsorted across heads; face = the face of the crossing that closes the run.  Crossings
+    with the same (line, J) change the winding of the same samples, so their order does not change
+    the runs; leaving ones come first so that a run closes with its own part's face even where
+    another part begins within the same gap between nozzles (or between heads)."""
     n = len(key)
     nh = tabs.shape[0]
     cap = n * nh + nh
@@ -173,7 +177,7 @@ def runs(key, G1, FB, tabs, firsts):
         j = i
         total = 0
         while j < n and (key[j] >> (FB + 1)) // G1 == k:
-            total += 2 * (key[j] & 1) - 1
+            total += 1 - 2 * ((key[j] >> FB) & 1)
             j += 1
         # walk outwards: w = winding on the inner side of crossing q (crossings q.. beyond)
         w = total
@@ -181,7 +185,7 @@ def runs(key, G1, FB, tabs, firsts):
         if w > 0:
             jin = 0
         for q in range(i, j):
-            sg = 2 * (key[q] & 1) - 1
+            sg = 1 - 2 * ((key[q] >> FB) & 1)
             J = (key[q] >> (FB + 1)) - k * G1
             wa = w - sg
             if w <= 0 and wa > 0:
@@ -194,8 +198,36 @@ def runs(key, G1, FB, tabs, firsts):
                         line[m] = k
                         a_out[m] = a + firsts[h]
                         b_out[m] = b + firsts[h]
-                        f_out[m] = (key[q] >> 1) & fmask
+                        f_out[m] = key[q] & fmask
                         m += 1
             w = wa
         i = j
     return line[:m], a_out[:m], b_out[:m], f_out[:m]
+
+
+@njit(cache=True, nogil=True)
+def sort_keys(key, G1, FB, L):
+    """np.sort(key) for crossing keys: counting sort by line (the key's major part), then an
+    insertion sort within each line (a few crossings per line)."""
+    n = len(key)
+    cnt = np.zeros(L + 1, dtype=np.int64)
+    sh = FB + 1
+    for i in range(n):
+        cnt[(key[i] >> sh) // G1 + 1] += 1
+    for k in range(L):
+        cnt[k + 1] += cnt[k]
+    out = np.empty(n, dtype=np.int64)
+    pos = cnt[:L].copy()
+    for i in range(n):
+        k = (key[i] >> sh) // G1
+        out[pos[k]] = key[i]
+        pos[k] += 1
+    for k in range(L):
+        for i in range(cnt[k] + 1, cnt[k + 1]):
+            v = out[i]
+            j = i - 1
+            while j >= cnt[k] and out[j] > v:
+                out[j + 1] = out[j]
+                j -= 1
+            out[j + 1] = v
+    return out

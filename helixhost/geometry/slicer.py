@@ -387,13 +387,15 @@ class HelixSlicer:
         return np.concatenate(parts)
 
     def runs_faces(self, n: int):
-        """``runs(n)`` plus, per run, the index of the face (of the slicer's merged mesh, in the
-        model's face order) whose crossing closes it: ``(offsets, start, stop, face)``; None where
-        this slicer cannot say (a calibration pattern, bleed compensation, or no compiled sweep).
-        After any ``runs(n)`` the same labels are in ``last_faces`` = (n, face) or None."""
-        out = self.runs(n)
+        """The runs of ``runs(n)`` before touching runs are merged (a run that crosses a head seam
+        is still two), each with the face (of the slicer's merged mesh, in the model's face order)
+        whose crossing closes it: ``(offsets, start, stop, face)``, covering the same samples; so a
+        run belongs to one part even where two parts meet across a seam.  None where this slicer
+        cannot say (a calibration pattern, bleed compensation, or no compiled sweep).  After any
+        ``runs(n)`` the same is in ``last_faces`` = (n, offsets, start, stop, face) or None."""
+        self.runs(n)
         lf = self.last_faces
-        return (*out, lf[1]) if lf is not None and lf[0] == n and len(lf[1]) == len(out[1]) else None
+        return lf[1:] if lf is not None and lf[0] == n else None
 
     def _runs_raw(self, n: int):
         m = self.machine
@@ -423,13 +425,20 @@ class HelixSlicer:
                     starts.append(a[keep] + first)
                     stops.append(b[keep] + first)
         if not lines or sum(len(x) for x in lines) == 0:
-            self.last_faces = (n, np.empty(0, np.int64)) if self._labels_ok() else None
+            e = np.empty(0, np.int64)
+            self.last_faces = (n, np.zeros(L + 1, dtype=np.int64), e, e, e) if self._labels_ok() else None
             return np.zeros(L + 1, dtype=np.int64), np.empty(0, np.int64), np.empty(0, np.int64)
         line = np.concatenate(lines).astype(np.int64)
         start = np.concatenate(starts).astype(np.int64)
         stop = np.concatenate(stops).astype(np.int64)
         order = np.argsort(line * N + start, kind="stable")
         line, start, stop = line[order], start[order], stop[order]
+        if self._labels_ok() and len(fids):      # the unmerged runs and their faces (runs_faces)
+            off_u = np.zeros(L + 1, dtype=np.int64)
+            np.cumsum(np.bincount(line, minlength=L), out=off_u[1:])
+            self.last_faces = (n, off_u, start, stop, np.concatenate(fids)[order])
+        else:
+            self.last_faces = None
         # merge runs that touch (head seams, outside gaps narrower than the nozzle pitch)
         new = np.ones(len(line), dtype=bool)
         new[1:] = (line[1:] != line[:-1]) | (start[1:] != stop[:-1])
@@ -439,8 +448,6 @@ class HelixSlicer:
         line, start, stop = line[new], start[new], stop[last]
         offsets = np.zeros(L + 1, dtype=np.int64)
         np.cumsum(np.bincount(line, minlength=L), out=offsets[1:])
-        # a merged run keeps its first part's face (compiled sweep only)
-        self.last_faces = (n, np.concatenate(fids)[order][new]) if self._labels_ok() and len(fids) else None
         return offsets, start, stop
 
     def _labels_ok(self) -> bool:

@@ -39,12 +39,13 @@ def available() -> bool:
 
 _runs = None
 _rev_keys = None
+_sort_keys = None
 
 
 def _build():
-    global _runs, _rev_keys
+    global _runs, _rev_keys, _sort_keys
     from . import _sweep_kernels as kn
-    _runs, _rev_keys = kn.runs, kn.rev_keys
+    _runs, _rev_keys, _sort_keys = kn.runs, kn.rev_keys, kn.sort_keys
 
 
 def _grid_tables(grid):
@@ -93,7 +94,7 @@ def group_runs(sl, g, n: int):
     sl.last_stats["crossings"] += len(key)
     if len(key) == 0:
         return [], [], [], []
-    key.sort()
+    key = _sort_keys(key, G1, FB if FB else 0, len(zl))
     line, a, b, f = _runs(key, G1, FB, grid.tabs, grid.firsts)
     if not FB:
         f[:] = -1

@@ -226,12 +226,18 @@ def _rev_figures(n: int):
     L, P = planner.L, planner.period
     offsets, start, stop = planner.check_runs(slicer.runs(n), n)
     lf, face_who = getattr(slicer, "last_faces", None), None
-    if _S.get("face_part") is not None and lf is not None and lf[0] == n and len(lf[1]) == len(start):
-        face_who = _S["face_part"][lf[1]]      # each run's part = the part of the face that closes it
+    if _S.get("face_part") is not None and lf is not None and lf[0] == n \
+            and int((lf[3] - lf[2]).sum()) == int((stop - start).sum()):
+        # the same samples as unmerged runs, each run's part = the part of the face that closes it
+        offsets, start, stop = lf[1], lf[2], lf[3]
+        face_who = _S["face_part"][lf[4]]
     nparts = len(_S["lo"])
     if len(start) == 0:
         z = np.zeros(nparts)
         return z, z, z
+    if face_who is not None and _S.get("kernel") is not None:     # compiled, the same sums
+        cums, vols = _S["cums"]
+        return _S["kernel"](offsets, start, stop, face_who, int(n), int(P), cums, vols, _S["cum_area"], nparts)
     k = np.repeat(np.arange(L, dtype=np.int64), np.diff(offsets))
     p = (n * L + k) % P
     vol = np.zeros(len(start), dtype=np.float64)
@@ -246,6 +252,15 @@ def _rev_figures(n: int):
         who = np.where(who < 0, 0, who)
     return (np.bincount(who, weights=vol, minlength=nparts), np.bincount(who, weights=area, minlength=nparts),
             np.bincount(who, weights=(stop - start).astype(np.float64), minlength=nparts))
+
+
+def _kernel():
+    """The compiled per-revolution figures where numba is (the slicer's compiled sweep), else None."""
+    from ..geometry import sweep_jit
+    if not sweep_jit.available():
+        return None
+    from . import _estimate_kernels
+    return _estimate_kernels.rev_figures
 
 
 def _face_part(slicer, meshes):
@@ -322,6 +337,8 @@ def estimate(job, machine, preflight: bool = True, workers: int = 2, accel_rps2:
               cum_area=np.concatenate([[0.0], np.cumsum(sample_area)]),
               lo=np.array([m.bounds[0] for m in meshes]), hi=np.array([m.bounds[1] for m in meshes]),
               meshes=meshes, cell=4.0, face_part=_face_part(slicer, meshes))
+    _S.update(kernel=_kernel(), cums=(np.stack([c for _, c in _S["tables"]]),
+                                      np.array([v for v, _ in _S["tables"]], dtype=np.float64)))
     chunks = [list(revs[i:i + chunk_revs]) for i in range(0, len(revs), chunk_revs)]
     totals = [np.zeros(len(parts)) for _ in range(3)]
     done = 0
