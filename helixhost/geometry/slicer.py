@@ -64,6 +64,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from . import sweep, sweep_jit
 from .machine import Machine
 
 __all__ = ["HelixSlicer", "SlicerError"]
@@ -152,6 +153,10 @@ class HelixSlicer:
     -> float64 (len(lines), len(nozzles), 3) sample positions.
     """
 
+    #: False: the reference path (per-pair codes, face sectors, lexsort on radii); the default
+    #: path (geometry.sweep) gives the same runs, faster; tests compare the two
+    _sweep = True
+
     def __init__(self, model, machine: Machine | str | os.PathLike = "helix-mini"):
         if not isinstance(machine, Machine):
             machine = Machine.load(machine)
@@ -165,6 +170,8 @@ class HelixSlicer:
         #: figures of the last runs()/coverage() call: faces meeting the band, (face, line) pairs
         #: tested and ray crossings found, summed over ray groups (for benchmarks and diagnostics)
         self.last_stats = {"faces": 0, "pairs": 0, "crossings": 0}
+        #: (n, face (R,)) of the last runs(n): the face that closes each run, where known (runs_faces)
+        self.last_faces = None
 
     # ------------------------------------------------------------------ setup
     def _prepare_mesh(self, mesh: trimesh.Trimesh) -> None:
@@ -208,8 +215,10 @@ class HelixSlicer:
         self._edge = np.ascontiguousarray(np.stack([v[elo, 2], inv_dz, v[elo, 0], v[ehi, 0] - v[elo, 0],
                                                      v[elo, 1], v[ehi, 1] - v[elo, 1]], axis=1))
         self._fedge = inv.astype(np.int64).ravel()           # (F*3,) face edge -> edge id
+        self._edge_cols = tuple(np.ascontiguousarray(c) for c in self._edge.T)   # for geometry.sweep
         fz = v[f, 2]                                          # (F, 3)
         self._fz = np.ascontiguousarray(fz)
+        self._f_edges, self._f_zmid = sweep.face_edges(self._fedge, fz, _LUT_FIRST, _LUT_SECOND)
         self._f_zmin = fz.min(axis=1)
         self._f_zmax = fz.max(axis=1)
         vol = np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6.0
@@ -272,6 +281,7 @@ class HelixSlicer:
                                       f"increase along the head")
             self._groups.append(_Group(ph, dz, hs, min(float(r[0]) for r, _ in hs),
                                        np.cos(theta), np.sin(theta)))
+            self._groups[-1].grid = sweep.GroupGrid(hs)
         self._dz_min = min(g.dz for g in self._groups)
         self._dz_max = max(g.dz for g in self._groups)
 
@@ -305,13 +315,16 @@ class HelixSlicer:
         the chunk size and the number of runs, never (L, N).  With a bleed in the machine's
         ``compensation:`` section these are the compensated samples (helixhost.geometry.bleed)."""
         n = self._check_rev(n)
+        self.last_faces = None
         if self._pattern is not None:                   # defined on the grid: printed as it is
             return self._pattern.runs(self.machine, n)
         if self.machine.compensation.bleeds:
             if getattr(self, "_eroder", None) is None:
                 from .bleed import BleedEroder
                 self._eroder = BleedEroder(self)
-            return self._eroder.runs(n)
+            out = self._eroder.runs(n)
+            self.last_faces = None                     # eroded runs: no face labels
+            return out
         return self._runs_raw(n)
 
     def coverage(self, n: int) -> np.ndarray:
@@ -373,16 +386,35 @@ class HelixSlicer:
             return np.empty(0, dtype=np.int64)
         return np.concatenate(parts)
 
+    def runs_faces(self, n: int):
+        """The runs of ``runs(n)`` before touching runs are merged (a run that crosses a head seam
+        is still two), each with the face (of the slicer's merged mesh, in the model's face order)
+        whose crossing closes it: ``(offsets, start, stop, face)``, covering the same samples; so a
+        run belongs to one part even where two parts meet across a seam.  None where this slicer
+        cannot say (a calibration pattern, bleed compensation, or no compiled sweep).  After any
+        ``runs(n)`` the same is in ``last_faces`` = (n, offsets, start, stop, face) or None."""
+        self.runs(n)
+        lf = self.last_faces
+        return lf[1:] if lf is not None and lf[0] == n else None
+
     def _runs_raw(self, n: int):
         m = self.machine
         L, N = m.lines_per_rev, m.num_nozzles
         lo, hi = self._rev_bounds()
-        lines, starts, stops = [], [], []
+        lines, starts, stops, fids = [], [], [], []
         self.last_stats = {"faces": 0, "pairs": 0, "crossings": 0}
-        if lo <= n < hi:
+        if lo <= n < hi and self._sweep and sweep_jit.available():    # compiled (geometry.sweep_jit)
+            for g in self._groups:
+                for x, acc in zip(sweep_jit.group_runs(self, g, n), (lines, starts, stops, fids)):
+                    acc += x
+        elif lo <= n < hi:
             for g in self._groups:
                 k, r, sg = self._crossings(g, n)
                 if len(k) == 0:
+                    continue
+                if self._sweep:                  # integer winding keys (geometry.sweep)
+                    for x, acc in zip(sweep.group_runs(g.grid, k, r, sg), (lines, starts, stops)):
+                        acc += x
                     continue
                 lk, rin, rout = self._intervals(k, r, sg)
                 for radii, first in g.heads:
@@ -393,12 +425,20 @@ class HelixSlicer:
                     starts.append(a[keep] + first)
                     stops.append(b[keep] + first)
         if not lines or sum(len(x) for x in lines) == 0:
+            e = np.empty(0, np.int64)
+            self.last_faces = (n, np.zeros(L + 1, dtype=np.int64), e, e, e) if self._labels_ok() else None
             return np.zeros(L + 1, dtype=np.int64), np.empty(0, np.int64), np.empty(0, np.int64)
         line = np.concatenate(lines).astype(np.int64)
         start = np.concatenate(starts).astype(np.int64)
         stop = np.concatenate(stops).astype(np.int64)
         order = np.argsort(line * N + start, kind="stable")
         line, start, stop = line[order], start[order], stop[order]
+        if self._labels_ok() and len(fids):      # the unmerged runs and their faces (runs_faces)
+            off_u = np.zeros(L + 1, dtype=np.int64)
+            np.cumsum(np.bincount(line, minlength=L), out=off_u[1:])
+            self.last_faces = (n, off_u, start, stop, np.concatenate(fids)[order])
+        else:
+            self.last_faces = None
         # merge runs that touch (head seams, outside gaps narrower than the nozzle pitch)
         new = np.ones(len(line), dtype=bool)
         new[1:] = (line[1:] != line[:-1]) | (start[1:] != stop[:-1])
@@ -409,6 +449,9 @@ class HelixSlicer:
         offsets = np.zeros(L + 1, dtype=np.int64)
         np.cumsum(np.bincount(line, minlength=L), out=offsets[1:])
         return offsets, start, stop
+
+    def _labels_ok(self) -> bool:
+        return self._sweep and sweep_jit.available() and bool(getattr(self, "_face_bits", 0))
 
     @staticmethod
     def _intervals(k, r, sg):
@@ -438,6 +481,8 @@ class HelixSlicer:
 
     def _crossings(self, g: _Group, n: int):
         """All crossings of group g's rays in revolution n: (line int64, radius f64, sign int8)."""
+        if self._sweep:                          # the same crossings, less work (geometry.sweep)
+            return sweep.crossings(self, g, n)
         m = self.machine
         L = m.lines_per_rev
         zl = m.z0_mm + (n + self._kL) * m.layer_mm + g.dz          # (L,) the contract's z_k
