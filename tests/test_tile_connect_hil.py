@@ -42,7 +42,7 @@ async def run_job(pc, store, sim, job) -> dict:
 
 
 async def test_tile_uploaded_at_connect_the_job_skips_it_and_a_mismatch_uploads_again(procs, tmp_path, mini):
-    sim = Sim(procs, tmp_path / "rec", time_scale=10.0)
+    sim = Sim(procs, tmp_path / "rec", time_scale=5.0)
     store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
     pc = PrintController(sim.settings(tmp_path, codec="auto"), store, mini, record_dir=tmp_path / "rec")
     await pc.start()
@@ -83,7 +83,7 @@ async def test_tile_uploaded_at_connect_the_job_skips_it_and_a_mismatch_uploads_
 
 async def test_a_job_started_during_the_upload_at_connect_waits_for_it_instead_of_starting_over(procs, tmp_path,
                                                                                                  mini):
-    sim = Sim(procs, tmp_path / "rec", time_scale=10.0)
+    sim = Sim(procs, tmp_path / "rec", time_scale=5.0)
     store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
     pc = PrintController(sim.settings(tmp_path, codec="auto"), store, mini, record_dir=tmp_path / "rec")
     job = small_job(store, tmp_path, mini)
