@@ -907,6 +907,8 @@ class Api:
         r.add_get("/api/history", self.history)
         from .calibration_api import add_routes as _calibration_routes       # issue 14
         _calibration_routes(r, self)
+        from .partmap_api import add_routes as _partmap_routes               # issue 13: click a part on the disk
+        _partmap_routes(r, self)
         r.add_get("/websocket", self.websocket)
         self.access.add_routes(app)
         from .metrics import add_routes as add_metrics_routes

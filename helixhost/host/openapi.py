@@ -232,6 +232,8 @@ SPEC: dict = {
 
 from .calibration_api import openapi_paths as _calibration_paths   # noqa: E402  (issue 14)
 SPEC["paths"].update(_calibration_paths(_op, _json, _err, _png))
+from .partmap_api import openapi_paths as _partmap_paths   # noqa: E402  (issue 13)
+SPEC["paths"].update(_partmap_paths(_op, _err, _png, JOB_ID))
 
 
 def spec() -> dict:

@@ -965,6 +965,7 @@
     ctx.fillStyle = '#0b0d10'; ctx.fillRect(0, 0, W, H);
     if (S.disk) ctx.drawImage(S.disk, cx - R, cy - R, 2 * R, 2 * R);
     ctx.restore();
+    if (S.diskOverlay) S.diskOverlay(ctx, { cx, cy, R });   // diskpick.js: the part under the pointer (issue 13)
     // the daemon's disk picture spans +-1.02 r_max (helixhost.printer._render_disk)
     const rmax = num(S.machine.r_max_mm), rmin = num(S.machine.r_min_mm);
     const outer = R / DISK_SPAN;
@@ -1034,6 +1035,7 @@
   // ---------------------------------------------- for planning.js (build planning, calibration: issues 13, 14)
   S.lib = { api, el, num, fmt, fmtDuration, listOf, showError, clearError, confirmAction, refreshJobs,
             scheduleJobsRefresh };
+  S.lib.excludePart = excludePart;          // diskpick.js: click a part on the live disk (issue 13)
 
   // ----------------------------------------------------------------- boot
   async function boot() {
