@@ -217,14 +217,11 @@ def _block_size(b) -> int:
     return 0
 
 
-def _write_record(n: int, levels: np.ndarray, bpp: int) -> None:
+def _write_record(n: int, levels: np.ndarray, bpp: int, exclusions=()) -> None:
     path = _W["record_dir"] / "sliced" / f"rev_{n:05d}.png"
-    if not path.exists():
-        from PIL import Image
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.png")
-        Image.fromarray(levels_to_image(levels, bpp), mode="L").save(tmp)
-        os.replace(tmp, path)
+    # re-produced after an exclusion, the picture must show it; a stale producer never overwrites (.sliced_record)
+    from .sliced_record import generation, write_sliced
+    write_sliced(path, levels_to_image(levels, bpp), generation(exclusions, n, _W["machine"].lines_per_rev))
 
 
 def _group_top(planner, rows: np.ndarray) -> np.ndarray:
@@ -257,7 +254,7 @@ def _coverage_preview(runs, L: int, N: int, rows: np.ndarray, cols_n: int, top: 
     return out.T.copy()
 
 
-def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float, s=None) -> RevolutionData:
+def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float, s=None, exclusions=()) -> RevolutionData:
     """Codec 2: the revolution's coverage runs as codec-2 blocks; no levels unless recording."""
     from ..wire import encode_run_blocks
     s = _slicer() if s is None else s
@@ -284,7 +281,7 @@ def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float, s=None) -> R
             full[k0:k1] = planner.levels_from_runs(runs, n, k0, k1, checked=True)
         nz = np.count_nonzero(full[k_from:], axis=1)
         drops, lines_with = int(nz.sum()), int(np.count_nonzero(nz))
-        _write_record(n, full, bpp)
+        _write_record(n, full, bpp, exclusions)
         del full
     delay = _W["delay_s"]
     if delay > 0:
@@ -312,7 +309,7 @@ def _worker_produce(n: int, from_line: int | None, exclusions=()) -> RevolutionD
     if planner is None:
         planner = _W["planner"] = FiringPlanner(m)
     if _W.get("codec", 1) == 2:
-        return _produce_tile(n, k_from, t_wall, t_cpu, s)
+        return _produce_tile(n, k_from, t_wall, t_cpu, s, exclusions)
     rows = _pool_edges(N, PREVIEW_ROWS)
     cols_n = min(PREVIEW_COLS, L)
     preview = np.zeros((len(rows), cols_n), dtype=np.uint8)
@@ -345,7 +342,7 @@ def _worker_produce(n: int, from_line: int | None, exclusions=()) -> RevolutionD
     # the preview is flipped so row 0 is the outermost nozzle group, as the flattened images
     preview = np.ascontiguousarray(preview[::-1])
     if record is not None:
-        _write_record(n, full, bpp)
+        _write_record(n, full, bpp, exclusions)
     delay = _W["delay_s"]
     if delay > 0:
         time.sleep(delay)

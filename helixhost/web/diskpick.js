@@ -33,7 +33,7 @@
     if (!jobActive() || D.busy || !S.key) return;
     const st = S.status;
     const rev = typeof st.revolution_abs === 'number' ? st.revolution_abs : null;
-    if (rev === null) return;
+    if (rev === null || rev < 0) return;          // before the first revolution (the arm backs off at start)
     const key = `${st.job_id}:${rev}`;
     if (D.map && D.map.key === key) return;
     if (D.failedKey === key && performance.now() - D.lastTry < 5000) return;
@@ -102,11 +102,11 @@
     await S.lib.excludePart(S.status.job_id, p);
   });
 
-  // drawn by app.js right after the disk picture: the hovered part (amber) and the excluded ones (red)
+  // drawn by app.js right after the disk picture: every part faintly (blue: where to point), the hovered one
+  // amber, the excluded ones red
   S.diskOverlay = (ctx, g) => {
     if (!D.map || !jobActive() || D.map.job !== S.status.job_id) return;
     const ex = parts().filter(excluded).map((p) => p.index);
-    if (!D.hover && !ex.length) return;
     const key = `${D.map.key}|${D.hover}|${ex.join(',')}`;
     if (D.overlayKey !== key) {
       const n = D.map.size, c = D.overlay || document.createElement('canvas');
@@ -118,6 +118,7 @@
         if (!v) continue;
         if (v === D.hover && !exs.has(v)) { px[4 * i] = 245; px[4 * i + 1] = 158; px[4 * i + 2] = 11; px[4 * i + 3] = 190; }
         else if (exs.has(v)) { px[4 * i] = 220; px[4 * i + 1] = 38; px[4 * i + 2] = 38; px[4 * i + 3] = v === D.hover ? 200 : 120; }
+        else { px[4 * i] = 96; px[4 * i + 1] = 165; px[4 * i + 2] = 250; px[4 * i + 3] = 56; }   // every part, faintly
       }
       cx.putImageData(img, 0, 0);
       D.overlay = c; D.overlayKey = key;
