@@ -21,7 +21,8 @@ from helixhost.api import route_table
 from helixhost.store import JobStore
 from test_api import KEY, SlowStartController, _harness
 
-PARAMS = {"{id}": "1", "{name}": "nothing.stl", "{kind}": "disk", "{filename}": "index.html", "{path}": "style.css"}
+PARAMS = {"{id}": "1", "{name}": "nothing.stl", "{kind}": "disk", "{filename}": "index.html", "{path}": "style.css",
+          "{task}": "0123456789ab"}
 
 
 def concrete(path: str) -> str:

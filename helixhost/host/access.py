@@ -86,6 +86,8 @@ ROUTE_ROLES: dict[tuple[str, str], str] = {
     ("POST", "/api/jobs/{id}/abort"): "operator",
     ("POST", "/api/jobs/{id}/exclude"): "operator",
     ("GET", "/api/jobs/{id}/partmap.png"): "viewer",         # which part is at each pixel of the live disk
+    ("GET", "/api/jobs/pack/{task}"): "viewer",               # a background packing's progress / result
+    ("DELETE", "/api/jobs/pack/{task}"): "operator",          # cancel it
     ("GET", "/api/history"): "viewer",
     ("GET", "/websocket"): "viewer",
     ("POST", "/api/access/oneshot"): "viewer",

@@ -133,6 +133,8 @@ SPEC: dict = {
         },
         "/api/jobs/pack": {"post": _op("Pack uploaded parts into the build volume and store the job file", {
             "201": _json("packed: file (the stored job file; queue it with POST /api/jobs), picture_png_base64, summary, placements"),
+            "202": _json('"background": true: the packing task (GET /api/jobs/pack/{task} for progress, DELETE to cancel)'),
+            "409": _err("background: a packing is running already"),
             "400": _err("bad request body"), "404": _err("no such file"),
             "422": _err("a model cannot be used, or the parts do not fit (unplaced lists them)")}, tag="jobs",
             body={"required": True, "content": {"application/json": {"schema": {
@@ -142,7 +144,8 @@ SPEC: dict = {
                         "units": {"type": "string"}}}},
                     "gap_mm": {"type": "number", "minimum": 0, "maximum": 100},
                     "rotate": {"type": "string", "enum": ["none", "z", "free"]},
-                    "name": {"type": "string"}, "partial": {"type": "boolean"}}}}}})},
+                    "name": {"type": "string"}, "partial": {"type": "boolean"},
+                    "background": {"type": "boolean"}}}}}})},
         "/api/jobs/{id}/estimate": {"get": _op("Print time, binder and sand of the job, after a preflight of every "
                                                "revolution", {
             "200": _json("estimate (time_s, binder_ml, sand_*_l, parts[])"), "404": _err("no such job"),
@@ -234,6 +237,8 @@ from .calibration_api import openapi_paths as _calibration_paths   # noqa: E402 
 SPEC["paths"].update(_calibration_paths(_op, _json, _err, _png))
 from .partmap_api import openapi_paths as _partmap_paths   # noqa: E402  (issue 13)
 SPEC["paths"].update(_partmap_paths(_op, _err, _png, JOB_ID))
+from .pack_tasks import openapi_paths as _pack_task_paths   # noqa: E402  (issue 13)
+SPEC["paths"].update(_pack_task_paths(_op, _json, _err))
 
 
 def spec() -> dict:

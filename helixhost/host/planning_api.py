@@ -17,10 +17,22 @@ MAX_COPIES = 1000
 async def pack_job(api, request):
     """Body ``{"parts": [{"file": NAME, "copies": N, "units": "mm"}], "gap_mm": 3, "rotate": "z",
     "name": "...", "partial": false}`` -> 201 ``{"file": job.yaml (a stored file), "picture_png_base64",
-    "summary", "placements"}``; 422 ``does_not_fit`` with ``unplaced`` when not all fit (unless partial)."""
-    from .api import ApiError
-    from ..planning.pack import ROTATE_MODES, PackError, PartSpec, pack, pack_picture, write_job
+    "summary", "placements"}``; 422 ``does_not_fit`` with ``unplaced`` when not all fit (unless partial).
+    ``"background": true`` -> 202 ``{"task": ...}`` at once: the packing runs as a task with progress and
+    cancel (helixhost.host.pack_tasks: GET / DELETE /api/jobs/pack/{task})."""
     body = await api._json_body(request)
+    req = await pack_request(api, body)
+    if body.get("background"):
+        from .pack_tasks import start_task
+        return await start_task(api, req)
+    res = await run_pack(api, req)
+    return web.json_response(await pack_answer(api, req, res), status=201)
+
+
+async def pack_request(api, body: dict) -> dict:
+    """The checked packing request: specs, gap, rotate, name, partial, machine; ApiError naming the field."""
+    from .api import ApiError
+    from ..planning.pack import ROTATE_MODES, PartSpec
     raw = body.get("parts")
     if not isinstance(raw, list) or not raw:
         raise ApiError(400, "bad_request", 'give the parts to pack: {"parts": [{"file": "<name from GET '
@@ -47,15 +59,30 @@ async def pack_job(api, request):
     name = body.get("name") or "packed"
     if not isinstance(name, str):
         raise ApiError(400, "bad_request", '"name" must be text')
-    partial = bool(body.get("partial", False))
-    machine = api._machine()
+    return {"specs": specs, "gap": float(gap), "rotate": rotate, "name": name,
+            "partial": bool(body.get("partial", False)), "machine": api._machine()}
+
+
+async def run_pack(api, req: dict, progress=None, cancel=None):
+    """Pack in a worker thread; the packer's errors as ApiErrors (PackCancelled passes through)."""
+    from .api import ApiError
+    from ..planning.pack import PackError, pack
     try:
-        res = await asyncio.to_thread(pack, specs, machine, float(gap), rotate, None, None, None, name)
+        return await asyncio.to_thread(pack, req["specs"], req["machine"], req["gap"], req["rotate"], None,
+                                       progress, cancel, req["name"])
     except PackError as e:
         raise ApiError(400, "bad_request", str(e)) from None
     except (ValueError, OSError) as e:              # MeshError and friends: the model cannot be used
         raise ApiError(422, "invalid_model", str(e).replace(str(api.store.files_dir) + os.sep, "")) from None
-    if res.unplaced and not partial:
+
+
+async def pack_answer(api, req: dict, res) -> dict:
+    """Store the packed job file (and answer with it, its picture, summary and placements); 422
+    ``does_not_fit`` with ``unplaced`` when not all fit (unless partial)."""
+    from .api import ApiError
+    from ..planning.pack import pack_picture, write_job
+    machine, gap, name = req["machine"], req["gap"], req["name"]
+    if res.unplaced and not req["partial"]:
         raise ApiError(422, "does_not_fit", f"{len(res.unplaced)} parts do not fit {machine.name} with a {gap:g} mm "
                                             f"gap: {', '.join(res.unplaced)}; pack fewer copies, a smaller gap, "
                                             f'rotate "free", or send "partial": true to keep what fits',
@@ -80,10 +107,9 @@ async def pack_job(api, request):
     placements = [{"index": p.index, "label": p.label, "translate_mm": [round(x, 4) for x in p.translate_mm],
                    "rotate_deg": [round(x, 4) for x in p.rotate_deg], "z_top_mm": round(p.z_top_mm, 3)}
                   for p in res.placements]
-    return web.json_response({"file": job_file, "picture_png_base64": pic, "summary": res.summary(),
-                              "placements": placements,
-                              "message": f"packed {len(res.placements)} parts into {job_file}; queue it with "
-                                         f'POST /api/jobs {{"file": "{job_file}"}}'}, status=201)
+    return {"file": job_file, "picture_png_base64": pic, "summary": res.summary(), "placements": placements,
+            "message": f"packed {len(res.placements)} parts into {job_file}; queue it with "
+                       f'POST /api/jobs {{"file": "{job_file}"}}'}
 
 
 async def estimate_job(api, request):

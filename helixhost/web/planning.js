@@ -4,7 +4,7 @@
  *   helix:role   {name, role}  -> hide what the key's role may not use (the daemon refuses it anyway)
  *   helix:jobs   [jobs]        -> an Estimate button (and the figures once asked) on every queued job card
  *   helix:logout               -> forget what was shown
- * Routes: POST /api/jobs/pack, POST /api/jobs, GET /api/jobs/{id}/estimate, GET /api/files,
+ * Routes: POST /api/jobs/pack ("background": true), GET|DELETE /api/jobs/pack/{task}, POST /api/jobs, GET /api/jobs/{id}/estimate, GET /api/files,
  *         POST /api/calibration/{kind}, GET /api/calibration/{kind}/sheet.png,
  *         POST /api/calibration/apply/{kind} {"readings": {...}, "write": false|true}
  */
@@ -56,7 +56,7 @@
   }
   document.addEventListener('helix:role', () => { applyRole(); refreshPackFiles(); });
   document.addEventListener('helix:logout', () => {
-    P.packed = null; P.calPlan = null; P.estimates.clear();
+    P.packed = null; P.calPlan = null; P.estimates.clear(); P.packTask = null; $('pack-progress').hidden = true;
     $('pack-result').hidden = true; $('btn-pack-queue').hidden = true; $('cal-sheet-box').hidden = true;
     $('readings-diff').hidden = true; $('pack-files').replaceChildren();
     ['pack-status', 'cal-status', 'readings-status'].forEach((id) => status(id, ''));
@@ -104,25 +104,67 @@
     const n = body.parts.reduce((a, p) => a + p.copies, 0);
     $('btn-pack').disabled = true; $('btn-pack-queue').hidden = true; $('pack-result').hidden = true; P.packed = null;
     status('pack-status', `Packing ${n} parts (gap ${body.gap_mm} mm, rotate ${body.rotate})…`);
+    showProgress({ done: 0, total: n, progress: 0 });
     try {
-      const r = await api('POST', '/api/jobs/pack', { json: body });
-      P.packed = r;
-      const bin = atob(r.picture_png_base64), bytes = new Uint8Array(bin.length);
-      for (let i = 0; i < bin.length; i++) bytes[i] = bin.charCodeAt(i);
-      setBlobImg($('pack-picture'), new Blob([bytes], { type: 'image/png' }), 'packUrl');
-      const s = r.summary || {};
-      const rows = [['job file', r.file], ['parts', String(s.parts)], ['height', `${s.height_mm} mm`],
-        ['lower bound', `${s.volume_lower_bound_mm} mm (volume)`], ['density', `${(100 * s.density).toFixed(1)} %`],
-        ['part volume', `${(s.part_volume_mm3 / 1000).toFixed(1)} cm³`], ['gap', `${s.gap_mm} mm`],
-        ['rotate', s.rotate], ['packing time', `${s.seconds} s`]];
-      $('pack-summary').replaceChildren(...rows.flatMap(([k, v]) => [el('dt', { text: k }), el('dd', { text: v })]));
-      $('pack-result').hidden = false;
-      $('btn-pack-queue').hidden = false;
-      status('pack-status', `Packed ${s.parts} parts into ${r.file}, ${s.height_mm} mm high. Queue it to print.`, 'ok');
+      // a background task (helixhost/host/pack_tasks.py): progress after each part, and it can be cancelled
+      let t = (await api('POST', '/api/jobs/pack', { json: Object.assign({ background: true }, body) })).task;
+      P.packTask = t.id;
+      $('btn-pack-cancel').hidden = false; $('btn-pack-cancel').disabled = false;
+      while (t.state === 'running' || t.state === 'cancelling') {
+        showProgress(t);
+        status('pack-status', t.done ? `Packing: ${t.done} of ${t.total} parts placed (${t.label})…` : `Packing ${t.total} parts…`);
+        await new Promise((res) => setTimeout(res, 300));
+        if (P.packTask !== t.id) return;                          // logged out meanwhile
+        t = (await api('GET', `/api/jobs/pack/${encodeURIComponent(t.id)}`)).task;
+      }
+      showProgress(t);
+      if (t.state === 'done') showPacked(t.result);
+      else if (t.state === 'cancelled') status('pack-status', `Packing cancelled after ${t.done} of ${t.total} parts; nothing was stored.`);
+      else status('pack-status', `Packing failed: ${t.error ? t.error.message : t.message}`, 'bad');
     } catch (e) {
       status('pack-status', refusal(e, 'Packing failed'), 'bad');
     } finally {
+      P.packTask = null;
+      $('btn-pack-cancel').hidden = true;
       $('btn-pack').disabled = false;
+    }
+  });
+
+  function showProgress(t) {
+    const f = Math.max(0, Math.min(1, t.progress || 0));
+    $('pack-progress').hidden = false;
+    $('pack-progress').dataset.progress = String(f);
+    $('pack-progress').dataset.state = t.state || 'running';
+    if (t.id) $('pack-progress').dataset.task = t.id;
+    $('pack-progress-bar').style.width = (100 * f).toFixed(1) + '%';
+    $('pack-progress-text').textContent = `${t.done || 0} / ${t.total || 0} parts`;
+  }
+
+  function showPacked(r) {
+    P.packed = r;
+    const bin = atob(r.picture_png_base64), bytes = new Uint8Array(bin.length);
+    for (let i = 0; i < bin.length; i++) bytes[i] = bin.charCodeAt(i);
+    setBlobImg($('pack-picture'), new Blob([bytes], { type: 'image/png' }), 'packUrl');
+    const s = r.summary || {};
+    const rows = [['job file', r.file], ['parts', String(s.parts)], ['height', `${s.height_mm} mm`],
+      ['lower bound', `${s.volume_lower_bound_mm} mm (volume)`], ['density', `${(100 * s.density).toFixed(1)} %`],
+      ['part volume', `${(s.part_volume_mm3 / 1000).toFixed(1)} cm³`], ['gap', `${s.gap_mm} mm`],
+      ['rotate', s.rotate], ['packing time', `${s.seconds} s`]];
+    $('pack-summary').replaceChildren(...rows.flatMap(([k, v]) => [el('dt', { text: k }), el('dd', { text: v })]));
+    $('pack-result').hidden = false;
+    $('btn-pack-queue').hidden = false;
+    status('pack-status', `Packed ${s.parts} parts into ${r.file}, ${s.height_mm} mm high. Queue it to print.`, 'ok');
+  }
+
+  $('btn-pack-cancel').addEventListener('click', async () => {
+    if (!P.packTask) return;
+    $('btn-pack-cancel').disabled = true;
+    try {
+      await api('DELETE', `/api/jobs/pack/${encodeURIComponent(P.packTask)}`);
+      status('pack-status', 'Cancelling the packing…');
+    } catch (e) {
+      status('pack-status', refusal(e, 'Could not cancel the packing'), 'bad');
+      $('btn-pack-cancel').disabled = false;
     }
   });
 
