@@ -113,7 +113,8 @@ async def start_task(api, req: dict):
             task.finished = time.time()
             _publish(api, task, force=True)
     task.runner = loop.create_task(run(), name=f"pack-{task.id}")
-    api._tasks.append(task.runner)
+    api._tasks.append(task.runner)                  # cancelled if the daemon stops
+    task.runner.add_done_callback(lambda t: api._tasks.remove(t) if t in api._tasks else None)
     _publish(api, task, force=True)
     return web.json_response({"task": task.to_dict(), "message": f"packing {task.total} parts as task {task.id}: "
                                                                  f"GET /api/jobs/pack/{task.id} for its progress, "
