@@ -138,6 +138,9 @@ def test_click_a_part_on_the_disk_and_the_list_button(stack, tmp_path):
                      what="the part map loaded")
             wait_for(lambda: d.find_element("id", "disk-canvas").get_attribute("data-loaded") == "1", timeout=20,
                      what="the disk picture loaded")
+            # the live disk picture shows the parts being printed (dark where they are, under the faint tint)
+            wait_for(lambda: all(_pixel(d, centres[i])[0] < 120 for i in (1, 2, 3)), timeout=20,
+                     what=f"the live disk showing the parts (pixels {[_pixel(d, centres[i]) for i in (1, 2, 3)]})")
             # nothing under the pointer at the axis (inside r_min)
             _point(d, (0.0, 0.0))
             assert (d.find_element("id", "disk-canvas").get_attribute("data-hover-part") or "") == ""

@@ -206,9 +206,10 @@ def test_live_pictures_show_the_revolution_and_the_arm():
     lp = LivePictures(m)
     pv = np.zeros((min(128, m.num_nozzles), min(720, m.lines_per_rev)), np.uint8)
     pv[:, : pv.shape[1] // 2] = m.levels - 1               # the first half of revolution 3 fired, full
-    for n in range(6):
+    for n in range(3 + lp.KEEP_REVS):
         lp.keep(n, pv if n == 3 else np.zeros_like(pv))
-    assert sorted(lp.previews) == [3, 4, 5]                # only the last three are kept
+    assert sorted(lp.previews) == list(range(3, 3 + lp.KEEP_REVS))    # only the last KEEP_REVS are kept
+    assert lp.KEEP_REVS >= 4                               # the sender runs > 2 revolutions ahead of the arm
     strip = np.asarray(Image.open(io.BytesIO(lp.png("strip", turns=3.75, marker=True))).convert("RGB"))
     assert strip.shape[:2] == pv.shape
     col = int(0.75 * pv.shape[1])

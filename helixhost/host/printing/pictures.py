@@ -14,6 +14,9 @@ class LivePictures:
     """``keep(n, preview)`` as revolutions go out (the sender); ``png(kind, turns, marker)`` on request."""
 
     LIVE_MIN_PERIOD_S = 0.3
+    #: revolutions kept: the sender runs ahead of the arm by the driver's buffer (16k lines, over 2 revolutions
+    #: of helix-mini), so keeping three lost the one being printed and the live disk showed nothing
+    KEEP_REVS = 8
 
     def __init__(self, machine):
         self.machine = machine
@@ -22,9 +25,9 @@ class LivePictures:
         self._disk_map = None
 
     def keep(self, n: int, preview: np.ndarray) -> None:
-        """The preview of revolution ``n`` (the last three are kept)."""
+        """The preview of revolution ``n`` (the last ``KEEP_REVS`` are kept)."""
         self.previews[n] = preview
-        for k in [k for k in self.previews if k < n - 2]:
+        for k in [k for k in self.previews if k <= n - self.KEEP_REVS]:
             del self.previews[k]
 
     def clear(self) -> None:
