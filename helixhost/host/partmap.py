@@ -39,6 +39,20 @@ def disk_frame(machine, size: int = DISK_SIZE) -> dict:
 _PHASES: dict = {}
 
 
+def _grid(machine, size: int):
+    """The disk picture's pixel grid: (x, y, r) mm of each pixel centre, the annulus mask, and the phase
+    (rad) of the nozzle the picture shows at each pixel's radius (render_disk's nozzle lookup)."""
+    m = machine
+    R = m.r_max_mm * DISK_SPAN
+    c = (np.arange(size) + 0.5) / size * 2 * R - R
+    x, y = np.meshgrid(c, -c)
+    r = np.hypot(x, y)
+    inside = (r >= m.r_min_mm) & (r <= m.r_max_mm)
+    order = np.argsort(m.nozzle_radius_mm, kind="stable")
+    j = np.clip(np.searchsorted(m.nozzle_radius_mm[order], r) - 1, 0, m.num_nozzles - 1)
+    return x, y, r, inside, m.nozzle_phase_rad[order][j]
+
+
 def _phases(machine, size: int) -> list[tuple[float, np.ndarray]]:
     """[(phase_rad, mask)]: the annulus pixels whose nozzle (the disk picture's nozzle at that radius) has
     that angular phase; one entry per distinct head phase (cached per machine object and size)."""
@@ -48,35 +62,19 @@ def _phases(machine, size: int) -> list[tuple[float, np.ndarray]]:
         return hit[1]
     if len(_PHASES) > 8:
         _PHASES.clear()
-    m = machine
-    R = m.r_max_mm * DISK_SPAN
-    c = (np.arange(size) + 0.5) / size * 2 * R - R
-    x, y = np.meshgrid(c, -c)
-    r = np.hypot(x, y)
-    inside = (r >= m.r_min_mm) & (r <= m.r_max_mm)
-    order = np.argsort(m.nozzle_radius_mm, kind="stable")
-    j = np.clip(np.searchsorted(m.nozzle_radius_mm[order], r) - 1, 0, m.num_nozzles - 1)
-    ph = m.nozzle_phase_rad[order][j]
+    _, _, _, inside, ph = _grid(machine, size)
     out = [(float(p), inside & (ph == p)) for p in np.unique(ph[inside])]
     _PHASES[key] = (machine, out)
     return out
 
 
 def _pixels(machine, size: int):
-    """(rows, cols) of the annulus' pixels and the machine xy (mm) of the sample each shows."""
-    m = machine
-    R = m.r_max_mm * DISK_SPAN
-    c = (np.arange(size) + 0.5) / size * 2 * R - R
-    x, y = np.meshgrid(c, -c)
-    r = np.hypot(x, y)
-    inside = (r >= m.r_min_mm) & (r <= m.r_max_mm)
+    """(rows, cols) of the annulus' pixels and the machine xy (mm) of the sample each shows (for checks
+    and the benchmark's baseline)."""
+    x, y, r, inside, ph = _grid(machine, size)
     rows, cols = np.nonzero(inside)
     rr = r[rows, cols]
-    th = np.arctan2(y[rows, cols], x[rows, cols])
-    order = np.argsort(m.nozzle_radius_mm, kind="stable")
-    edges = m.nozzle_radius_mm[order]
-    j = np.clip(np.searchsorted(edges, rr) - 1, 0, m.num_nozzles - 1)
-    a = th + m.nozzle_phase_rad[order][j]
+    a = np.arctan2(y[rows, cols], x[rows, cols]) + ph[rows, cols]
     return rows, cols, np.column_stack([rr * np.cos(a), rr * np.sin(a)])
 
 
