@@ -45,6 +45,8 @@ LEFT_OUT = {"propeller.stl": "1484 mm long in metres: it only fits standing, alo
 
 
 def specs_for(n_parts: int) -> list[PartSpec]:
+    if n_parts < len(CORPUS):     # one copy each of the first n_parts models (the trim below could not reach it)
+        return [PartSpec(f if f.startswith("builtin:") else str(MODELS / f), u, 1) for f, u, _ in CORPUS[:n_parts]]
     total = sum(c for _, _, c in CORPUS)
     out = []
     for f, u, c in CORPUS:
