@@ -37,6 +37,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import logging
+
 import numpy as np
 
 from ..geometry.machine import Machine
@@ -46,8 +48,15 @@ PREVIEW_ROWS = 128
 PREVIEW_COLS = 720
 
 
+log = logging.getLogger("helixhost.pipeline")
+
 class PipelineError(RuntimeError):
     """A worker failed to prepare a revolution; the message says which and why."""
+
+
+class PipelineBroken(PipelineError):
+    """The worker pool broke ``K`` times in a row (chaos finding 5): the job should pause, not fail; the
+    pipeline has already started a fresh pool, so a resume can go on."""
 
 
 @dataclass
@@ -222,7 +231,7 @@ def _write_record(n: int, levels: np.ndarray, bpp: int) -> None:
     if not path.exists():
         from PIL import Image
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.png")
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.png")    # an old pool's worker may still write it (restart)
         Image.fromarray(levels_to_image(levels, bpp), mode="L").save(tmp)
         os.replace(tmp, path)
 
@@ -362,6 +371,12 @@ def _worker_cpu() -> float:
 
 
 # ---------------------------------------------------------------------------- host side
+def _came_back(fut) -> bool:
+    """A revolution finished with a result (not failed: a broken pool's futures are done, with an error)."""
+    return fut.done() and not fut.cancelled() and fut.exception() is None
+
+
+
 class RevolutionPipeline:
     """Worker processes that slice, fire and encode revolutions ahead of the arm.
 
@@ -409,15 +424,43 @@ class RevolutionPipeline:
         self.worker_cpu_s = 0.0
         self.worker_wall_s = 0.0
         self.exclusions: list = []      # [(part, from_line)] applied to every revolution submitted
+        self.pool_restarts = 0          # worker pools restarted after a worker died (BrokenProcessPool)
+        self._broken_in_row = 0         # breaks since the last revolution that came back
+
+    # a worker killed (OOM killer, an operator's kill) breaks the whole pool; slicing is deterministic,
+    # so a fresh pool re-does the revolutions in flight; only this many breaks in a row give up
+    MAX_BROKEN_IN_ROW = 3
+
+    def _new_pool(self) -> concurrent.futures.ProcessPoolExecutor:
+        return concurrent.futures.ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=self._ctx, initializer=_worker_init,
+            initargs=(self.model, self.machine.to_dict(), self.record_dir, self.chunk_lines,
+                      self.worker_delay_s, self.units, self.codec))
+
+    def _restart_pool(self, n: int, err) -> None:
+        """The pool broke preparing revolution ``n``: start a fresh one and submit again every revolution
+        in flight (same lines, same exclusions).  Raises PipelineBroken after MAX_BROKEN_IN_ROW in a row."""
+        old, self._pool = self._pool, self._new_pool()
+        if old is not None:
+            old.shutdown(wait=False, cancel_futures=True)
+        self.pool_restarts += 1
+        self._broken_in_row += 1
+        self._queue = collections.deque((m, fl, self._pool.submit(_worker_produce, m, fl, tuple(self.exclusions)))
+                                        for m, fl, _ in self._queue)
+        log.warning("a slicing worker died preparing revolution %d (%s): worker pool restarted (%d so far, "
+                    "%d in a row), %d revolutions submitted again", n, err or "BrokenProcessPool",
+                    self.pool_restarts, self._broken_in_row, len(self._queue))
+        if self._broken_in_row >= self.MAX_BROKEN_IN_ROW:
+            self._broken_in_row = 0
+            raise PipelineBroken(f"the slicing workers died {self.MAX_BROKEN_IN_ROW} times in a row preparing "
+                                 f"revolution {n} ({err or 'BrokenProcessPool'}); the pool was restarted: "
+                                 f"check memory (dmesg: OOM killer) and resume")
 
     async def start(self) -> JobInfo:
         """Start the workers (once per job) and learn the job's revolutions."""
         if self.record_dir:
             Path(self.record_dir, "sliced").mkdir(parents=True, exist_ok=True)
-        self._pool = concurrent.futures.ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=self._ctx, initializer=_worker_init,
-            initargs=(self.model, self.machine.to_dict(), self.record_dir, self.chunk_lines,
-                      self.worker_delay_s, self.units, self.codec))
+        self._pool = self._new_pool()
         loop = asyncio.get_running_loop()
         try:
             self.info = await loop.run_in_executor(self._pool, _worker_info)
@@ -449,7 +492,12 @@ class RevolutionPipeline:
         info = self._require_info()
         while len(self._queue) < self.lookahead_revs and self._next_rev < info.revolutions.stop:
             n, fl = self._next_rev, self._from_line
-            self._queue.append((n, fl, self._pool.submit(_worker_produce, n, fl, tuple(self.exclusions))))
+            try:
+                fut = self._pool.submit(_worker_produce, n, fl, tuple(self.exclusions))
+            except concurrent.futures.process.BrokenProcessPool as e:
+                self._restart_pool(n, e)           # a worker died: fresh pool, the queue submitted again
+                fut = self._pool.submit(_worker_produce, n, fl, tuple(self.exclusions))
+            self._queue.append((n, fl, fut))
             self._next_rev += 1
             self._from_line = None
 
@@ -464,7 +512,7 @@ class RevolutionPipeline:
         L = self.info.lines_per_rev if self.info else 0
         total = 0
         for n, fl, fut in self._queue:
-            if not fut.done():
+            if not _came_back(fut):
                 break
             total += (n + 1) * L - (fl if fl is not None else n * L)
         return total
@@ -480,7 +528,7 @@ class RevolutionPipeline:
         return all(f.done() for _, _, f in self._queue)
 
     def head_ready(self) -> bool:
-        return bool(self._queue) and self._queue[0][2].done()
+        return bool(self._queue) and _came_back(self._queue[0][2])
 
     async def next(self) -> RevolutionData | None:
         """The next revolution in order (waits for its worker), or None at the end of the job."""
@@ -495,6 +543,11 @@ class RevolutionPipeline:
                 if self._queue and self._queue[0][2] is not fut:
                     continue                 # re-submitted by exclude() while we waited
                 raise
+            except concurrent.futures.process.BrokenProcessPool as e:
+                if self._queue and self._queue[0][2] is not fut:
+                    continue
+                self._restart_pool(n, e)
+                continue
             except Exception:
                 if self._queue and self._queue[0][2] is not fut:
                     continue
@@ -503,6 +556,7 @@ class RevolutionPipeline:
                 continue                     # re-encoded for an exclusion while we waited: take the new one
             break
         self._queue.popleft()
+        self._broken_in_row = 0
         self.revs_done += 1
         self.worker_cpu_s += rev.cpu_s
         self.worker_wall_s += rev.wall_s

@@ -27,6 +27,7 @@ gets :class:`Conflict`.  The claim is released on reaching a final state or ``in
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -573,6 +574,19 @@ class JobStore(KeyAuditRecords):
         c.execute("INSERT INTO journal (job_id, abs_line, updated) VALUES (?,?,?) "
                   "ON CONFLICT(job_id) DO UPDATE SET abs_line=excluded.abs_line, updated=excluded.updated",
                   (jid, int(abs_line), _now()))
+
+    @contextlib.contextmanager
+    def busy_limit(self, ms: int):
+        """Within the block, this thread's calls wait at most ``ms`` for a lock held elsewhere (then raise
+        ``sqlite3.OperationalError: database is locked``) instead of the 30 s default: the print path."""
+        cs = (self._db, self._jdb)
+        for c in cs:
+            c.execute(f"PRAGMA busy_timeout={int(ms)}")
+        try:
+            yield
+        finally:
+            for c in cs:
+                c.execute("PRAGMA busy_timeout=30000")
 
     def journal_read(self, job_id) -> int | None:
         row = self._jdb.execute("SELECT abs_line FROM journal WHERE job_id=?", (self._id(job_id),)).fetchone()

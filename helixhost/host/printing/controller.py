@@ -43,7 +43,7 @@ import time
 import numpy as np
 
 from ...geometry.machine import Machine
-from ..pipeline import PipelineError, RevolutionPipeline
+from ..pipeline import PipelineBroken, PipelineError, RevolutionPipeline
 from . import recovery
 from .. import exclusion
 from .keeper import ConnectionKeeper
@@ -54,6 +54,7 @@ from .governor import RateMeter, SpeedGovernor, production_rate
 from .pictures import LivePictures
 from .segment import Segment
 from .sync import SyncChecker
+from .storeguard import StoreGuard
 from .status import report_of, status_of
 from .tiles import TileManager, choose_codec
 
@@ -117,6 +118,7 @@ class PrintController:
                                       self.cfg.lookahead_revs, self.cfg.speed_margin)
         self.sync = SyncChecker(self.machine.lines_per_rev, self.cfg.sync_tolerance_lines, self.cfg.poll_hz)
         self._last_journal = None
+        self.storeguard = StoreGuard(store)  # journal/job-state writes that survive a full or locked store
         self.codec: int | None = None    # codec of the job in hand (1 drop levels, 2 coverage runs on the tile)
         self.tiles = TileManager(self.machine, self.cfg.baudrate, self._publish, self._set_state,
                                  lambda: self.state, lambda: self._stop_reason)
@@ -164,18 +166,16 @@ class PrintController:
         a report is kept as a ``report`` event (JSON)."""
         if self.job_id is None:
             return
-        try:
-            cur = self.store.get_job(self.job_id).get("state")
-            if cur != state:
-                self.store.set_state(self.job_id, state, message, **fields)
-            elif fields or message:
-                self.store.update_job(self.job_id, message=message, **fields)
+        try:     # a store that cannot take it (full, locked): kept in memory, written later (.storeguard)
+            if not self.storeguard.job_state(self.job_id, state, message, fields):
+                log.error("job %s: cannot record state %s now (kept, written when the store works): %s",
+                          self.job_id, state, self.storeguard.problem)
         except Exception as e:
             log.error("job %s: cannot record state %s: %s", self.job_id, state, e)
         if report is not None:
             try:
                 import json
-                self.store.add_event(self.job_id, "report", json.dumps(report, sort_keys=True))
+                self.storeguard.event(self.job_id, "report", json.dumps(report, sort_keys=True))
             except Exception:
                 log.exception("store.add_event failed")
         self._publish("job", state=state, message=message or "", **({"report": report} if report else {}))
@@ -185,7 +185,7 @@ class PrintController:
         self._publish("fault", source=source, message=message)
         if self.job_id is not None:
             try:
-                self.store.add_event(self.job_id, "fault", f"{source}: {message}")
+                self.storeguard.event(self.job_id, "fault", f"{source}: {message}")
             except Exception:
                 pass
 
@@ -381,6 +381,8 @@ class PrintController:
         async with self._lock:
             if self.state != "paused" or self._resume_fut is None or self._resume_fut.done():
                 raise PrintError(f"nothing to resume: the printer is {self.state}")
+            if self.storeguard.pending and not self.storeguard.flush():     # the journal first (.storeguard)
+                raise PrintError(f"cannot resume yet: {self.storeguard.problem}")
             started = asyncio.get_running_loop().create_future()
             self._resume_fut.set_result(started)
             await started
@@ -609,7 +611,7 @@ class PrintController:
             t, l0 = self._last_journal
             if l0 == line or now - t < self.JOURNAL_PERIOD_S:
                 return
-        self.store.journal_write(self.job_id, int(line))
+        self.storeguard.journal(self.job_id, int(line), force)    # never raises: kept if the store fails
         self._last_journal = (now, int(line))
 
     @staticmethod
@@ -784,6 +786,10 @@ class PrintController:
                 pass
             if self._stop_reason is not None:
                 raise self._stop_reason
+            if self.storeguard.must_pause() and seg.stop_line is None:     # the journal cannot be written
+                raise _Stop(self.storeguard.problem, state="paused", cause="store")
+            if sender.done() and not sender.cancelled() and isinstance(sender.exception(), PipelineBroken):
+                raise _Stop(str(sender.exception()), state="paused", cause="workers")
             if sender.done() and not sender.cancelled() and sender.exception() is not None:
                 e = sender.exception()
                 raise _Stop(f"streaming failed: {type(e).__name__}: {e}")
@@ -973,7 +979,10 @@ class PrintController:
     # ------------------------------------------------------------------ status & report
     def status(self) -> dict:
         """The printer's status (docs/CONTRACTS.md): :func:`.status.status_of`."""
-        return status_of(self)
+        g = self.storeguard
+        if g.pending and time.monotonic() - g._t_try >= g.RETRY_S:
+            g.flush()                    # a job state the store could not take (e.g. completed while full)
+        return {**status_of(self), **g.status()}
 
     def _report(self) -> dict:
         """What the job made so far: :func:`.status.report_of`."""
