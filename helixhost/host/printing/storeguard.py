@@ -21,6 +21,8 @@ import logging
 import sqlite3
 import time
 
+from ..store import TRANSITIONS, StoreError
+
 log = logging.getLogger("helixhost.printer")
 
 
@@ -79,6 +81,9 @@ class StoreGuard:
             else:
                 fn()
             return True
+        except StoreError as e:      # refused by the store's rules (not a storage fault): cannot be kept
+            log.error("job store refused a kept write (dropped): %s", e)
+            return True
         except (sqlite3.Error, OSError) as e:
             self.failures += 1
             kind, msg = describe(self.store, e)
@@ -119,6 +124,11 @@ class StoreGuard:
 
             def put_state():
                 cur = self.store.get_job(jid).get("state")
+                if cur != state and state not in TRANSITIONS.get(cur, ()) and "printing" in \
+                        TRANSITIONS.get(cur, ()) and state in TRANSITIONS["printing"]:
+                    # "printing" was not written either (the store failed at the segment's start)
+                    self.store.set_state(jid, "printing", None)
+                    cur = "printing"
                 if cur != state:
                     self.store.set_state(jid, state, message, **fields)
                 else:
