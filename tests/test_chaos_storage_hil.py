@@ -193,3 +193,35 @@ async def test_killed_worker_is_replaced_and_every_line_fires_once(procs, tmp_pa
         await finish(r, job)
         assert any("worker pool restarted" in m for m in caplog.messages), caplog.messages
         assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
+
+
+async def test_resume_while_the_disk_is_full_stays_paused_and_the_arm_stays_still(procs, tmp_path, mini):
+    """Chaos seed 21: the disk filled while paused and the harness resumed: the job printed on while the store
+    kept 'paused'. Now the resumed segment finds the store cannot record 'printing' and pauses before the ramp."""
+    async with Rig(procs, tmp_path, mini, time_scale=3.0) as r:
+        job = small_job(r.store, tmp_path, mini, height_mm=3.0)
+        await r.pc.start_job(job["id"])
+        await wait_line(r.pc, r.pc.info.first_line + mini.lines_per_rev // 2)
+        last = await r.pc.pause()
+        assert r.store.get_job(job["id"])["state"] == "paused"
+        soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (0, hard))
+        try:
+            await r.pc.resume()                   # nothing pending yet: accepted, then paused before the ramp
+            await wait_state(r.pc, ("paused", "error", "idle"), 30)
+            assert r.pc.state == "paused", r.pc.message
+            assert r.pc.status()["store_problem"] in r.pc.message, r.pc.message
+            await asyncio.sleep(0.5)
+            assert r.pc.status()["last_fired"] == last, "fired with the store unable to record it"
+        finally:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        t_end = time.monotonic() + 5
+        while r.pc.status()["store_pending"] and time.monotonic() < t_end:
+            await asyncio.sleep(0.1)
+        assert r.store.get_job(job["id"])["state"] == "paused"
+        assert r.store.journal_read(job["id"]) == last == assert_fired_prefix(r.sim, r.pc.info.first_line,
+                                                                              job_id=job["id"])
+        await r.pc.resume()
+        await finish(r, job)
+        assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
+    assert integrity(tmp_path / "jobs.db") == "ok"

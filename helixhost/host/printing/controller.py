@@ -692,6 +692,8 @@ class PrintController:
             # 4. ramp to print speed
             self._job_state("printing", f"printing from line {start_line}",
                             revolutions=len(info.revolutions))
+            if self.storeguard.must_pause():     # the store cannot record "printing": the arm does not start
+                raise _Stop(self.storeguard.problem, state="paused", cause="store")
             self._set_state("printing", f"printing job {self.job_id} from line {start_line}")
             await drive.set_velocity(rps * self.speed_factor, self.cfg.accel_rps2)
             seg.ramped = True

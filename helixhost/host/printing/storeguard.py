@@ -66,9 +66,9 @@ class StoreGuard:
         return self._journal is not None or self._state is not None or bool(self._events)
 
     def must_pause(self) -> bool:
-        """The job should stop firing: the store cannot take the journal (at once for full / read-only /
-        I/O, after LOCK_PAUSE_S for a lock)."""
-        if self.problem is None or self._journal is None:
+        """The job should stop firing: the store cannot take the journal or the job's state (at once for
+        full / read-only / I/O, after LOCK_PAUSE_S for a lock)."""
+        if self.problem is None or not self.pending:
             return False
         return self.kind != "locked" or time.monotonic() - (self.since or 0) >= self.LOCK_PAUSE_S
 
