@@ -34,9 +34,15 @@ def test_pack_progress_bar_and_cancel(stack):    # noqa: F811
                 what="the bar showing two parts")
             frac = float(d.find_element("id", "pack-progress").get_attribute("data-progress"))
             assert abs(frac - shown / 60) < 1e-3 and visible(d, "pack-progress") and visible(d, "btn-pack-cancel")
-            width = d.execute_script("const b = document.getElementById('pack-progress-bar');"
-                                     "return b.getBoundingClientRect().width / b.parentElement.getBoundingClientRect().width")
-            assert abs(width - frac) < 0.02, (width, frac)
+            # the bar's drawn width follows (it eases over 0.4 s, and the task goes on): drawn width and the
+            # progress read in one go must agree once the easing has settled
+            def bar_and_progress():
+                return d.execute_script(
+                    "const b = document.getElementById('pack-progress-bar');"
+                    "return [b.getBoundingClientRect().width / b.parentElement.getBoundingClientRect().width,"
+                    " parseFloat(document.getElementById('pack-progress').dataset.progress)]")
+            wait_for(lambda: (lambda wp: abs(wp[0] - wp[1]) < 0.02)(bar_and_progress()), timeout=10,
+                     what="the bar drawn at the task's progress")
             assert "of 60 parts placed" in text(d, "pack-status")
             screenshot(d, "e2e_pack_progress")
             d.find_element("id", "btn-pack-cancel").click()
