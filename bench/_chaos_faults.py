@@ -7,7 +7,8 @@ fault"; ``needs``: ``(target, fault)`` pairs the simulator must know (probed at 
 a fault the build lacks is listed as "not available in this build" and never scheduled).
 
 A fault another engineer adds to the simulator plugs in with one ``fault(...)`` entry below (driver reboot:
-``reboot``; serial unplug: ``unplug``, pty only).
+``reboot``; serial unplug: ``unplug``, pty only). A ``("op", NAME)`` need is a control op of the simulator
+(``{"op": NAME, ...}``, sim/control.py), not an injected fault.
 """
 from __future__ import annotations
 
@@ -108,17 +109,18 @@ def _link_dead(run, rng):
 
 
 # ------------------------------------------------------------------ inkjet driver board (others add these)
-@fault("driver_reboot", "inkjet", PRINTING, LINK_WORDS + ("reboot", "boot"), needs=(("inkjet", "reboot"),),
-       what="the driver reboots: line buffer and tile lost, a new boot id (sim control 'reboot', issue 12 s12b)")
+@fault("driver_reboot", "inkjet", PRINTING, LINK_WORDS + ("reboot", "boot"), needs=(("op", "reboot"),),
+       what="the driver reboots: line buffer and tile lost, a new boot id (sim control op 'reboot' with its reset "
+            "notice, issue 12 s12b)")
 def _driver_reboot(run, rng):
-    return run.sim_inject("inkjet", "reboot")
+    return run.sim_op("reboot", notice=True)
 
 
 @fault("serial_unplug", "inkjet", PRINTING, LINK_WORDS + ("serial", "port", "unplug"),
-       needs=(("inkjet", "unplug"),), modes=("pty",),
+       needs=(("op", "unplug"),), modes=("pty",),
        what="the serial device is unplugged for 1 s and plugged back (pty; sim 'unplug', issue 11 s11)")
 def _serial_unplug(run, rng):
-    return run.sim_inject("inkjet", "unplug", duration_s=1.0)
+    return run.sim_op("unplug", seconds=1.0, new_path=False)
 
 
 # ------------------------------------------------------------------ drive

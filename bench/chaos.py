@@ -170,6 +170,13 @@ class Scenario:
                 buf += chunk
         return json.loads(buf)
 
+    def sim_op(self, op: str, **kw) -> dict:
+        """A control op of the simulator (reboot, unplug), not an injected fault."""
+        ans = self.control(op=op, **kw)
+        if not ans.get("ok"):
+            raise RuntimeError(f"sim op {op}: {ans.get('error')}")
+        return {k: v for k, v in (ans.get("result") or {}).items() if k != "t_wall"}
+
     def sim_inject(self, target: str, fault: str, **kw) -> dict:
         ans = self.control(op="inject", target=target, fault=fault, **kw)
         if not ans.get("ok"):
@@ -644,6 +651,8 @@ def available_faults(probe: Scenario | None = None) -> tuple[dict, dict]:
             ans = probe.control(op="inject", target=target, fault="__chaos_probe__")
             err = str(ans.get("error", ""))
             known[target] = set(x.strip() for x in err.split("known:", 1)[1].split(",")) if "known:" in err else set()
+        err = str(probe.control(op="__chaos_probe__").get("error", ""))        # the control ops (reboot, unplug)
+        known["op"] = set(x.strip() for x in err.split("known:", 1)[1].split(",")) if "known:" in err else set()
     ok, missing = {}, {}
     for name, f in FAULTS.items():
         lack = [f"{t}/{n}" for t, n in f.needs if probe is not None and n not in known.get(t, set())]

@@ -334,11 +334,22 @@ async def test_drive_fault_stops_the_print_and_says_so(procs, tmp_path, mini):
         await r.pc.start_job(job["id"])
         await wait_line(r.pc, r.pc.info.first_line + 2000)
         r.sim.control(op="inject", target="drive", fault="drive_fault")
-        await wait_state(r.pc, ("error",), 20)
+        await wait_state(r.pc, ("paused", "error"), 20)
+        # chaos finding 1 (issue 12): paused, not failed, with the reason; the part is not ruined
         j = r.store.get_job(job["id"])
-        assert j["state"] == "failed" and "drive" in j["message"].lower() and "fault" in j["message"].lower()
+        assert j["state"] == "paused" and "drive" in j["message"].lower() and "fault" in j["message"].lower(), j
         assert "drive" in r.pc.message
-        assert assert_fired_prefix(r.sim, r.pc.info.first_line, job_id=job["id"]) < r.pc.info.last_line
+        last = assert_fired_prefix(r.sim, r.pc.info.first_line, job_id=job["id"])
+        assert last < r.pc.info.last_line and r.store.journal_read(job["id"]) == last
+        with pytest.raises(PrintError, match="fault"):          # not while the drive is in fault
+            await r.pc.resume()
+        assert r.pc.state == "paused"
+        await r.pc.reset()                                      # the operator resets the drive fault
+        assert r.pc.state == "paused" and not r.pc.drive.state.fault
+        await r.pc.resume()
+        await wait_state(r.pc, ("idle", "error"), 60)
+        assert r.store.get_job(job["id"])["state"] == "completed", r.pc.message
+        assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
 
 
 async def test_link_dropped_and_back_resumes_without_loss(procs, tmp_path, mini):

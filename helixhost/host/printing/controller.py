@@ -47,6 +47,8 @@ from ..pipeline import PipelineError, RevolutionPipeline
 from . import recovery
 from .. import exclusion
 from .keeper import ConnectionKeeper
+from ...motion.errors import DriveError
+from . import drivestop
 from .base import (ACTIVE_JOB_STATES, LoopLag, PrintConfig, PrintError, StopPrint as _Stop, as_dict as _as_dict,
                    block_range, read_settings, wire_job_id)
 from .heal import AutoResumer
@@ -121,6 +123,7 @@ class PrintController:
         self.tiles = TileManager(self.machine, self.cfg.baudrate, self._publish, self._set_state,
                                  lambda: self.state, lambda: self._stop_reason)
         self.healer = AutoResumer(self)  # a job paused by a link loss resumes by itself (.heal)
+        self.stopguard = drivestop.StopGuard(self)   # a stop not delivered is sent again until confirmed
 
     @property
     def tile_status(self) -> dict:
@@ -290,7 +293,8 @@ class PrintController:
         if kind in ("link_lost", "drive_fault", "quick_stop") and \
                 self.state in ("printing", "pausing", "starting"):
             self._fault("drive", msg)
-            self._request_stop(_Stop(f"drive: {msg}"))
+            # paused, not failed: the part survives; a resume after the fault reset checks the position
+            self._request_stop(_Stop(f"drive: {msg}", state="paused", cause=drivestop.CAUSES[kind]))
 
     def _request_stop(self, stop: _Stop) -> None:
         if self._stop_reason is None:
@@ -381,6 +385,9 @@ class PrintController:
         async with self._lock:
             if self.state != "paused" or self._resume_fut is None or self._resume_fut.done():
                 raise PrintError(f"nothing to resume: the printer is {self.state}")
+            why = drivestop.resume_refusal(self)
+            if why is not None:
+                raise PrintError(f"not resuming yet: {why}")
             started = asyncio.get_running_loop().create_future()
             self._resume_fut.set_result(started)
             await started
@@ -414,6 +421,14 @@ class PrintController:
     async def reset(self) -> None:
         """Leave emergency stop / error: reset a drive fault; the printer becomes idle."""
         if self._task is not None and not self._task.done():
+            if self.state == "paused" and self.drive is not None:   # a drive fault while paused: the job waits
+                try:
+                    await self.drive.fault_reset()
+                except Exception as e:
+                    raise PrintError(f"the drive does not leave its fault: {e}") from e
+                self._publish("drive", event="fault_reset", message=f"drive fault reset; job {self.job_id} "
+                                                                      f"stays paused: resume to continue")
+                return
             raise PrintError(f"job {self.job_id} is still {self.state}")
         if self.link is None or self.drive is None:
             await self._connect()
@@ -429,6 +444,8 @@ class PrintController:
                 await asyncio.wait_for(coro, 3)
             except Exception as e:
                 log.warning("%s failed: %s", what, e)
+                if what == "drive quick stop":
+                    self.stopguard.start(f"{what} failed: {e}")
         tasks = []
         if self.link is not None:
             tasks.append(one(self.link.abort(), "driver abort"))
@@ -542,6 +559,7 @@ class PrintController:
                 if fresh is not None and ls.get("job_id") == wire_job_id(self.job_id) and fresh > value:
                     value = fresh
                 value = await self.healer.before_resume(value)     # a rebooted driver: hello, position check
+                value = await drivestop.before_resume(self, value)  # paused by the drive: position check
                 start_line = value + 1
                 if start_line > self.info.last_line:
                     break
@@ -644,6 +662,7 @@ class PrintController:
                             f"reach the driver: {type(e).__name__}: {e}; check the link, or set print.codec "
                             f"to 1") from e
         # 1. drive up
+        self.stopguard.cancel()          # the arm moves on purpose from here
         try:
             st = drive.state
             if st is None or st.fault:
@@ -661,6 +680,8 @@ class PrintController:
         except _Stop:
             raise
         except Exception as e:
+            if not new_job and isinstance(e, DriveError):    # resuming: the drive went away again; the job waits
+                return await drivestop.not_started(self, start_line, e, ready)
             raise _Stop(f"cannot start printing at line {start_line}: {type(e).__name__}: {e}") from e
         self._pipe.seek(start_line)
         ls = self._link_status()
@@ -703,6 +724,11 @@ class PrintController:
             sender.cancel()                  # nothing more for a driver that is gone or rebooted
             return await self._interrupted(seg, stop)
         except Exception as e:
+            if isinstance(e, DriveError):    # a drive command on a link that just dropped: pause, as its event does
+                sender.cancel()
+                st_ = self._stop_reason
+                return await self._interrupted(seg, st_ if st_ is not None and st_.state == "paused" else
+                                               _Stop(f"drive: {e}", state="paused", cause="drive_link"))
             lf = self._read_last_fired()
             where = f"after line {lf}" if lf is not None and lf >= start_line else f"before line {start_line}"
             raise _Stop(f"printing stopped {where}: {type(e).__name__}: {e}") from e
@@ -815,7 +841,10 @@ class PrintController:
                     fut.set_result(last)
                 return "done", last
             # sync check: the driver's line against the drive's position (extrapolated to now)
-            if st is not None and seg.ramped and status_age < 0.15:
+            # ... with a fresh drive reading only: a silent drive's last sample is no position (its link_lost
+            # event pauses the job; chaos watchdog_trip@ramp failed it "out of sync" on a stale sample)
+            drive_fresh = st is not None and st.connected and now - st.t_host < max(0.3, 5.0 / max(drive.poll_hz, 1))
+            if st is not None and seg.ramped and status_age < 0.15 and drive_fresh:
                 why = self.sync.check(seg, st, last, now, self.rate.value, info.last_line)
                 if why is not None:
                     raise _Stop(why)
@@ -887,10 +916,8 @@ class PrintController:
         """A recoverable interruption (underrun, the driver quiet or lost): stop the arm at once and
         pause the job at the driver's last fired line; resume() continues from the line after it."""
         self._stop_reason = None
-        try:
-            await asyncio.wait_for(self.drive.quick_stop(), 5)
-        except Exception as e:
-            raise _Stop(f"{stop}; and the drive did not quick-stop: {e}") from e
+        if not await self.stopguard.until_stopped(f"after {stop}", 10.0):
+            log.error("pausing after %s with the arm's standstill not confirmed yet: the stop guard goes on", stop)
         try:
             await asyncio.wait_for(self.link.abort(), 3)
         except Exception as e:

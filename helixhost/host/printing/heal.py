@@ -46,7 +46,8 @@ log = logging.getLogger("helixhost.printer")
 
 #: StopPrint causes after which a job may resume by itself (link events by their type, "quiet": the
 #: controller heard no driver report, "underrun": the driver's buffer ran dry)
-RESUMABLE_CAUSES = ("host_lost", "driver_lost", "quiet", "underrun", "desync")
+RESUMABLE_CAUSES = ("host_lost", "driver_lost", "quiet", "underrun", "desync",
+                    "drive_link")          # the drive's Modbus link dropped, the drive unfaulted (.drivestop)
 #: the store's event kind of an automatic resume (the per-job count is read back from these)
 EVENT_KIND = "auto_resume"
 #: the store's event kind of a driver reboot seen while a job was in hand
@@ -55,6 +56,20 @@ REBOOT_KIND = "driver_reboot"
 #: before a loss or a reboot: a rebooted driver reports nothing of the job any more)
 WITNESS_EVENTS = ("port_error", "driver_lost", "host_lost", "desync", "underrun", "reconnected")
 UPTIME_WRAP_MARGIN_MS = 60_000
+
+
+def position_disagrees(st, last: int, journal: int | None, lines_per_rev: int, tol: int) -> str | None:
+    """The drive's reading ``st`` against the last fired line and the journal before a resume: None when they
+    agree, else why not (a fault, the arm behind the last fired line beyond ``tol``, the journal ahead)."""
+    arm = math.floor(st.turns * lines_per_rev)
+    if st.fault:
+        return f"the drive reports a fault (state {st.state})"
+    if arm < last - tol:
+        return (f"the arm is at line {arm} (turn {st.turns:.4f}), behind the last fired line {last} by "
+                f"{last - arm} lines (tolerance {tol}): the drive lost its position too (power cycled?)")
+    if journal is not None and last < journal:
+        return f"the last fired line {last} is before the journal's {journal}"
+    return None
 
 
 class AutoResumer:
@@ -331,15 +346,7 @@ class AutoResumer:
                             f"start the job again", state="interrupted") from e
         journal = ctl.store.journal_read(jid)
         arm = math.floor(st.turns * L)
-        if st.fault:
-            why = f"the drive reports a fault (state {st.state})"
-        elif arm < last - tol:
-            why = (f"the arm is at line {arm} (turn {st.turns:.4f}), behind the last fired line {last} by "
-                   f"{last - arm} lines (tolerance {tol}): the drive lost its position too (power cycled?)")
-        elif journal is not None and last < journal:
-            why = f"the last fired line {last} is before the journal's {journal}"
-        else:
-            why = None
+        why = position_disagrees(st, last, journal, L, tol)
         if why is not None:
             ctl.store.add_event(jid, REBOOT_KIND, f"{msg}; not resumed: {why}")
             self.reboot_seen = None
@@ -402,7 +409,8 @@ class AutoResumer:
                 now = time.monotonic()
                 why = self._healthy(job_id, now)
                 if why is not None:
-                    if why != why_not and why.startswith("the inkjet driver no longer holds"):
+                    if why != why_not and (why.startswith("the inkjet driver no longer holds")
+                                           or why == "the drive reports a fault"):     # not transient (.drivestop)
                         self.last = f"job {job_id}: not resuming by itself: {why}; the operator decides"
                         ctl._publish(EVENT_KIND, state="refused", used=n, max=self.max, message=self.last)
                         log.warning("%s", self.last)

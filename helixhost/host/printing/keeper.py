@@ -105,6 +105,9 @@ class ConnectionKeeper:
                 dev.add_listener(cb)
             except Exception:
                 log.exception("machine keeper: cannot listen to %s", dev)
+        if ctl.state not in ("printing", "pausing", "starting"):    # no print streaming: the arm must not turn
+            from .drivestop import stop_if_moving
+            await stop_if_moving(ctl, "connected to the drive")
         return True
 
     # ---------------------------------------------------------------- internals
