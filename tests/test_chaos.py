@@ -106,9 +106,12 @@ def test_fixed_selection_every_line_exactly_once(tmp_path):
     assert rows[1]["proxy"]["duplicated"] >= 1 and rows[1]["proxy"]["reordered"] >= 1, rows[1]["proxy"]
     assert rows[1]["fired"][0]["seen"] == "tile", rows[1]["fired"]
     assert [f["seen"] for f in rows[2]["fired"]] == ["idle", "ramp"], rows[2]["fired"]
-    # what the simulator build lacks is listed, by asking the simulator (here: its own fault tuple)
-    from helixsim import inkjet
-    assert ("driver_reboot" in summary["not_available"]) == ("reboot" not in inkjet.FAULTS)
+    # what the simulator build lacks is listed, by asking the simulator (here: its control ops): the driver
+    # reboot is one (sim/control.py); the serial unplug needs a pty, which the harness does not run
+    from helixsim import control
+    assert ("driver_reboot" in summary["not_available"]) == ('"reboot"' not in open(control.__file__).read())
+    assert "serial_unplug" in summary["not_available"] and "serial_unplug: not available in this harness's " \
+        "transport (needs pty)" in out, out[:600]
     (tmp_path / "summary.json").write_text(json.dumps(summary))
 
 

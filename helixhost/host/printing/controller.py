@@ -562,6 +562,9 @@ class PrintController:
                 value = await drivestop.before_resume(self, value)  # paused by the drive: position check
                 start_line = value + 1
                 if start_line > self.info.last_line:
+                    # paused after the last line (a drive event as it finished): nothing left; paused cannot
+                    # go to completed in the store, printing can
+                    self._job_state("printing", f"resumed after the last line {value}: nothing left to print")
                     break
             self._totals["duration_s"] = time.monotonic() - t_job
             report = self._report()
