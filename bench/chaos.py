@@ -476,7 +476,7 @@ class Scenario:
                 continue
             # ---- a stop: safe? reason named? then the operator resets and resumes
             unplanned = js in ("failed", "interrupted") or (js == "paused" and harness_pause is None) \
-                or (ps in ("error", "estop") and js != "printing")
+                or (ps in ("error", "estop") and js != "printing") or (js == "queued" and stopped is not None)
             if unplanned and self.restart_at is None and self.daemon is not None:
                 if stopped is None:
                     reason = job.get("message") or pr.get("message") or ""
@@ -502,7 +502,7 @@ class Scenario:
                     continue
                 if js == "paused" and ps == "paused":
                     code = self.post(f"/api/jobs/{self.jid}/resume")
-                elif js == "interrupted" and ps == "idle":
+                elif js in ("interrupted", "queued") and ps == "idle":    # queued: stopped before anything fired
                     code = self.post(f"/api/jobs/{self.jid}/start")
                 elif js == "paused" and ps == "idle" and pr.get("job_id") in (None, self.jid) \
                         and now - stopped[0] > 6.0:

@@ -604,7 +604,17 @@ class PrintController:
         report = self._report()
         self.last_report = report
         state = s.state
-        self._job_state(state, str(s), report=report, last_line=last, progress=self._progress_of(last))
+        if state == "paused":
+            # a drive/link pause that struck before the segment streamed (the tile upload, the drive start): no
+            # segment holds it; a resumed job is interrupted (start continues from the journal), a new one stays
+            # queued (nothing fired): either way it can be started again
+            cur = (self.store.get_job(self.job_id) or {}).get("state") if self.job_id is not None else None
+            state = "interrupted" if cur in ("printing", "paused") else None
+            if state is None:
+                s = _Stop(f"{s}; nothing fired: the job stays queued, start it again", cause=s.cause)
+                self._fault("printer", str(s))
+        if state is not None:
+            self._job_state(state, str(s), report=report, last_line=last, progress=self._progress_of(last))
         self._publish("report", report=report)
         if state == "aborted" and str(s) != "emergency stop":
             self._set_state("idle", f"job {self.job_id} aborted")
