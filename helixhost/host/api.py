@@ -701,6 +701,13 @@ class Api:
                 try:
                     await asyncio.wait_for(getattr(ctl, op)(), self.timeout)
                 except Exception as e:
+                    t = getattr(ctl, "_task", None)
+                    if isinstance(e, asyncio.TimeoutError) and t is not None and not t.done():
+                        import io                      # where the print task waits: the diagnosis (chaos finding 7)
+                        buf = io.StringIO()
+                        t.print_stack(limit=12, file=buf)
+                        log.error("%s of job %s timed out after %g s; the print task waits at:\n%s", op, jid,
+                                  self.timeout, buf.getvalue())
                     raise self._engine_error(op, jid, e) from None
                 job = self.store.get_job(jid)
                 self.publish_job("state", job)

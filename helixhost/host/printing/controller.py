@@ -383,6 +383,9 @@ class PrintController:
     async def resume(self) -> None:
         """Resume a paused job from the line after the last one fired (returns once streaming)."""
         async with self._lock:
+            if self.state == "paused" and self._resume_fut is not None and self._resume_fut.done():
+                raise PrintError(f"a resume of job {self.job_id} is already under way (the print task is starting "
+                                 f"the segment); wait for it, or abort the job")
             if self.state != "paused" or self._resume_fut is None or self._resume_fut.done():
                 raise PrintError(f"nothing to resume: the printer is {self.state}")
             why = drivestop.resume_refusal(self)
