@@ -83,7 +83,8 @@ def _run(tmp_path: Path, *args, timeout=170) -> tuple[dict, list]:
 
 FIXED = ["daemon_kill@mid+daemon_kill@recovery",        # SIGKILL twice in a row, the second while recovering
          "link_frames_dup@tile+link_frames_reorder@ramp",  # frames twice during the tile upload, then swapped
-         "drive_fault@idle+clock_step@ramp"]               # reset on start; the wall clock steps while ramping
+         "drive_fault@idle+clock_step@ramp",               # reset on start; the wall clock steps while ramping
+         "modbus_drop@mid+drive_fault@last_rev"]           # seed 29 (findings 1, 2): paused twice, arm stopped
 # (not here: a pause/resume moment: a resume after a pause hangs now and then, even without a fault to speak
 # of; BENCHMARKS.md, chaos finding 7: put "clock_step@pause" back when it is fixed)
 
@@ -106,6 +107,7 @@ def test_fixed_selection_every_line_exactly_once(tmp_path):
     assert rows[1]["proxy"]["duplicated"] >= 1 and rows[1]["proxy"]["reordered"] >= 1, rows[1]["proxy"]
     assert rows[1]["fired"][0]["seen"] == "tile", rows[1]["fired"]
     assert [f["seen"] for f in rows[2]["fired"]] == ["idle", "ramp"], rows[2]["fired"]
+    assert [s["state"] for s in rows[3]["stops"]] == ["paused", "paused"], rows[3]["stops"]    # not failed
     # what the simulator build lacks is listed, by asking the simulator (here: its control ops): the driver
     # reboot is one (sim/control.py); the serial unplug needs a pty, which the harness does not run
     from helixsim import control
