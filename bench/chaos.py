@@ -403,7 +403,8 @@ class Scenario:
             last = pr.get("last_fired")
             if js == "queued" and (started is None or "code" in started):
                 # not started yet, or the daemon died before the job was printing: the operator starts it
-                if ps in ("idle",) and (pr.get("connection") or {}).get("connected") is not False:
+                # (error: a start the drive stopped before anything fired leaves the job queued, printer error)
+                if ps in ("idle", "error") and (pr.get("connection") or {}).get("connected") is not False:
                     if started is not None and started.get("code") not in (None, 200, 409, 503):
                         return {"outcome": f"start refused: HTTP {started.get('code')} {started.get('answer')}"}
                     started = self.post(f"/api/jobs/{self.jid}/start", wait=False)

@@ -698,6 +698,9 @@ class PrintController:
         except Exception as e:
             if not new_job and isinstance(e, DriveError):    # resuming: the drive went away again; the job waits
                 return await drivestop.not_started(self, start_line, e, ready)
+            if isinstance(e, DriveError):                    # a new job: nothing fired, it stays queued
+                raise _Stop(f"cannot start printing at line {start_line}: the drive: {type(e).__name__}: {e}",
+                            state="paused", cause="drive_link") from e
             raise _Stop(f"cannot start printing at line {start_line}: {type(e).__name__}: {e}") from e
         self._pipe.seek(start_line)
         ls = self._link_status()
