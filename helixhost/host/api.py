@@ -703,11 +703,14 @@ class Api:
                 except Exception as e:
                     t = getattr(ctl, "_task", None)
                     if isinstance(e, asyncio.TimeoutError) and t is not None and not t.done():
-                        import io                      # where the print task waits: the diagnosis (chaos finding 7)
-                        buf = io.StringIO()
-                        t.print_stack(limit=12, file=buf)
+                        where, c = [], t.get_coro()   # where the print task waits: the diagnosis (chaos finding 7)
+                        while c is not None and len(where) < 30:
+                            f = getattr(c, "cr_frame", None) or getattr(c, "gi_frame", None)
+                            if f is not None:
+                                where.append(f"  {f.f_code.co_filename}:{f.f_lineno} in {f.f_code.co_name}")
+                            c = getattr(c, "cr_await", None) or getattr(c, "gi_yieldfrom", None)
                         log.error("%s of job %s timed out after %g s; the print task waits at:\n%s", op, jid,
-                                  self.timeout, buf.getvalue())
+                                  self.timeout, "\n".join(where))
                     raise self._engine_error(op, jid, e) from None
                 job = self.store.get_job(jid)
                 self.publish_job("state", job)

@@ -48,6 +48,7 @@ from . import recovery
 from .. import exclusion
 from .keeper import ConnectionKeeper
 from ...motion.errors import DriveError
+from ...wire.link import LinkError
 from . import drivestop
 from .base import (ACTIVE_JOB_STATES, LoopLag, PrintConfig, PrintError, StopPrint as _Stop, as_dict as _as_dict,
                    block_range, read_settings, wire_job_id)
@@ -696,11 +697,12 @@ class PrintController:
         except _Stop:
             raise
         except Exception as e:
-            if not new_job and isinstance(e, DriveError):    # resuming: the drive went away again; the job waits
-                return await drivestop.not_started(self, start_line, e, ready)
-            if isinstance(e, DriveError):                    # a new job: nothing fired, it stays queued
-                raise _Stop(f"cannot start printing at line {start_line}: the drive: {type(e).__name__}: {e}",
-                            state="paused", cause="drive_link") from e
+            if not new_job and isinstance(e, (DriveError, LinkError)):   # resuming: the machine went away again
+                return await drivestop.not_started(self, start_line, e, ready)                # the job waits
+            if isinstance(e, (DriveError, LinkError)):       # a new job: nothing fired, it stays queued
+                who = "the drive" if isinstance(e, DriveError) else "the inkjet driver"
+                raise _Stop(f"cannot start printing at line {start_line}: {who}: {type(e).__name__}: {e}",
+                            state="paused", cause="drive_link" if isinstance(e, DriveError) else "quiet") from e
             raise _Stop(f"cannot start printing at line {start_line}: {type(e).__name__}: {e}") from e
         self._pipe.seek(start_line)
         ls = self._link_status()

@@ -194,8 +194,8 @@ async def not_started(ctl, start_line: int, e: Exception, ready) -> tuple:
     from .base import PrintError
     last = start_line - 1
     await ctl.stopguard.until_stopped(f"the resume at line {start_line} failed", 5.0)
-    msg = (f"paused after line {last}: cannot start printing at line {start_line}: the drive: "
-           f"{type(e).__name__}: {e}; resume when the drive is back")
+    msg = (f"paused after line {last}: cannot start printing at line {start_line}: {type(e).__name__}: {e}; "
+           f"resume when the machine is back")
     log.warning("job %s: %s", ctl.job_id, msg)
     ctl._job_state("paused", msg, last_line=last)
     ctl._set_state("paused", msg)
