@@ -170,6 +170,13 @@ class Scenario:
                 buf += chunk
         return json.loads(buf)
 
+    def sim_op(self, op: str, **kw) -> dict:
+        """A control op of the simulator (reboot, unplug), not an injected fault."""
+        ans = self.control(op=op, **kw)
+        if not ans.get("ok"):
+            raise RuntimeError(f"sim op {op}: {ans.get('error')}")
+        return {k: v for k, v in (ans.get("result") or {}).items() if k != "t_wall"}
+
     def sim_inject(self, target: str, fault: str, **kw) -> dict:
         ans = self.control(op="inject", target=target, fault=fault, **kw)
         if not ans.get("ok"):
@@ -396,7 +403,8 @@ class Scenario:
             last = pr.get("last_fired")
             if js == "queued" and (started is None or "code" in started):
                 # not started yet, or the daemon died before the job was printing: the operator starts it
-                if ps in ("idle",) and (pr.get("connection") or {}).get("connected") is not False:
+                # (error: a start the drive stopped before anything fired leaves the job queued, printer error)
+                if ps in ("idle", "error") and (pr.get("connection") or {}).get("connected") is not False:
                     if started is not None and started.get("code") not in (None, 200, 409, 503):
                         return {"outcome": f"start refused: HTTP {started.get('code')} {started.get('answer')}"}
                     started = self.post(f"/api/jobs/{self.jid}/start", wait=False)
@@ -469,7 +477,7 @@ class Scenario:
                 continue
             # ---- a stop: safe? reason named? then the operator resets and resumes
             unplanned = js in ("failed", "interrupted") or (js == "paused" and harness_pause is None) \
-                or (ps in ("error", "estop") and js != "printing")
+                or (ps in ("error", "estop") and js != "printing") or (js == "queued" and stopped is not None)
             if unplanned and self.restart_at is None and self.daemon is not None:
                 if stopped is None:
                     reason = job.get("message") or pr.get("message") or ""
@@ -495,7 +503,7 @@ class Scenario:
                     continue
                 if js == "paused" and ps == "paused":
                     code = self.post(f"/api/jobs/{self.jid}/resume")
-                elif js == "interrupted" and ps == "idle":
+                elif js in ("interrupted", "queued") and ps == "idle":    # queued: stopped before anything fired
                     code = self.post(f"/api/jobs/{self.jid}/start")
                 elif js == "paused" and ps == "idle" and pr.get("job_id") in (None, self.jid) \
                         and now - stopped[0] > 6.0:
@@ -644,6 +652,8 @@ def available_faults(probe: Scenario | None = None) -> tuple[dict, dict]:
             ans = probe.control(op="inject", target=target, fault="__chaos_probe__")
             err = str(ans.get("error", ""))
             known[target] = set(x.strip() for x in err.split("known:", 1)[1].split(",")) if "known:" in err else set()
+        err = str(probe.control(op="__chaos_probe__").get("error", ""))        # the control ops (reboot, unplug)
+        known["op"] = set(x.strip() for x in err.split("known:", 1)[1].split(",")) if "known:" in err else set()
     ok, missing = {}, {}
     for name, f in FAULTS.items():
         lack = [f"{t}/{n}" for t, n in f.needs if probe is not None and n not in known.get(t, set())]

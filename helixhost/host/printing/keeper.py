@@ -110,6 +110,9 @@ class ConnectionKeeper:
                 self.last_error = f"{type(e).__name__}: {e}" if not str(e) else str(e)
                 return False
             self._listen()
+            if ctl.state not in ("printing", "pausing", "starting"):    # no print streaming: the arm must not turn
+                from .drivestop import stop_if_moving
+                await stop_if_moving(ctl, "connected to the drive")
             return True
 
     def _listen(self) -> None:
