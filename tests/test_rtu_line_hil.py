@@ -103,7 +103,7 @@ async def test_reconnect_flushes_a_reply_from_before_it(procs):
 
 
 # ------------------------------------------------------------------ whole prints over RTU with line faults
-def _rtu_print_rig(procs, tmp_path, time_scale=5.0):
+def _rtu_print_rig(procs, tmp_path, time_scale=5.0, **print_kw):
     from test_serial_hil import SerialSim
     from helixhost.geometry.machine import Machine
     from helixhost.host.printing import PrintController
@@ -114,6 +114,7 @@ def _rtu_print_rig(procs, tmp_path, time_scale=5.0):
     store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
     cfg = sim.settings_dict(tmp_path, codec="auto")
     cfg["inkjet"]["baudrate"] = 1_000_000
+    cfg.setdefault("print", {}).update(print_kw)
     pc = PrintController(Settings.from_dict(cfg, source="<test>", base_dir=tmp_path), store, mini,
                          record_dir=tmp_path / "rec")
     return mini, sim, store, pc
@@ -158,13 +159,14 @@ async def test_rtu_faults_below_the_threshold_are_retried_and_the_print_is_exact
 
 
 async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(procs, tmp_path):
-    """The drive stops answering for many frames (more in a row than max_failed_polls): the job fails with a
-    reason naming the lost drive link and the RTU line's counts; the driver stops firing (a prefix, each line
-    once) and the arm comes to a standstill (the simulated drive's own status)."""
+    """The drive stops answering for many frames (more in a row than max_failed_polls): the print stops, the
+    job paused (the part is not ruined: a drive event pauses, issue 12) with a reason naming the lost drive link
+    and the RTU line's counts; the driver stops firing (a prefix, each line once) and the arm comes to a
+    standstill (the simulated drive's own status). Automatic resume is off here, so the stop is what is seen."""
     import asyncio
     from driver_record import assert_fired_prefix
     from test_printer_hil import small_job, wait_line, wait_state
-    mini, sim, store, pc = _rtu_print_rig(procs, tmp_path)
+    mini, sim, store, pc = _rtu_print_rig(procs, tmp_path, auto_resume_max=0)
     await pc.start()
     try:
         job = small_job(store, tmp_path, mini, height_mm=3.0)
@@ -172,9 +174,9 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
         await wait_line(pc, pc.info.first_line + mini.lines_per_rev // 2, 60)
         assert sim.control(op="inject", target="rtu", fault="silent", count=40)["ok"]
         await wait_state(pc, ("error", "idle", "paused"), 30)
-        assert pc.state == "error", pc.message
+        assert pc.state == "paused", pc.message
         j = store.get_job(job["id"])
-        assert j["state"] == "failed", j
+        assert j["state"] == "paused", j
         for text in (j["message"], pc.message):
             # the watchdog's link_lost ("N failed polls ...; RTU line: counts") or, when a command hit the silence
             # first, that command's own error ("3 attempts; on RTU: no reply ..."): both name the line and count
