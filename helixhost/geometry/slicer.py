@@ -460,22 +460,8 @@ class HelixSlicer:
         r_in <= r < r_out are inside (winding number, crossings strictly beyond the sample)."""
         order = np.lexsort((r, k))
         k, r, sg = k[order], r[order], sg[order]
-        cnt = len(k)
-        newline = np.ones(cnt, dtype=bool)
-        newline[1:] = k[1:] != k[:-1]
-        lend = np.empty(cnt, dtype=bool)
-        lend[:-1] = newline[1:]
-        lend[-1] = True
-        cs = np.cumsum(sg)
-        line_id = np.cumsum(newline) - 1
-        wb = cs[lend][line_id] - cs + sg         # winding just inside crossing i
-        wa = wb - sg                              # winding just outside it
-        inside_b = wb > 0
-        inside_a = wa > 0
-        enter = (~inside_b & inside_a) | (newline & inside_b)
-        leave = inside_b & ~inside_a
-        ei = np.flatnonzero(enter)
-        rin = np.where(newline[ei] & inside_b[ei], -np.inf, r[ei])
+        ei, from_axis, leave = sweep.winding_walk(k, sg)
+        rin = np.where(from_axis, -np.inf, r[ei])
         rout = r[leave]
         return k[ei], rin, rout
 

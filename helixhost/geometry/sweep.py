@@ -205,6 +205,28 @@ class GroupGrid:
         self.heads = [(np.searchsorted(r, ext, "left").astype(np.int64), first) for r, first in heads]
 
 
+
+def winding_walk(k: np.ndarray, sg: np.ndarray):
+    """Crossings sorted by (line k, radius) with signs sg (+1 leaving, -1 entering) -> the inside intervals'
+    ends: (ei, from_axis, leave): ei the crossings where an interval starts, from_axis (per ei) where it
+    starts at the axis instead (a line that starts inside), leave the mask of the crossings where one ends.
+    The winding number at a crossing counts the crossings strictly beyond it (the slicer's rule)."""
+    cnt = len(k)
+    newline = np.ones(cnt, dtype=bool)
+    newline[1:] = k[1:] != k[:-1]
+    lend = np.empty(cnt, dtype=bool)
+    lend[:-1] = newline[1:]
+    lend[-1] = True
+    cs = np.cumsum(sg)
+    line_id = np.cumsum(newline) - 1
+    wb = cs[lend][line_id] - cs + sg             # winding on the inner side of crossing i
+    wa = wb - sg                                  # on its outer side
+    inside_b = wb > 0
+    inside_a = wa > 0
+    enter = (~inside_b & inside_a) | (newline & inside_b)
+    ei = np.flatnonzero(enter)
+    return ei, newline[ei] & inside_b[ei], inside_b & ~inside_a
+
 def group_runs(grid: GroupGrid, k, r, sg):
     """Crossings of one group -> its nozzle runs (line, start, stop), unsorted across heads."""
     G1 = len(grid.U) + 1
@@ -215,22 +237,8 @@ def group_runs(grid: GroupGrid, k, r, sg):
     sgn = (key & 1).astype(np.int64) * 2 - 1
     k = pos // G1
     J = pos - k * G1
-    cnt = len(k)
-    newline = np.ones(cnt, dtype=bool)
-    newline[1:] = k[1:] != k[:-1]
-    lend = np.empty(cnt, dtype=bool)
-    lend[:-1] = newline[1:]
-    lend[-1] = True
-    cs = np.cumsum(sgn)
-    line_id = np.cumsum(newline) - 1
-    wb = cs[lend][line_id] - cs + sgn           # winding on the inner side of crossing i
-    wa = wb - sgn                                # on its outer side
-    inside_b = wb > 0
-    inside_a = wa > 0
-    enter = (~inside_b & inside_a) | (newline & inside_b)
-    leave = inside_b & ~inside_a
-    ei = np.flatnonzero(enter)
-    jin = np.where(newline[ei] & inside_b[ei], 0, J[ei])
+    ei, from_axis, leave = winding_walk(k, sgn)
+    jin = np.where(from_axis, 0, J[ei])
     jout = J[leave]
     lk = k[ei]
     lines, starts, stops = [], [], []
