@@ -57,7 +57,8 @@ from .governor import RateMeter, SpeedGovernor, production_rate
 from .pictures import LivePictures
 from .segment import Segment
 from .sync import SyncChecker
-from .storeguard import StoreGuard
+from .storeguard import StoreGuard  # noqa: F401  (the synchronous guard; the print path uses StoreWriter)
+from .storewriter import StoreWriter
 from .status import report_of, status_of
 from .tiles import TileManager, choose_codec
 
@@ -121,7 +122,7 @@ class PrintController:
                                       self.cfg.lookahead_revs, self.cfg.speed_margin)
         self.sync = SyncChecker(self.machine.lines_per_rev, self.cfg.sync_tolerance_lines, self.cfg.poll_hz)
         self._last_journal = None
-        self.storeguard = StoreGuard(store)  # journal/job-state writes that survive a full or locked store
+        self.storeguard = StoreWriter(store, self.machine.lines_per_rev)  # writes off the loop, kept if the store fails
         self.codec: int | None = None    # codec of the job in hand (1 drop levels, 2 coverage runs on the tile)
         self.tiles = TileManager(self.machine, self.cfg.baudrate, self._publish, self._set_state,
                                  lambda: self.state, lambda: self._stop_reason)
@@ -252,6 +253,7 @@ class PrintController:
                     log.exception("closing %s", dev)
         self.link = self.drive = None
         await self._lag.stop()
+        await asyncio.to_thread(self.storeguard.close)      # what is pending reaches the store first
         self.state = "disconnected"
 
     async def _close_pipe(self) -> None:
@@ -392,7 +394,7 @@ class PrintController:
                                  f"the segment); wait for it, or abort the job")
             if self.state != "paused" or self._resume_fut is None or self._resume_fut.done():
                 raise PrintError(f"nothing to resume: the printer is {self.state}")
-            if self.storeguard.pending and not self.storeguard.flush():     # the journal first (.storeguard)
+            if self.storeguard.pending and not await self.storeguard.settle(self.storeguard.REPORT_WAIT_S):
                 raise PrintError(f"cannot resume yet: {self.storeguard.problem}")
             why = drivestop.resume_refusal(self)
             if why is not None:
@@ -586,6 +588,7 @@ class PrintController:
             self._job_state("completed", f"completed: {report['lines_fired']} lines fired, "
                                          f"{report['underruns']} underruns", report=report,
                             last_line=report["last_fired"], progress=1.0)
+            await self.storeguard.settle(self.storeguard.REPORT_WAIT_S)
             self._publish("report", report=report)
             self._set_state("idle", f"job {self.job_id} completed")
         except _Stop as s:
@@ -629,6 +632,7 @@ class PrintController:
                 self._fault("printer", str(s))
         if state is not None:
             self._job_state(state, str(s), report=report, last_line=last, progress=self._progress_of(last))
+            await self.storeguard.settle(self.storeguard.REPORT_WAIT_S)
         self._publish("report", report=report)
         if state == "aborted" and str(s) != "emergency stop":
             self._set_state("idle", f"job {self.job_id} aborted")
@@ -742,8 +746,9 @@ class PrintController:
             # 4. ramp to print speed
             self._job_state("printing", f"printing from line {start_line}",
                             revolutions=len(info.revolutions))
-            if self.storeguard.must_pause():     # the store cannot record "printing": the arm does not start
-                raise _Stop(self.storeguard.problem, state="paused", cause="store")
+            if not await self.storeguard.settle(self.storeguard.START_WAIT_S):     # "printing" durable first
+                raise _Stop(self.storeguard.problem or "the job store did not record the start in time",
+                            state="paused", cause="store")
             self._set_state("printing", f"printing job {self.job_id} from line {start_line}")
             await drive.set_velocity(rps * self.speed_factor, self.cfg.accel_rps2)
             seg.ramped = True
@@ -982,6 +987,7 @@ class PrintController:
         msg = f"paused after line {last}" + (f": {why}; resume when the cause is fixed" if why else "")
         msg += self.healer.paused(seg.pause_cause, last)
         self._job_state("paused", msg, last_line=last, progress=self._progress_of(last))
+        await self.storeguard.settle(self.storeguard.REPORT_WAIT_S)     # stored before it is reported
         fut, self._pause_req = self._pause_req, None
         self._set_state("paused", msg)
         if fut is not None and not fut.done():

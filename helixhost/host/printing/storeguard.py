@@ -120,20 +120,7 @@ class StoreGuard:
     def flush(self) -> bool:
         """Write what is pending (job state first: the journal line belongs to it); True when nothing is left."""
         if self._state is not None:
-            jid, state, message, fields = self._state
-
-            def put_state():
-                cur = self.store.get_job(jid).get("state")
-                if cur != state and state not in TRANSITIONS.get(cur, ()) and "printing" in \
-                        TRANSITIONS.get(cur, ()) and state in TRANSITIONS["printing"]:
-                    # "printing" was not written either (the store failed at the segment's start)
-                    self.store.set_state(jid, "printing", None)
-                    cur = "printing"
-                if cur != state:
-                    self.store.set_state(jid, state, message, **fields)
-                else:
-                    self.store.update_job(jid, message=message, **fields)
-            if not self._write(put_state):
+            if not self._write(lambda: self._put_state(*self._state)):
                 return False
             self._state = None
         if self._journal is not None:
@@ -150,6 +137,18 @@ class StoreGuard:
             log.warning("job store writable again (%s); pending writes done", self.problem)
         self.problem = self.kind = self.since = None
         return True
+
+    def _put_state(self, jid, state: str, message, fields: dict) -> None:
+        cur = self.store.get_job(jid).get("state")
+        if cur != state and state not in TRANSITIONS.get(cur, ()) and "printing" in \
+                TRANSITIONS.get(cur, ()) and state in TRANSITIONS["printing"]:
+            # "printing" was not written either (the store failed at the segment's start)
+            self.store.set_state(jid, "printing", None)
+            cur = "printing"
+        if cur != state:
+            self.store.set_state(jid, state, message, **fields)
+        else:
+            self.store.update_job(jid, message=message, **fields)
 
     def status(self) -> dict:
         return {"store_problem": self.problem, "store_pending": self.pending, "store_failures": self.failures}
