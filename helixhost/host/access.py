@@ -43,6 +43,8 @@ from dataclasses import dataclass
 
 from aiohttp import web
 
+from . import store_calls
+
 log = logging.getLogger("helixhost.host.access")
 
 ROLES = ("viewer", "operator", "admin")
@@ -246,8 +248,8 @@ class KeyRing:
         now = time.monotonic()
         if now - self._touched.get(row["id"], -1e9) > self.TOUCH_EVERY_S:
             self._touched[row["id"]] = now
-            try:
-                self.store.key_touch(row["id"])
+            try:      # off the loop, a lock waited for briefly (store_calls): a locked database never stalls it
+                await store_calls.call(self.store, self.store.key_touch, row["id"], busy_ms=200)
             except Exception:              # a busy database must not refuse a valid key
                 log.debug("cannot record the use of key %s", row["name"], exc_info=True)
         return Principal(row["name"], row["role"], row["id"])
@@ -488,7 +490,7 @@ class Access:
             status = e.status
             raise
         finally:
-            self._record(request, status, resp)
+            await self._record(request, status, resp)
 
     @staticmethod
     def _retry_after(resp):
@@ -499,7 +501,7 @@ class Access:
                 pass
         return resp
 
-    def _record(self, request, status: int, resp) -> None:
+    async def _record(self, request, status: int, resp) -> None:
         p: Principal | None = request.get(PRINCIPAL)
         path = route_path(request.match_info.route)
         if (request.method, path) in NOT_AUDITED or status == 429:
@@ -514,9 +516,12 @@ class Access:
                 detail["error"] = json.loads(resp.body)["error"]["code"]
             except (ValueError, KeyError, TypeError):
                 pass
-        try:
-            self.store.audit_add(p.name if p else None, p.role if p else None, request.remote, request.method,
-                                 request.path, status, json.dumps(detail) if detail else None)
+        try:      # off the loop (store_calls): a locked database delays this record, never the loop; a request
+            # the store refused (503, nothing changed) waits briefly: the refusal is logged if it cannot be recorded
+            await store_calls.call(self.store, self.store.audit_add, p.name if p else None, p.role if p else None,
+                                   request.remote, request.method, request.path, status,
+                                   json.dumps(detail) if detail else None, busy_ms=200 if status == 503 else
+                                   store_calls.API_BUSY_MS)
         except Exception:
             log.exception("cannot write the audit record of %s %s", request.method, request.path)
 

@@ -36,6 +36,7 @@ from .. import __version__
 from .access import Access
 from ..config import ConfigError
 from .openapi import spec as openapi_spec
+from . import store_calls
 from .store import (ACTIVE_STATES, Conflict, IllegalTransition, InvalidName, JobStore, NotFound, StoreError,
                     sanitize_filename)
 
@@ -77,6 +78,8 @@ _HTTP_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "
 
 
 def _store_error(e: StoreError) -> ApiError:
+    if isinstance(e, store_calls.StoreBusy):       # locked / full / read-only: try again later (s12h)
+        return ApiError(503, e.code, str(e))
     if isinstance(e, NotFound):
         return ApiError(404, "not_found", str(e))
     if isinstance(e, IllegalTransition):
@@ -166,9 +169,10 @@ class Api:
         return self.machine
 
     async def _call(self, fn, *a, **kw):
-        """Run a store call; map its errors to API errors."""
+        """Run a store call on a worker thread, a lock waited for at most store_calls.API_BUSY_MS (then 503
+        naming the database); map its errors to API errors."""
         try:
-            return fn(*a, **kw)
+            return await store_calls.call(self.store, fn, *a, **kw)
         except StoreError as e:
             raise _store_error(e) from None
 
@@ -537,7 +541,8 @@ class Api:
                 raise ValueError
         except ValueError:
             raise ApiError(400, "bad_request", f"limit={raw!r}: give a whole number >= 1")
-        return web.json_response({"jobs": self.store.history(limit), "events": self.store.events(None, limit)})
+        return web.json_response({"jobs": await self._call(self.store.history, limit),
+                                  "events": await self._call(self.store.events, None, limit)})
 
     # -- preview ---------------------------------------------------------------------------------
     def _render_preview(self, job: dict) -> bytes:
