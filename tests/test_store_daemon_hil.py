@@ -10,6 +10,7 @@
 """
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import resource
@@ -19,6 +20,7 @@ import subprocess
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 
 import pytest
 import yaml
@@ -31,6 +33,7 @@ from helixhost.store import JobStore
 from test_printer_hil import Sim, small_job
 from test_recovery_hil import KEY, Api, _killpg, start_daemon, wait_job
 
+ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
 
@@ -132,15 +135,12 @@ def test_daemon_killed_while_the_disk_is_full_recovers_to_exactly_once(procs, tm
     assert integrity(db) == "ok"
 
 
-LOCKER = """
-import sqlite3, sys, time
-c = sqlite3.connect(sys.argv[1], isolation_level=None, timeout=10)
-c.execute("BEGIN EXCLUSIVE")
-print("locked", flush=True)
-time.sleep(float(sys.argv[2]))
-c.execute("ROLLBACK")
-c.close()
-"""
+def _locker_script() -> str:
+    """The lock holder of bench/bench_store_lock.py (a separate process holding BEGIN EXCLUSIVE)."""
+    spec = importlib.util.spec_from_file_location("bench_store_lock", ROOT / "bench" / "bench_store_lock.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.LOCKER
 
 
 def timed(api: Api, method, path, body=None, timeout=10):
@@ -162,7 +162,7 @@ def test_locked_database_never_freezes_the_api(procs, tmp_path, request):
     db = tmp_path / "data" / "helixhost.db"
     api.call("POST", f"/api/jobs/{jid}/start")
     wait_fired(api, mini.lines_per_rev)
-    locker = procs.start([PYTHON, "-c", LOCKER, str(db), "3.0"], stdout=subprocess.PIPE, text=True)
+    locker = procs.start([PYTHON, "-c", _locker_script(), str(db), "3.0"], stdout=subprocess.PIPE, text=True)
     assert locker.stdout.readline().strip() == "locked"
     t_lock = time.monotonic()
     worst, n, posted = 0.0, 0, None
