@@ -1022,6 +1022,7 @@ class PrintController:
         if not d.resume:
             self._publish("recovery", resumed=False, message=d.message)
             self._job_state("interrupted", f"not resumed after the restart: {d.message}")
+            await self.storeguard.settle(self.storeguard.REPORT_WAIT_S)
             self._set_state("idle", f"job {self.job_id} interrupted: {d.message}")
             self.job_id = None
             return
@@ -1037,6 +1038,7 @@ class PrintController:
         except PrintError as e:
             self.job_id = job["id"]
             self._job_state("interrupted", f"not resumed after the restart: {e}")
+            await self.storeguard.settle(self.storeguard.REPORT_WAIT_S)
             self._set_state("idle", str(e))
             self.job_id = None
 
