@@ -50,6 +50,19 @@ def wait_port(port: int, timeout: float = 15.0, proc: subprocess.Popen | None = 
     raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout} s")
 
 
+def wait_until(pred, timeout: float, what, interval: float = 0.05):
+    """Poll ``pred()`` until it returns something truthy (returned) instead of sleeping a fixed time; after
+    ``timeout`` s an AssertionError says ``what()`` (or ``what``) and how long it waited."""
+    deadline = time.monotonic() + timeout
+    while True:
+        got = pred()
+        if got:
+            return got
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what() if callable(what) else what} after {timeout} s")
+        time.sleep(interval)
+
+
 class ProcessGroup:
     """Starts processes in their own process group and stops every one of them by its pid."""
 

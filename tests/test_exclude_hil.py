@@ -163,7 +163,7 @@ def test_exclusion_survives_kill9_and_recovery(procs, tmp_path, request):
     from helixhost.geometry.machine import Machine
     from helixhost.host.store import JobStore
     from test_printer_hil import RecordWatcher, Sim
-    from test_recovery_hil import KEY, Api, _killpg, start_daemon, wait_job
+    from test_recovery_hil import KEY, Api, _killpg, start_daemon, wait_job, wait_machine_at_rest, sliced_revs
 
     mini = Machine.load("helix-mini")
     rec = tmp_path / "rec"
@@ -214,7 +214,7 @@ def test_exclusion_survives_kill9_and_recovery(procs, tmp_path, request):
     daemon.wait(10)
     killed = sim.control(op="status")["inkjet"]["last_fired"]
     assert killed < A, (killed, A)      # line A had not fired yet: the recovered print must apply the exclusion
-    time.sleep(2.0)
+    wait_machine_at_rest(sim)           # (was a fixed 2 s) the driver stopped firing, the drive stands still
     daemon2 = start_daemon(procs, cfg, port, tmp_path / "daemon2.log")
     request.addfinalizer(lambda: _killpg(daemon2.pid))
     job = wait_job(api, jid, ("completed", "failed", "interrupted", "aborted"), 120, daemon2)
@@ -222,7 +222,7 @@ def test_exclusion_survives_kill9_and_recovery(procs, tmp_path, request):
     assert job["options"]["excluded"] == [{"part": 3, "label": "box.stl copy 3", "from_line": A}]
     wait_record_written(sim)
     printed = watcher.stop()
-    revs = sorted(int(p.stem.split("_")[1]) for p in (rec / "sliced").glob("rev_*.png"))
+    revs = sliced_revs(rec)
     assert revs and revs[0] == 0
     check_record(printed, path, mini, revs, A, part=3)
 

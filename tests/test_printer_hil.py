@@ -170,7 +170,7 @@ def drain(q) -> list:
 @pytest.mark.parametrize("codec", [1, "auto"])
 async def test_whole_print_bit_identical(procs, tmp_path, mini, codec):
     """codec 1 (forced) and auto (= codec 2 on the 1.1 simulator: tile upload, coverage runs)."""
-    sim = Sim(procs, tmp_path / "rec", time_scale=10.0)
+    sim = Sim(procs, tmp_path / "rec", time_scale=5.0)    # 10x underran at load ~20 (a rerun costs more)
     store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
     pc = PrintController(sim.settings(tmp_path, codec=codec), store, mini, record_dir=tmp_path / "rec")
     q = pc.subscribe()

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import PYTHON, free_port, wait_port
+from conftest import PYTHON, free_port, wait_port, wait_until
 from driver_record import assert_fired_exactly, assert_fired_prefix, wait_record_written
 from test_printer_hil import RecordWatcher, Sim, compare_records, small_job, wait_state
 from helixhost.machine import Machine
@@ -76,6 +76,22 @@ def wait_job(api: Api, jid, states, timeout=60.0, proc=None) -> dict:
         time.sleep(0.05)
 
 
+def sliced_revs(rec: Path, timeout: float = 20.0) -> list[int]:
+    """The revolutions the host recorded as sliced, once no ``rev_N.tmp.png`` is being written any more (the
+    record writer renames each file into place; a listing mid-write saw 'rev_00012.tmp' and failed)."""
+    wait_until(lambda: not list((rec / "sliced").glob("*.tmp.png")), timeout, f"{rec}/sliced: still writing")
+    return sorted(int(p.stem.split("_")[1]) for p in (rec / "sliced").glob("rev_*.png"))
+
+
+def wait_machine_at_rest(sim, timeout: float = 30.0) -> dict:
+    """After the host died: poll the simulator until its driver stopped firing (HOST_LOST, not ACTIVE) and its
+    drive stands still (the comm watchdog's quick stop), instead of a fixed sleep; its status then."""
+    def at_rest():
+        s = sim.control(op="status")
+        return s if s["inkjet"]["state"] != "ACTIVE" and abs(s["drive"]["velocity_rps"]) < 1e-3 else None
+    return wait_until(at_rest, timeout, lambda: f"the machine still runs: {sim.control(op='status')['drive']}")
+
+
 @pytest.mark.slow
 def test_kill9_mid_print_and_restart_resumes_exactly(procs, tmp_path, request):
     mini = Machine.load("helix-mini")
@@ -111,8 +127,7 @@ def test_kill9_mid_print_and_restart_resumes_exactly(procs, tmp_path, request):
     # its pipeline workers (in its process group) outlive a kill -9 of the daemon alone, as they would
     # outside systemd: stop them when the test ends (procs only signals groups whose leader still runs)
     request.addfinalizer(lambda: _killpg(daemon.pid))
-    time.sleep(2.0)             # the driver notices the host is gone, the drive's watchdog quick-stops
-    s = sim.control(op="status")
+    s = wait_machine_at_rest(sim)   # the driver notices the host is gone, the drive's watchdog quick-stops
     daemon2 = start_daemon(procs, cfg, port, tmp_path / "daemon2.log")
     job = wait_job(api, jid, ("completed", "failed", "interrupted", "aborted"), 90, daemon2)
     assert job["state"] == "completed", job
@@ -122,7 +137,7 @@ def test_kill9_mid_print_and_restart_resumes_exactly(procs, tmp_path, request):
     wait_record_written(sim)
     printed = watcher.stop()
     store = JobStore(tmp_path / "data" / "helixhost.db", files_dir=tmp_path / "data" / "files")
-    revs = sorted(int(p.stem.split("_")[1]) for p in (rec / "sliced").glob("rev_*.png"))
+    revs = sliced_revs(rec)
     assert revs, "nothing recorded as sliced"
     eq = compare_records(rec, revs, printed)
     assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
