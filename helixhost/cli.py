@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     from .config import ConfigError
     import warnings
     try:   # model warnings reach the operator through logging and the repair report; once is enough
-        from .geometry.model import MeshWarning
+        from .geometry.mesh_warning import MeshWarning     # not .model: no trimesh/scipy for every command
         warnings.simplefilter("ignore", MeshWarning)
     except ImportError:
         pass

@@ -62,8 +62,7 @@ class PlacementError(ValueError):
     """A part does not fit the machine: the message names the part and by how much it misses."""
 
 
-class MeshWarning(UserWarning):
-    """A mesh loaded but looks suspicious (e.g. probably in the wrong units)."""
+from .mesh_warning import MeshWarning  # noqa: E402  (here since the start; defined apart for the CLI)
 
 
 def normalize_units(units: str, where: str = "") -> str:
