@@ -4,7 +4,11 @@
 to the running scenario (``run``: a ``chaos.Scenario``: ``run.sim``, ``run.proxy``, ``run.kill_daemon()``, ...)
 and returns what was done; ``words``: a stop reason must contain one of them (case-insensitive) to "name the
 fault"; ``needs``: ``(target, fault)`` pairs the simulator must know (probed at run time over its control port:
-a fault the build lacks is listed as "not available in this build" and never scheduled).
+a fault the build lacks is listed as "not available in this build" and never scheduled); ``modes``: the inkjet
+transports it works on: ``tcp`` (the driver on TCP behind the harness's frame proxy) and/or ``pty`` (the driver
+on a pseudo-terminal behind a stable link path, ``--inkjet-pty --inkjet-link``, no proxy): the proxy's faults
+are ``tcp`` only, the serial unplug ``pty`` only, the rest both. A scenario runs in ``pty`` mode when one of its
+faults needs it, and the draw never pairs a ``pty``-only fault with a ``tcp``-only one (chaos.draw_schedule).
 
 A fault another engineer adds to the simulator plugs in with one ``fault(...)`` entry below (driver reboot:
 ``reboot``; serial unplug: ``unplug``, pty only). A ``("op", NAME)`` need is a control op of the simulator
@@ -36,13 +40,13 @@ class Fault:
     words: tuple
     needs: tuple = ()
     what: str = ""
-    modes: tuple = field(default=("tcp",))     # inkjet transports it works on
+    modes: tuple = field(default=("tcp", "pty"))     # inkjet transports it works on
 
 
 FAULTS: dict[str, Fault] = {}
 
 
-def fault(name, group, moments, words, needs=(), what="", modes=("tcp",)):
+def fault(name, group, moments, words, needs=(), what="", modes=("tcp", "pty")):
     def reg(fn):
         FAULTS[name] = Fault(name, group, tuple(moments), fn, tuple(words), tuple(needs), what, tuple(modes))
         return fn
@@ -78,21 +82,23 @@ def _link_stall(run, rng):
     return run.sim_inject("inkjet", "stall", duration_s=round(rng.uniform(0.2, 0.6), 2))
 
 
-@fault("link_frames_drop", "link", PRINTING, LINK_WORDS, what="the proxy drops the next 1..6 host frames")
+@fault("link_frames_drop", "link", PRINTING, LINK_WORDS, modes=("tcp",),
+       what="the proxy drops the next 1..6 host frames")
 def _frames_drop(run, rng):
     n = rng.randint(1, 6)
     run.proxy.burst("drop", n)
     return {"frames": n}
 
 
-@fault("link_frames_dup", "link", PRINTING, LINK_WORDS, what="the proxy sends the next 1..6 host frames twice")
+@fault("link_frames_dup", "link", PRINTING, LINK_WORDS, modes=("tcp",),
+       what="the proxy sends the next 1..6 host frames twice")
 def _frames_dup(run, rng):
     n = rng.randint(1, 6)
     run.proxy.burst("dup", n)
     return {"frames": n}
 
 
-@fault("link_frames_reorder", "link", PRINTING, LINK_WORDS,
+@fault("link_frames_reorder", "link", PRINTING, LINK_WORDS, modes=("tcp",),
        what="the proxy swaps each of the next 1..4 host frames with the one after it")
 def _frames_reorder(run, rng):
     n = rng.randint(1, 4)
@@ -100,7 +106,7 @@ def _frames_reorder(run, rng):
     return {"frames": n}
 
 
-@fault("link_dead", "link", PRINTING, LINK_WORDS,
+@fault("link_dead", "link", PRINTING, LINK_WORDS, modes=("tcp",),
        what="nothing passes either way for 1.6..2.5 s: longer than the driver's 1 s host-lost timeout")
 def _link_dead(run, rng):
     s = round(rng.uniform(1.6, 2.5), 2)
@@ -118,9 +124,10 @@ def _driver_reboot(run, rng):
 
 @fault("serial_unplug", "inkjet", PRINTING, LINK_WORDS + ("serial", "port", "unplug"),
        needs=(("op", "unplug"),), modes=("pty",),
-       what="the serial device is unplugged for 1 s and plugged back (pty; sim 'unplug', issue 11 s11)")
+       what="the serial device is unplugged for 0.5..2 s and plugged back, at the same or a new /dev/pts number "
+            "behind the same link path (pty; sim 'unplug', issue 11 s11)")
 def _serial_unplug(run, rng):
-    return run.sim_op("unplug", seconds=1.0, new_path=False)
+    return run.sim_op("unplug", seconds=round(rng.uniform(0.5, 2.0), 2), new_path=rng.random() < 0.5)
 
 
 # ------------------------------------------------------------------ drive

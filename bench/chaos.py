@@ -3,11 +3,16 @@
     python bench/chaos.py --scenarios N --seed S [--time-scale X] [--height-mm H] [--out DIR]
     python bench/chaos.py --only "daemon_kill@mid+daemon_kill@recovery" [--only ...]
     python bench/chaos.py --list
+    python bench/chaos.py --scenarios 200 --seed 1 --parallel 2 [--start K]
 
 Every scenario is a whole small print (the built-in propeller cut to ``--height-mm`` on helix-mini) against
 real processes on loopback: ``helixhost-sim`` (drive on Modbus TCP, inkjet driver on TCP, control port,
 ``--record``), the daemon ``helixhost serve`` in its own process group (so it and its pipeline workers can be
 SIGKILLed), and, between them on the inkjet link, the harness's frame-aware proxy (``_chaos_proxy``). A
+scenario drawing a pty-only fault (``serial_unplug``) runs in *pty mode* instead: the simulator serves the inkjet
+driver on a pseudo-terminal (``--inkjet-pty --inkjet-link <workdir>/ttyHELIX``, the link path kept by the
+simulator as udev keeps ``/dev/serial/by-id/...``), the daemon's inkjet port is that path, and there is no
+proxy (its faults are never drawn with a pty-only one). A
 schedule drawn from ``random.Random(seed + i)`` picks one or two faults of the registry (``_chaos_faults``)
 and the moment of each: idle, the tile upload, the pre-fill, the ramp, mid-print, a pause, a resume, the
 recovery after a SIGKILL, the last revolution (seen from the daemon's API and the job's state). When a
@@ -19,8 +24,13 @@ every line of the job fired exactly once (after the operator's resumes), no line
 moved longer than the drive's watchdog + its quick-stop ramp with the host silent (the sim drive's own
 ``silence`` record); the job store passes ``PRAGMA integrity_check`` and reads back (job, history, journal).
 
+``--parallel N`` runs N scenarios at once (each its own workdir, ports and processes; rows printed in
+scenario order); ``--start K`` begins at scenario index K of the ``--scenarios N`` run (same seeds and
+schedules as in the whole run), so a long run can be split or resumed.
+
 One table row per scenario; the LAST line is one JSON object: scenarios, passed, lines_fired_twice,
-lines_missing, unsafe_states, findings, seconds per scenario, the machine.
+lines_missing, unsafe_states, outcomes (count per outcome), seconds (wall), findings, seconds per scenario,
+the machine.
 """
 from __future__ import annotations
 
@@ -35,6 +45,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -67,10 +78,26 @@ if _f:
 '''
 
 
+_PORTS_GIVEN: set = set()
+_PORTS_LOCK = threading.Lock()
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A free loopback port, never one this run has handed out before (scenarios run in parallel threads)."""
+    with _PORTS_LOCK:
+        for _ in range(100):
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", 0))
+                p = s.getsockname()[1]
+            if p not in _PORTS_GIVEN:
+                _PORTS_GIVEN.add(p)
+                return p
+    raise RuntimeError("chaos: no fresh loopback port in 100 tries")
+
+
+def schedule_mode(schedule: list) -> str:
+    """The inkjet transport a schedule needs: "pty" when one of its faults works only there, else "tcp"."""
+    return "pty" if any("tcp" not in FAULTS[it["fault"]].modes for it in schedule) else "tcp"
 
 
 # ---------------------------------------------------------------------------------------------- the job
@@ -130,6 +157,8 @@ class Scenario:
         self.index, self.schedule, self.dir, self.stl = index, schedule, workdir, stl
         self.time_scale, self.expect, self.rng, self.timeout_s = time_scale, expect, seed_rng, timeout_s
         self.sim_args = tuple(sim_args)
+        self.mode = schedule_mode(schedule)         # "tcp": driver on TCP behind the proxy; "pty": on a pty
+        self.link_path = self.dir / "ttyHELIX"
         self.data_dir = self.dir / "data"
         self.db_path = self.data_dir / "helixhost.db"
         self.clock_file = self.dir / "clock_offset"
@@ -147,10 +176,16 @@ class Scenario:
 
     # -------------------------------------------------------------- processes
     def start_sim(self):
-        self.modbus_port, self.inkjet_port, self.control_port = free_port(), free_port(), free_port()
+        self.modbus_port, self.control_port = free_port(), free_port()
+        if self.mode == "pty":
+            self.inkjet_port = None
+            ink = ["--inkjet-pty", "--inkjet-link", str(self.link_path)]
+        else:
+            self.inkjet_port = free_port()
+            ink = ["--inkjet-port", str(self.inkjet_port)]
         rec = self.dir / "rec"
         self.sim = subprocess.Popen([PY, "-m", "helixsim", "--modbus-port", str(self.modbus_port),
-                                     "--inkjet-port", str(self.inkjet_port), "--control-port", str(self.control_port),
+                                     *ink, "--control-port", str(self.control_port),
                                      "--time-scale", str(self.time_scale), "--record", str(rec), *self.sim_args],
                                     stdout=subprocess.PIPE, stderr=open(self.dir / "sim.err", "ab"), text=True,
                                     start_new_session=True)
@@ -186,9 +221,10 @@ class Scenario:
     def write_config(self):
         import yaml
         self.port = free_port()
+        ink_url = str(self.link_path) if self.mode == "pty" else f"socket://127.0.0.1:{self.proxy.port}"
         cfg = {"server": {"port": self.port, "data_dir": str(self.data_dir), "log_file": "", "api_key": KEY},
                "machine": {"profile": "helix-mini"},
-               "inkjet": {"url": f"socket://127.0.0.1:{self.proxy.port}"},
+               "inkjet": {"url": ink_url},
                "drive": {"url": f"tcp://127.0.0.1:{self.modbus_port}", "map": "generic-cia402", "poll_hz": 50},
                "print": {"lookahead_revs": 3, "workers": 2, "sync_tolerance_lines": 8, "prefill_lines": 2000,
                          "accel_rps2": 2.0, "speed_margin": 0.8}}
@@ -544,7 +580,11 @@ class Scenario:
             self.unsafe += 1
             self.findings.append(f"UNSAFE: the arm moved {moving_silent:.2f} s with the host silent "
                                  f"(watchdog {drv['comm_timeout_s']} s + stop ramp: {allowed:.2f} s allowed)")
-        return {**counts, "moving_silent_s": round(moving_silent, 2)}
+        out = {**counts, "moving_silent_s": round(moving_silent, 2)}
+        cable = st.get("inkjet_cable")
+        if cable is not None:                   # pty mode: the simulator's own count of cable pulls
+            out["cable"] = {k: cable.get(k) for k in ("unplugs", "replugs", "unplugged", "path")}
+        return out
 
     def judge_store(self) -> dict:
         out = {"integrity": None, "job_state": None, "events": 0, "journal": None}
@@ -579,11 +619,13 @@ class Scenario:
     def run(self) -> dict:
         t0 = self.t0 = time.monotonic()
         self.dir.mkdir(parents=True, exist_ok=True)
-        row = {"index": self.index, "faults": "+".join(f"{it['fault']}@{it['moment']}" for it in self.schedule)}
+        row = {"index": self.index, "faults": "+".join(f"{it['fault']}@{it['moment']}" for it in self.schedule),
+               "mode": self.mode}
         try:
             self.start_sim()
-            self.proxy = ChaosProxy(self.inkjet_port)
-            self.proxy.start()
+            if self.mode == "tcp":
+                self.proxy = ChaosProxy(self.inkjet_port)
+                self.proxy.start()
             self.write_config()
             self.start_daemon()
             t_wait = time.monotonic() + 60
@@ -659,24 +701,55 @@ def available_faults(probe: Scenario | None = None) -> tuple[dict, dict]:
         lack = [f"{t}/{n}" for t, n in f.needs if probe is not None and n not in known.get(t, set())]
         if lack:
             missing[name] = f"not available in this build (the simulator lacks {', '.join(lack)})"
-        elif "tcp" not in f.modes:
-            missing[name] = f"not available in this harness's transport (needs {'/'.join(f.modes)})"
+        elif not {"tcp", "pty"} & set(f.modes):
+            missing[name] = f"not available in this harness's transports (needs {'/'.join(f.modes)})"
         else:
             ok[name] = f
     return ok, missing
 
 
-def draw_schedule(rng: random.Random, faults: dict) -> list:
-    names = sorted(faults)
-    k = 1 if rng.random() < 0.45 else 2
-    out = []
-    for _ in range(k):
-        f = faults[rng.choice(names)]
-        out.append({"fault": f.name, "moment": rng.choice(f.moments)})
+def _one_pause(out: list) -> list:
     if sum(it["moment"] in ("pause", "resume") for it in out) and len({it["moment"] for it in out
                                                                         if it["moment"] in ("pause", "resume")}) > 1:
         out[1]["moment"] = out[0]["moment"]          # one pause per scenario
     return out
+
+
+def draw_schedule(rng: random.Random, faults: dict) -> list:
+    """One or two faults of ``faults`` and their moments, from ``rng`` (``random.Random(seed + i)``).
+
+    The faults that work on TCP (the transport of every scenario before the pty mode) are drawn exactly as
+    before the pty mode existed, so a seed gives the schedule it gave then. Then each fault of it is replaced,
+    with the probability a uniform draw over all ``faults`` would give a pty-only one, by a pty-only fault
+    (``serial_unplug``) at one of its moments, from a second generator seeded by ``rng`` after its draw; a
+    TCP-only partner (the proxy's frame faults, link_dead) is then redrawn from the faults that work on a pty:
+    the proxy is not there in pty mode."""
+    tcp = {n: f for n, f in faults.items() if "tcp" in f.modes}
+    names = sorted(tcp)
+    k = 1 if rng.random() < 0.45 else 2
+    out = []
+    for _ in range(k):
+        f = tcp[rng.choice(names)]
+        out.append({"fault": f.name, "moment": rng.choice(f.moments)})
+    _one_pause(out)
+    pty_only = sorted(n for n, f in faults.items() if "tcp" not in f.modes and "pty" in f.modes)
+    if not pty_only:
+        return out
+    r2 = random.Random(rng.getrandbits(64))
+    p = len(pty_only) / len(faults)
+    hit = [r2.random() < p for _ in out]
+    if not any(hit):
+        return out
+    on_pty = sorted(n for n, f in faults.items() if "pty" in f.modes)
+    for j, it in enumerate(out):
+        if hit[j]:
+            f = faults[r2.choice(pty_only)]
+        elif "pty" not in faults[it["fault"]].modes:
+            f = faults[r2.choice(on_pty)]
+        else:
+            continue
+        out[j] = {"fault": f.name, "moment": r2.choice(f.moments)}
+    return _one_pause(out)
 
 
 def parse_only(spec: str) -> list:
@@ -689,6 +762,11 @@ def parse_only(spec: str) -> list:
         if moment not in FAULTS[name].moments:
             raise SystemExit(f"chaos: fault {name} cannot strike at {moment!r}; it can at {', '.join(FAULTS[name].moments)}")
         out.append({"fault": name, "moment": moment})
+    modes = set.intersection(*(set(FAULTS[it["fault"]].modes) for it in out))
+    if not modes:
+        need = {it["fault"]: "/".join(FAULTS[it["fault"]].modes) for it in out}
+        raise SystemExit(f"chaos: --only {spec!r} combines faults that need different inkjet transports ({need}): "
+                         f"the proxy's faults need tcp, the serial unplug a pty; schedule them apart")
     return out
 
 
@@ -768,7 +846,8 @@ def fmt_row(r: dict) -> str:
     when = ",".join(f"{it['fault']}@{it.get('seen')}{'(+' + str(it.get('fired_at')) + 's)' if 'fired_at' in it else ''}"
                     for it in r.get("fired", [])) or "-"
     rec = r.get("recover_s")
-    return (f"{r['index']:>4} {'PASS' if r['passed'] else 'FAIL'} {r['faults'][:52]:<52} {r.get('outcome', '?')[:26]:<26} "
+    faults = r["faults"] + (" [pty]" if r.get("mode") == "pty" else "")
+    return (f"{r['index']:>4} {'PASS' if r['passed'] else 'FAIL'} {faults[:52]:<52} {r.get('outcome', '?')[:26]:<26} "
             f"{r.get('once', '-')!s:>6} {r.get('twice', '-')!s:>5} {r.get('missing', '-')!s:>7} "
             f"{'-' if rec is None else rec:>7} {r['seconds']:>6}  stops: {st}; fired: {when}"
             + (f"; findings: {' | '.join(r['findings'])}" if r.get("findings") else ""))
@@ -793,10 +872,19 @@ def main(argv=None) -> int:
                     help="the job's lines (from an earlier run's JSON) instead of a fault-free baseline print")
     ap.add_argument("--sim-comm-timeout", type=float, default=None,
                     help="the sim drive's Modbus watchdog (s; 0 = off: a negative control for the arm check)")
+    ap.add_argument("--parallel", type=int, default=1, metavar="N",
+                    help="run N scenarios at once (each its own workdir, ports, processes; rows in scenario order)")
+    ap.add_argument("--start", "--resume-from", type=int, default=0, metavar="K", dest="start",
+                    help="begin at scenario index K of the --scenarios run (same seeds: split or resume a long run)")
     a = ap.parse_args(argv)
+    if not 1 <= a.parallel <= 16:
+        ap.error(f"--parallel must be 1..16 scenarios at once, got {a.parallel}")
+    if a.scenarios < 0 or not 0 <= a.start <= max(a.scenarios - 1, 0):
+        ap.error(f"--start must be a scenario index 0..{max(a.scenarios - 1, 0)} of --scenarios {a.scenarios}, "
+                 f"got {a.start} (--scenarios N counts from index 0, --start K skips the first K)")
     if a.list:
         for n, f in sorted(FAULTS.items()):
-            print(f"{n:<20} {f.group:<8} {f.what}  (moments: {', '.join(f.moments)})")
+            print(f"{n:<20} {f.group:<8} {f.what}  (moments: {', '.join(f.moments)}; inkjet on: {'/'.join(f.modes)})")
         return 0
     import shutil
     work = a.out or Path(tempfile.mkdtemp(prefix="helixchaos-"))
@@ -809,37 +897,67 @@ def main(argv=None) -> int:
           f"{a.time_scale}", flush=True)
     for n, why in sorted(missing.items()):
         print(f"fault {n}: {why}", flush=True)
-    schedules = [parse_only(s) for s in a.only] if a.only else \
-        [draw_schedule(random.Random(a.seed + i), avail) for i in range(a.scenarios)]
-    for s in schedules:
+    if a.only:
+        schedules = list(enumerate(parse_only(s) for s in a.only))
+    else:
+        schedules = [(i, draw_schedule(random.Random(a.seed + i), avail)) for i in range(a.start, a.scenarios)]
+    for _, s in schedules:
         for it in s:
             if it["fault"] not in avail:
                 raise SystemExit(f"chaos: fault {it['fault']} is {missing.get(it['fault'])}")
     print(HEADER, flush=True)
+    sim_args = () if a.sim_comm_timeout is None else ("--comm-timeout", str(a.sim_comm_timeout))
+    # a scenario's own timeout: 100 s, or 5 fault-free prints when the machine is slower than that
+    timeout_s = max(100.0, 5.0 * float(expect.get("seconds") or 0.0))
+
+    def one(i: int, sched: list) -> dict:
+        sc = Scenario(i, sched, work / f"s{i:04d}", stl, a.time_scale, expect, random.Random(a.seed + i + 10 ** 6),
+                      timeout_s=timeout_s, sim_args=sim_args)
+        r = sc.run()
+        if a.out is None and r["passed"]:
+            shutil.rmtree(sc.dir, ignore_errors=True)
+        return r
+
     rows = []
     jf = open(a.json_out, "w") if a.json_out else None
-    for i, sched in enumerate(schedules):
-        sc = Scenario(i, sched, work / f"s{i:04d}", stl, a.time_scale, expect, random.Random(a.seed + i + 10 ** 6),
-                      sim_args=() if a.sim_comm_timeout is None else ("--comm-timeout", str(a.sim_comm_timeout)))
-        r = sc.run()
+
+    def emit(r: dict) -> None:
         rows.append(r)
         print(fmt_row(r), flush=True)
         if jf:
             jf.write(json.dumps(r, default=str) + "\n")
             jf.flush()
-        if a.out is None and r["passed"]:
-            shutil.rmtree(sc.dir, ignore_errors=True)
+    t_run = time.monotonic()
+    if a.parallel == 1:
+        for i, sched in schedules:
+            emit(one(i, sched))
+    else:
+        # N scenarios at once, each with its own workdir, ports and processes; rows in scenario order
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(max_workers=a.parallel, thread_name_prefix="chaos") as ex:
+            futs = [ex.submit(one, i, sched) for i, sched in schedules]
+            for f in futs:
+                emit(f.result())
+    run_s = time.monotonic() - t_run
     secs = [r["seconds"] for r in rows]
+    outcomes: dict = {}
+    for r in rows:
+        k = outcome_kind(r.get("outcome"))
+        outcomes[k] = outcomes.get(k, 0) + 1
     out = {"scenarios": len(rows), "passed": sum(r["passed"] for r in rows),
            "lines_fired_twice": sum(int(r.get("twice") or 0) for r in rows),
            "lines_missing": sum(int(r.get("missing") or 0) for r in rows if isinstance(r.get("missing"), int)),
-           "unsafe_states": sum(r["unsafe"] for r in rows),
-           "failed": [{"index": r["index"], "seed": a.seed + r["index"], "faults": r["faults"],
+           "unsafe_states": sum(r["unsafe"] for r in rows), "outcomes": dict(sorted(outcomes.items())),
+           "seconds": round(time.monotonic() - t0, 1), "scenarios_s": round(run_s, 1),
+           "failed": [{"index": r["index"], "seed": a.seed + r["index"], "faults": r["faults"], "mode": r.get("mode"),
                        "outcome": r.get("outcome"), "findings": r["findings"][:3]} for r in rows if not r["passed"]],
-           "seed": a.seed, "time_scale": a.time_scale, "height_mm": a.height_mm, "job_lines": expect["lines"],
+           "seed": a.seed, "start": a.start if not a.only else 0, "parallel": a.parallel,
+           "modes": {m: sum(r.get("mode") == m for r in rows) for m in ("tcp", "pty")},
+           "time_scale": a.time_scale, "height_mm": a.height_mm, "job_lines": expect["lines"],
            "first_line": expect["first_line"], "last_line": expect["last_line"],
            "not_available": sorted(missing), "scenario_s_median": round(statistics.median(secs), 1) if secs else None,
-           "total_s": round(time.monotonic() - t0, 1), "workdir": str(work) if a.out or any(not r["passed"] for r in rows) else None,
+           "baseline_s": expect.get("seconds"), "total_s": round(time.monotonic() - t0, 1),
+           "workdir": str(work) if a.out or any(not r["passed"] for r in rows) else None,
            "load_avg_1m": round(os.getloadavg()[0], 2), "machine": machine_info()}
     if jf:
         jf.close()
@@ -847,6 +965,15 @@ def main(argv=None) -> int:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps(out, default=str))
     return 0
+
+
+def outcome_kind(outcome) -> str:
+    """The outcome without its details: "completed", "resumed", "aborted", "timeout", "stuck", ..."""
+    o = str(outcome or "?")
+    for k in ("harness error", "start refused", "gave up", "failed", "stuck", "timeout", "aborted"):
+        if o.startswith(k):
+            return k
+    return o
 
 
 if __name__ == "__main__":
