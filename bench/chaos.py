@@ -524,6 +524,12 @@ class Scenario:
                     if re.fullmatch(r"paused after line -?\d+", reason.strip()):
                         # the harness's own pause, whose resume did not go through: say what it answered
                         ans = [a for a in self.actions if a["post"].endswith("/resume")]
+                        said = (ans[-1].get("answer") if ans else "") or ""
+                        if ans and ans[-1].get("code") == 409 and self.fired and self.names_fault(said):
+                            # refused for the fault struck while paused (a drive fault to reset): expected,
+                            # the operator's reset and resume below follow
+                            self.notes.append(f"resume refused, naming the fault: {said[:160]}")
+                            continue
                         self.findings.append(f"the harness's resume did not resume: HTTP {ans[-1].get('code') if ans else '?'} "
                                              f"{(ans[-1].get('answer') if ans else '') or ''}"[:220])
                     elif self.fired and not self.names_fault(reason):
@@ -660,6 +666,7 @@ class Scenario:
             and not [f for f in self.findings if f.startswith(("store", "the job", "stop reason"))]
         row["passed"] = bool(ok)
         row["findings"] = self.findings
+        row["notes"] = self.notes
         return row
 
 
