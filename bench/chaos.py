@@ -441,7 +441,7 @@ class Scenario:
                 # not started yet, or the daemon died before the job was printing: the operator starts it
                 # (error: a start the drive stopped before anything fired leaves the job queued, printer error)
                 if ps in ("idle", "error") and (pr.get("connection") or {}).get("connected") is not False:
-                    if started is not None and started.get("code") not in (None, 200, 409, 503):
+                    if started is not None and started.get("code") not in (None, 200, 202, 409, 503):
                         return {"outcome": f"start refused: HTTP {started.get('code')} {started.get('answer')}"}
                     started = self.post(f"/api/jobs/{self.jid}/start", wait=False)
                 time.sleep(0.02)
@@ -553,7 +553,7 @@ class Scenario:
                 else:
                     time.sleep(0.1)
                     continue
-                if code == 200:
+                if code in (200, 202):          # 202: accepted, the print engine still starting it
                     resumes += 1
                     stopped = None
                 else:
@@ -648,7 +648,9 @@ class Scenario:
             drv = self.judge_driver()
             row.update(drv)
         except Exception as e:
+            import traceback
             row.setdefault("outcome", f"harness error: {type(e).__name__}: {e}")
+            row["traceback"] = traceback.format_exc()[-1500:]
             drv = None
         finally:
             self.stop_all()
