@@ -392,7 +392,10 @@ class Scenario:
             code, ans = self.api.call("POST", path, timeout=60)
             act["code"] = code
             if code != 200:
-                act["answer"] = (ans.get("error", {}).get("message") if isinstance(ans, dict) else str(ans) or "")[:160]
+                # an answer without an error (202: accepted) has no message to show: "" (not None[:160])
+                err = (ans.get("error") or {}) if isinstance(ans, dict) else {}
+                act["answer"] = str(err.get("message") or (ans.get("message") if isinstance(ans, dict) else ans)
+                                    or "")[:160]
             return code
         if wait:
             return do()

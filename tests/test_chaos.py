@@ -84,16 +84,20 @@ def _run(tmp_path: Path, *args, timeout=170) -> tuple[dict, list]:
 FIXED = ["daemon_kill@mid+daemon_kill@recovery",        # SIGKILL twice in a row, the second while recovering
          "link_frames_dup@tile+link_frames_reorder@ramp",  # frames twice during the tile upload, then swapped
          "drive_fault@idle+clock_step@ramp",               # reset on start; the wall clock steps while ramping
-         "modbus_drop@mid+drive_fault@last_rev"]           # seed 29 (findings 1, 2): paused twice, arm stopped
+         "modbus_drop@mid+drive_fault@last_rev",           # seed 29 (findings 1, 2): paused twice, arm stopped
+         "serial_unplug@mid"]                              # pty mode: the cable pulled mid-print, plugged back
 # (not here: a pause/resume moment: a resume after a pause hangs now and then, even without a fault to speak
 # of; BENCHMARKS.md, chaos finding 7: put "clock_step@pause" back when it is fixed)
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(400)
+@pytest.mark.timeout(480)
 def test_fixed_selection_every_line_exactly_once(tmp_path):
-    summary, rows, out = _run(tmp_path, *[a for s in FIXED for a in ("--only", s)], timeout=380)
+    # one at a time (--parallel 1): two whole prints at once add to the load this test must hold at
+    summary, rows, out = _run(tmp_path, *[a for s in FIXED for a in ("--only", s)], timeout=460)
     assert summary["scenarios"] == len(FIXED) == len(rows)
+    assert [r["index"] for r in rows] == list(range(len(FIXED))) and summary["parallel"] == 1
+    assert sum(summary["outcomes"].values()) == len(FIXED) and summary["seconds"] > 0
     assert summary["passed"] == len(FIXED), out
     assert summary["lines_fired_twice"] == 0 and summary["lines_missing"] == 0 and summary["unsafe_states"] == 0
     for r in rows:
@@ -108,12 +112,16 @@ def test_fixed_selection_every_line_exactly_once(tmp_path):
     assert rows[1]["fired"][0]["seen"] == "tile", rows[1]["fired"]
     assert [f["seen"] for f in rows[2]["fired"]] == ["idle", "ramp"], rows[2]["fired"]
     assert [s["state"] for s in rows[3]["stops"]] == ["paused", "paused"], rows[3]["stops"]    # not failed
-    # what the simulator build lacks is listed, by asking the simulator (here: its control ops): the driver
-    # reboot is one (sim/control.py); the serial unplug needs a pty, which the harness does not run
+    # the serial unplug ran in pty mode (no proxy), and the simulator's own cable record says it was pulled
+    # once and plugged back once
+    assert [r["mode"] for r in rows] == ["tcp"] * (len(FIXED) - 1) + ["pty"], [r["mode"] for r in rows]
+    assert rows[4]["proxy"] is None and rows[4]["fired"][0]["fault"] == "serial_unplug", rows[4]
+    assert rows[4]["cable"]["unplugs"] == 1 and rows[4]["cable"]["replugs"] == 1, rows[4]["cable"]
+    # what the simulator build lacks is listed, by asking the simulator (here: its control ops)
     from helixsim import control
-    assert ("driver_reboot" in summary["not_available"]) == ('"reboot"' not in open(control.__file__).read())
-    assert "serial_unplug" in summary["not_available"] and "serial_unplug: not available in this harness's " \
-        "transport (needs pty)" in out, out[:600]
+    src = open(control.__file__).read()
+    assert ("driver_reboot" in summary["not_available"]) == ('"reboot"' not in src)
+    assert ("serial_unplug" in summary["not_available"]) == ('"unplug"' not in src)
     (tmp_path / "summary.json").write_text(json.dumps(summary))
 
 
