@@ -49,7 +49,7 @@ from .. import exclusion
 from .keeper import ConnectionKeeper
 from ...motion.errors import DriveError
 from ...wire.link import LinkError
-from . import drivestop
+from . import bounded, drivestop
 from .base import (ACTIVE_JOB_STATES, LoopLag, PrintConfig, PrintError, StopPrint as _Stop, as_dict as _as_dict,
                    block_range, read_settings, wire_job_id)
 from .heal import AutoResumer
@@ -330,6 +330,10 @@ class PrintController:
                 j = self.store.journal_read(job["id"])
                 resume_from = None if j is None else j + 1
             self._resolve_codec()            # print.codec 2 on a driver without it: refused, the job stays queued
+            keeper = getattr(self, "keeper", None)
+            why = await keeper.drive_settled() if keeper is not None else None     # no job on a turning drive
+            if why is not None:
+                raise PrintError(f"job {job_id} not started: {why}")
             await self._begin(job, resume_from=resume_from)
 
     async def _begin(self, job: dict, resume_from: int | None, started: asyncio.Future | None = None) -> None:
@@ -386,6 +390,7 @@ class PrintController:
 
     async def resume(self) -> None:
         """Resume a paused job from the line after the last one fired (returns once streaming)."""
+        await self.healer.resume_gate()      # a reboot heal under way: wait for it (bounded) or "retry in a moment"
         async with self._lock:
             if self.state == "paused" and self._resume_fut is not None and self._resume_fut.done():
                 raise PrintError(f"a resume of job {self.job_id} is already under way (the print task is starting "
@@ -685,6 +690,8 @@ class PrintController:
             except _Stop:
                 raise
             except Exception as e:
+                if not new_job:              # resuming: the job stays paused with the reason (.bounded)
+                    return await drivestop.not_started(self, start_line, e, ready)
                 raise _Stop(f"cannot start printing at line {start_line}: the drop tile for codec 2 did not "
                             f"reach the driver: {type(e).__name__}: {e}; check the link, or set print.codec "
                             f"to 1") from e
@@ -701,15 +708,16 @@ class PrintController:
             target = start_line / L - self._ramp_turns(rps)
             await self._move_before(target)
             # 3. configure the driver (flushes it) and pre-fill
-            await link.configure(wire_job_id(self.job_id), self.machine.num_nozzles, self.machine.bits_per_pixel,
-                                 L, start_line, info.last_line,
-                                 **({"codec": 2, "tile_id": tile_id} if self.codec == 2 else {}))
+            await bounded.step(link.configure(wire_job_id(self.job_id), self.machine.num_nozzles,
+                                              self.machine.bits_per_pixel, L, start_line, info.last_line,
+                                              **({"codec": 2, "tile_id": tile_id} if self.codec == 2 else {})),
+                               bounded.CONFIGURE_S, "the inkjet driver's acknowledgement of CONFIGURE")
         except _Stop:
             raise
         except Exception as e:
-            if not new_job and isinstance(e, (DriveError, LinkError)):   # resuming: the machine went away again
+            if not new_job and isinstance(e, (DriveError, LinkError, bounded.StepTimeout)):   # resuming: the machine went away again
                 return await drivestop.not_started(self, start_line, e, ready)                # the job waits
-            if isinstance(e, (DriveError, LinkError)):       # a new job: nothing fired, it stays queued
+            if isinstance(e, (DriveError, LinkError, bounded.StepTimeout)):   # a new job: nothing fired, it stays queued
                 who = "the drive" if isinstance(e, DriveError) else "the inkjet driver"
                 raise _Stop(f"cannot start printing at line {start_line}: {who}: {type(e).__name__}: {e}",
                             state="paused", cause="drive_link" if isinstance(e, DriveError) else "quiet") from e

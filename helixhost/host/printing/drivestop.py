@@ -193,6 +193,9 @@ async def not_started(ctl, start_line: int, e: Exception, ready) -> tuple:
     ``start_line - 1`` with the reason, the arm stopped; the resume that asked answers with the reason."""
     from .base import PrintError
     last = start_line - 1
+    from .bounded import StepTimeout, settle_link
+    if isinstance(e, StepTimeout):      # a frame nobody acknowledges must not hold up the next resume's frames
+        await settle_link(ctl.link)
     await ctl.stopguard.until_stopped(f"the resume at line {start_line} failed", 5.0)
     msg = (f"paused after line {last}: cannot start printing at line {start_line}: {type(e).__name__}: {e}; "
            f"resume when the machine is back")

@@ -114,6 +114,7 @@ class AutoResumer:
         """The job in hand was just paused after ``last`` for ``cause`` (None: by the operator). Starts the
         wait when it may resume by itself; returns what to add to the pause message ('' if nothing)."""
         self.cancel()
+        self.resume_wanted = False           # a new pause: a resume asked for before it is moot
         ctl = self.ctl
         if cause is None or ctl.job_id is None:
             return ""
@@ -287,6 +288,55 @@ class AutoResumer:
             return
         self._heal_task = asyncio.get_running_loop().create_task(self._heal_paused(ctl.job_id), name="heal-paused")
 
+    # ---------------------------------------------------------------- a resume during the heal (chaos s12d seed 20)
+    #: how long an operator's resume waits for a heal under way before it is answered "retry in a moment"
+    #: (well inside the API's server.control_timeout_s, 30 s by default)
+    HEAL_WAIT_S = 10.0
+    resume_wanted = False            # an operator asked to resume while the heal ran: it resumes once it ends
+    _heal_waiters = 0
+
+    def healing(self) -> bool:
+        h = self._heal_task
+        return h is not None and not h.done() and h is not asyncio.current_task()
+
+    async def resume_gate(self) -> None:
+        """Called by ``PrintController.resume`` before anything else: while the reboot heal runs (handshake,
+        position check, tile re-upload) the resume waits for it, up to :attr:`HEAL_WAIT_S`; still running then,
+        PrintError saying "retry in a moment", and the job resumes by itself once the heal ends (the operator
+        asked for it). Never a resume refused because the heal shows a state the resume does not expect."""
+        if not self.healing():
+            return
+        h = self._heal_task
+        self._heal_waiters += 1
+        try:
+            await asyncio.wait({h}, timeout=self.HEAL_WAIT_S)
+        finally:
+            self._heal_waiters -= 1
+        if not h.done():
+            self.resume_wanted = True
+            ts = self.ctl.tiles.status
+            sent = (f" ({ts['sent_bytes'] / max(1, ts['bytes']):.0%} of the drop tile sent)"
+                    if ts.get("state") == "uploading" else "")
+            raise PrintError(f"the inkjet driver rebooted and is being healed (handshake, position check, drop tile "
+                             f"re-upload{sent}): retry in a moment; the job resumes by itself once the heal ends")
+
+    async def _resume_if_asked(self, job_id) -> None:
+        """After a heal while paused: the resume an operator asked for during it (:meth:`resume_gate`)."""
+        if not self.resume_wanted or self._heal_waiters:     # a resume still waiting goes on by itself
+            self.resume_wanted = False
+            return
+        self.resume_wanted = False
+        ctl = self.ctl
+        log.info("job %s: healed after the driver's reboot: the resume the operator asked for during the heal", job_id)
+        try:
+            await ctl.resume()
+        except PrintError as e:
+            msg = f"paused after line {self.last_fired(None)}: the resume asked for during the heal failed: {e}"
+            log.warning("job %s: %s", job_id, msg)
+            if ctl.state == "paused" and ctl.job_id == job_id:
+                ctl._job_state("paused", msg)
+                ctl._set_state("paused", msg)
+
     async def _heal_paused(self, job_id) -> None:
         ctl = self.ctl
         t_end = time.monotonic() + 60.0
@@ -303,12 +353,14 @@ class AutoResumer:
             try:
                 note = await self._heal_reboot(last, how, resuming=False)
             except StopPrint as stop:
+                self.resume_wanted = False
                 ctl._request_stop(stop)     # the job task's pause wait ends the job with the reason
                 return
             if ctl.state == "paused" and ctl.job_id == job_id:
                 msg = f"paused after line {last}: {self.last}; resume to continue"
                 ctl._job_state("paused", msg)
                 ctl._set_state("paused", msg)
+                await self._resume_if_asked(job_id)
         except asyncio.CancelledError:
             raise
         except Exception:
@@ -354,8 +406,14 @@ class AutoResumer:
                             f"then start the job again", state="interrupted")
         tile = "the tile is uploaded again"
         if not resuming and ctl.codec == 2:
-            try:
-                await ctl._ensure_tile()
+            try:      # the job stays "paused" meanwhile (not "starting"): a resume waits for it (.resume_gate)
+                if ctl.state == "paused":
+                    ctl._set_state("paused", f"paused after line {last}: {msg}; re-uploading the drop tile "
+                                             f"(a resume waits for it)")
+                _tid, upload_s = await ctl.tiles.ensure(ctl.link, jid, background=True)
+                if upload_s is not None:
+                    ctl._totals["tile_upload_s"] = round(ctl._totals["tile_upload_s"] + upload_s, 3)
+                    ctl._totals["tile_uploaded"] = True
                 tile = "the tile was uploaded again"
             except Exception as e:                   # the resuming segment tries again
                 tile = f"the tile upload failed ({e}): it is tried again at the resume"

@@ -71,6 +71,7 @@ class ConnectionKeeper:
         #: (which comes through connect_once) never open two links or two drive sessions at once
         self.lock = asyncio.Lock()
         self._heard: tuple = ()            # the (link, drive) pair our listeners are on
+        self._stop_task: asyncio.Task | None = None    # the stop on connect (stop_if_moving), outside the lock
 
     # ---------------------------------------------------------------- public
     def start(self) -> None:
@@ -79,12 +80,13 @@ class ConnectionKeeper:
 
     async def stop(self) -> None:
         t, self._task = self._task, None
-        if t is not None:
-            t.cancel()
-            try:
-                await t
-            except (asyncio.CancelledError, Exception):
-                pass
+        for t in (t, self._stop_task):
+            if t is not None and not t.done():
+                t.cancel()
+                try:
+                    await t
+                except (asyncio.CancelledError, Exception):
+                    pass
 
     def status(self) -> dict:
         ctl = self.ctl
@@ -110,10 +112,40 @@ class ConnectionKeeper:
                 self.last_error = f"{type(e).__name__}: {e}" if not str(e) else str(e)
                 return False
             self._listen()
-            if ctl.state not in ("printing", "pausing", "starting"):    # no print streaming: the arm must not turn
-                from .drivestop import stop_if_moving
-                await stop_if_moving(ctl, "connected to the drive")
-            return True
+        # no print streaming: the arm must not turn. Outside the lock (it can take 5 s: a reset or the other
+        # connector must not wait for it); a job waits for it instead (drive_settled)
+        self._stop_on_connect()
+        return True
+
+    def _stop_on_connect(self) -> None:
+        ctl = self.ctl
+        if ctl.state in ("printing", "pausing", "starting") or not self._connected():
+            return
+        t = self._stop_task
+        if t is not None and not t.done():
+            return
+        from .drivestop import stop_if_moving
+        self._stop_task = asyncio.get_running_loop().create_task(stop_if_moving(ctl, "connected to the drive"),
+                                                                 name="keeper-stop-on-connect")
+
+    async def drive_settled(self, timeout_s: float = 7.0) -> str | None:
+        """Before a job starts: the stop on connect (if one runs) has ended and the arm's standstill is not in
+        doubt. None when the drive may move, else why not (for the operator: wait a moment, then start again)."""
+        t = self._stop_task
+        if t is not None and not t.done():
+            try:
+                await asyncio.wait_for(asyncio.shield(t), timeout_s)
+            except asyncio.TimeoutError:
+                return ("the drive was turning when the host connected and its standstill is not confirmed yet; "
+                        "wait a moment, then start again")
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                pass
+        guard = getattr(self.ctl, "stopguard", None)
+        if guard is not None and guard.active:
+            return f"the arm's standstill is not confirmed yet ({guard.why}); wait a moment, then start again"
+        return None
 
     def _listen(self) -> None:
         ctl = self.ctl

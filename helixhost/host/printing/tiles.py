@@ -14,6 +14,7 @@ from typing import Callable
 import numpy as np
 
 from .base import PrintError, as_dict
+from .bounded import StepTimeout, tile_budget_s
 
 log = logging.getLogger("helixhost.printer")
 
@@ -77,9 +78,13 @@ class TileManager:
         tx0 = bytes_tx()
         t0 = time.monotonic()
         task = loop.create_task(link.upload_tile(tid, tile, m.bits_per_pixel), name="tile-upload")
+        budget = tile_budget_s(total, self.baudrate)     # a frame nobody acknowledges must not hang it (.bounded)
         try:
             while not task.done():
                 await asyncio.wait({task}, timeout=0.5)
+                if not task.done() and time.monotonic() - t0 > budget:
+                    raise StepTimeout(f"the drop tile upload ({total / 1e6:.1f} MB, "
+                                      f"{min(total, bytes_tx() - tx0) / max(1, total):.0%} sent)", budget)
                 stop = None if background else self._stop_reason()
                 if stop is not None:
                     raise stop
@@ -149,7 +154,15 @@ class TileManager:
         if self._preload_link is not link:
             task.cancel()
             return
+        t_up = None                              # the clock starts once the preload is sending
         while not task.done():
+            if t_up is None and self.status.get("state") == "uploading":
+                t_up = time.monotonic()
+            if t_up is not None and time.monotonic() - t_up > tile_budget_s(self.status["bytes"], self.baudrate):
+                # the preload hangs (a frame nobody acknowledges): cancelled, the job uploads it itself
+                task.cancel()
+                log.warning("the drop tile upload started at connect did not finish in time: cancelled")
+                return
             ts = self.status
             self._set_state(self._get_state(), f"finishing the drop tile upload started at connect "
                                                f"({ts['sent_bytes'] / max(1, ts['bytes']):.0%} of "

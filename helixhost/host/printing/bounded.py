@@ -1,0 +1,53 @@
+"""Every await on the way from a resume to streaming has a deadline (chaos finding 7, issue 12).
+
+A resume used to hang for good when one step of the segment start never answered: the inkjet driver's
+acknowledgement of CONFIGURE (a reliable frame the link retransmits for ever while the driver keeps reporting),
+a frame of the drop tile upload, or the tile upload started at connect that a job's upload waits for. The API
+answered 503 after its ``server.control_timeout_s`` and every later resume 409 "nothing to resume: the printer
+is paused", with nothing logged: the print task sat on the await.
+
+:func:`step` runs one such await with a deadline; when it passes, :class:`StepTimeout` names the step and the
+time, so the resume comes back to ``paused`` with that reason (``drivestop.not_started``) and the next resume
+starts afresh. The deadlines are well inside the API's 30 s and far above what the step takes on a loaded
+machine (a CONFIGURE is acked within a round trip, milliseconds; the tile within twice its link time).
+"""
+from __future__ import annotations
+
+import asyncio
+
+#: the inkjet driver's acknowledgement of CONFIGURE (a round trip; retransmitted on loss by the link)
+CONFIGURE_S = 10.0
+#: the tile upload beyond its own link time estimate (the link's own confirmation wait is 2x + 5 s)
+TILE_EXTRA_S = 15.0
+
+
+class StepTimeout(Exception):
+    """One step of the segment start did not answer in time: ``what`` (for the operator) and ``seconds``."""
+
+    def __init__(self, what: str, seconds: float):
+        super().__init__(f"{what} did not answer within {seconds:g} s")
+        self.what, self.seconds = what, float(seconds)
+
+
+async def step(aw, seconds: float, what: str):
+    """``await aw`` with a deadline; :class:`StepTimeout` naming ``what`` when it passes (the await is cancelled)."""
+    try:
+        return await asyncio.wait_for(aw, seconds)
+    except asyncio.TimeoutError:
+        raise StepTimeout(what, seconds) from None
+
+
+def tile_budget_s(tile_bytes: int, baudrate: int) -> float:
+    """Deadline of a whole tile upload of ``tile_bytes`` at ``baudrate`` (10 bits a byte on the wire)."""
+    return 2.0 * tile_bytes / (max(1, int(baudrate)) / 10.0) + TILE_EXTRA_S
+
+
+async def settle_link(link) -> None:
+    """After a step on the inkjet link timed out: drop what the link still queues for the driver (its abort,
+    bounded), so the next resume's frames are not stuck behind a frame nobody acknowledges."""
+    if link is None:
+        return
+    try:
+        await asyncio.wait_for(link.abort(), 3.0)
+    except Exception:
+        pass
