@@ -231,3 +231,27 @@ async def test_resume_with_its_frames_duplicated_goes_on(procs, tmp_path, mini, 
         await finish(r, job)
         assert r.proxy.duplicated == frames
         assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
+
+
+@pytest.mark.parametrize("frames", [2, 4])
+async def test_resume_after_a_link_drop_and_duplicated_frames_goes_on(procs, tmp_path, mini, frames):
+    """Chaos finding 7 as the harness struck it (``link_frames_dup@pause+link_drop@prefill``): the inkjet link
+    dropped and reopened while printing, the operator pauses, the resume's first frames arrive twice. A line block
+    the pause left queued in the link (waiting for credit a paused driver never gives) held the resume's CONFIGURE
+    behind it: the resume hung for good (1 of 4 such runs before the fix); it must go on, every line once."""
+    async with ProxyRig(procs, tmp_path, mini, time_scale=3.0) as r:
+        job = small_job(r.store, tmp_path, mini, height_mm=3.0)
+        await r.pc.start_job(job["id"])
+        await wait_line(r.pc, r.pc.info.first_line + mini.lines_per_rev)
+        r.sim.control(op="inject", target="inkjet", fault="drop_link")
+        await asyncio.sleep(1.0)
+        if r.pc.state == "paused":                # a loaded machine: the drop paused it (the resume is the test)
+            await r.pc.resume()
+        await wait_state(r.pc, ("printing",), 30)
+        await r.pc.pause()
+        with r.proxy._lock:
+            r.proxy._dup = frames
+        await asyncio.sleep(1.0)
+        await asyncio.wait_for(r.pc.resume(), 28.0)   # the first resume goes on: no stale frame in its way
+        await finish(r, job)
+        assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])

@@ -51,3 +51,20 @@ async def settle_link(link) -> None:
         await asyncio.wait_for(link.abort(), 3.0)
     except Exception:
         pass
+
+
+async def drop_stale_frames(link) -> bool:
+    """Before a resume's CONFIGURE: frames the last segment's sender left queued in the link (a line block that
+    was waiting for the driver's credit when the pause cancelled the sender) go first and, with no credit coming
+    from a paused driver, hold the CONFIGURE behind them for good: the resume hang of chaos finding 7
+    (``link_frames_dup@pause+link_drop@prefill``, the await chain ending in ``_reliable``). They belong to the
+    old segment (CONFIGURE flushes the driver anyway): the link's abort drops them. True when there were any."""
+    if link is None:
+        return False
+    try:
+        pending = int((link.stats or {}).get("pending", 0) or 0)
+    except Exception:
+        return False
+    if pending:
+        await settle_link(link)
+    return bool(pending)

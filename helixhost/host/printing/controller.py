@@ -708,6 +708,9 @@ class PrintController:
             target = start_line / L - self._ramp_turns(rps)
             await self._move_before(target)
             # 3. configure the driver (flushes it) and pre-fill
+            if not new_job and await bounded.drop_stale_frames(link):      # the old segment's queued blocks
+                log.info("job %s: dropped the last segment's frames still queued in the link before CONFIGURE",
+                         self.job_id)
             await bounded.step(link.configure(wire_job_id(self.job_id), self.machine.num_nozzles,
                                               self.machine.bits_per_pixel, L, start_line, info.last_line,
                                               **({"codec": 2, "tile_id": tile_id} if self.codec == 2 else {})),
