@@ -746,7 +746,8 @@ class PrintController:
                         and self._pipe.full_and_ready():
                     break     # the driver's buffer is full
                 if time.monotonic() > t_end:
-                    raise _Stop(f"the host could not pre-fill {prefill} lines in 60 s")
+                    raise _Stop(f"the host could not pre-fill {prefill} lines in 60 s",      # a resume: stays paused
+                                state="failed" if new_job else "paused", cause="prefill")
                 if self._stop_reason:
                     raise self._stop_reason
                 await asyncio.sleep(0.005)
