@@ -83,11 +83,11 @@ def _run(tmp_path: Path, *args, timeout=170) -> tuple[dict, list]:
 
 FIXED = ["daemon_kill@mid+daemon_kill@recovery",        # SIGKILL twice in a row, the second while recovering
          "link_frames_dup@tile+link_frames_reorder@ramp",  # frames twice during the tile upload, then swapped
-         "drive_fault@idle+clock_step@ramp",               # reset on start; the wall clock steps while ramping
+         "drive_fault@idle+clock_step@pause",              # reset on start; the clock steps while paused (finding 7)
          "modbus_drop@mid+drive_fault@last_rev",           # seed 29 (findings 1, 2): paused twice, arm stopped
          "serial_unplug@mid"]                              # pty mode: the cable pulled mid-print, plugged back
-# (not here: a pause/resume moment: a resume after a pause hangs now and then, even without a fault to speak
-# of; BENCHMARKS.md, chaos finding 7: put "clock_step@pause" back when it is fixed)
+# (the pause/resume moment is back since s12f fixed chaos finding 7, the resume hang: a line block left queued
+# by the pause held the resume's CONFIGURE behind it; BENCHMARKS.md "Chaos suite")
 
 
 @pytest.mark.slow
