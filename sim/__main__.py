@@ -2,7 +2,7 @@
 
     helixhost-sim --modbus-port P [--drive-map NAME] [--time-scale X]
                   [--inkjet-port P | --inkjet-pty] [--record DIR] [--control-port P]
-                  [--buffer-lines N] [--comm-timeout S] [--protocol-version 1.0|1.1]
+                  [--buffer-lines N] [--comm-timeout S] [--protocol-version 1.0|1.1|1.2]
 
 The DriveSim is the Encoder of the inkjet driver (``helixsim.inkjet.InkjetSim``, when present).
 When everything listens, one JSON line goes to stdout:
@@ -69,8 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "across a power cycle; default 0)")
     p.add_argument("--comm-timeout", type=float, default=1.0,
                    help="drive's Modbus comm watchdog in wall seconds (0 = off); default 1.0")
-    p.add_argument("--protocol-version", choices=["1.0", "1.1"], default=None,
-                   help="the inkjet driver's firmware protocol; 1.0 = no drop tile, codec 1 only (default 1.1)")
+    p.add_argument("--protocol-version", choices=["1.0", "1.1", "1.2"], default=None,
+                   help="the inkjet driver's firmware protocol; 1.0 = no drop tile, codec 1 only 1.1 = no idle STATUS period (default 1.2)")
     p.add_argument("--break", dest="breaks", action="append", default=[], metavar="NAME",
                    help="test switch: break ONE behaviour of the inkjet driver (repeatable); names: "
                         "see helixsim.inkjet.BREAKS (e.g. nak, host_lost, credits)")

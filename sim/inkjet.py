@@ -59,7 +59,7 @@ from helixhost import wire as P
 log = logging.getLogger("helixsim.inkjet")
 
 FAULTS = ("drop_link", "corrupt", "stall", "mute")
-FIRMWARE = "helixsim-inkjet 1.1"
+FIRMWARE = "helixsim-inkjet 1.2"
 SEQ_MOD = 1 << 16
 #: test switches (``--break NAME``): each breaks ONE behaviour of the spec, so that the conformance suite
 #: (``helixhost check-driver``) can be shown to catch it and to name the right section
@@ -67,6 +67,7 @@ BREAKS = {
     "hello_nonce": "HELLO_REPLY echoes a wrong nonce (section 4)",
     "version": "no ERROR VERSION for another major version (section 9)",
     "status_period": "STATUS every 200 ms instead of 50 ms (section 3, Ack)",
+    "idle_status": "ignores a 1.2 HELLO's ask for the idle STATUS period: 50 ms always (section 3, 1.2)",
     "bad_crc_count": "frames with a bad CRC are not counted in STATUS crc_errors (section 2)",
     "oversize": "a header with len > max_payload is not rejected: the receiver waits for the frame (section 2)",
     "bad_block": "undecodable LINES are dropped silently: no ERROR BAD_BLOCK, no fault (section 6)",
@@ -222,6 +223,7 @@ class InkjetSim:
         self._last_status_wall = 0.0
         self._last_host_wall = None
         self._expected = 0                 # PROTOCOL.md 3: 0 at power-up, never reset
+        self._idle_slow = False            # 1.2: the last HELLO asked for the idle STATUS period (not at power-up)
         self._host_max_payload = P.MAX_PAYLOAD   # the last HELLO's max_payload: no frame we send is longer
         self._discard_before = None
         self._nak = False
@@ -411,6 +413,7 @@ class InkjetSim:
         self._buf_lines = self._buf_bytes = 0
         self.tile = self.tile_info = self._tile_load = None
         self._expected = 0
+        self._idle_slow = False
         self._discard_before = None
         self._nak = False
         self._t_boot = time.monotonic()
@@ -489,8 +492,11 @@ class InkjetSim:
             self._tx_pending_status = True
             log.warning("host quiet for %.2f s: stopped firing at line %s", now_w - self._last_host_wall,
                         self.last_fired)
+        period = self.status_interval_s
+        if self._idle_slow and self.state in P.IDLE_STATUS_STATES and "idle_status" not in self.breaks:
+            period = max(period, P.IDLE_STATUS_S)     # 1.2: no job that can fire or resume: the idle period
         if now_w >= self._mute_until and (got_seq or self._tx_pending_status
-                                          or now_w - self._last_status_wall >= self.status_interval_s):
+                                          or now_w - self._last_status_wall >= period):
             self._send(self._status_msg())
             self._last_status_wall = now_w
             self._tx_pending_status = False
@@ -535,6 +541,8 @@ class InkjetSim:
                                                           f"{MIN_HOST_PAYLOAD} (a STATUS must fit)")
                 return False
             self._host_max_payload = msg.max_payload
+            self._idle_slow = (self.version >= (1, 2) and msg.version_major == self.version[0]
+                               and msg.version_minor >= 2)          # 1.2: each HELLO asks anew (1.1: 50 ms)
             v11 = self.version >= (1, 1)
             self._send(P.HelloReply(version_major=self.version[0], version_minor=self.version[1],
                                     max_payload=self.max_payload, buffer_lines=self.buffer_lines,

@@ -22,6 +22,7 @@ EXPECT = {
     "hello_nonce": ("hello", "§4", ["configure"]),
     "version": ("version", "§9", ["hello"]),
     "status_period": ("status", "§3", ["configure"]),
+    "idle_status": ("idle_status", "§3", ["status"]),
     "bad_crc_count": ("bad_crc", "§2", ["oversize"]),
     "oversize": ("oversize", "§2", ["bad_crc"]),
     "bad_block": ("bad_block_c1", "§6 ", ["lines_errors"]),

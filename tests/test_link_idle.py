@@ -45,7 +45,7 @@ class RawDriver:
             for m in dec.feed(data):
                 self.frames.append((time.monotonic(), m))
                 if isinstance(m, P.Hello):
-                    w.write(P.encode(P.HelloReply(buffer_lines=1000, buffer_bytes=1 << 20, max_nozzles=64,
+                    w.write(P.encode(P.HelloReply(version_minor=1, buffer_lines=1000, buffer_bytes=1 << 20, max_nozzles=64,
                                                   nonce=m.nonce, next_seq=0)))
                 elif isinstance(m, (P.Configure, P.StopAt)):
                     if self.drop > 0:

@@ -112,7 +112,7 @@ async def test_byte_rate_is_modelled_in_simulated_seconds():
 
 async def test_mute_makes_the_host_see_the_driver_lost_and_drop_link_reconnects():
     clock = SimClock(1.0)
-    sim = InkjetSim(clock, ConstantVelocityEncoder(0.0))
+    sim = InkjetSim(clock, ConstantVelocityEncoder(0.0), version=(1, 1))   # 1.1: 50 ms STATUS while idle
     port = await sim.serve_tcp("127.0.0.1", 0)
     link = InkjetLink(f"socket://127.0.0.1:{port}", driver_timeout_s=0.3)
     events = []

@@ -136,7 +136,7 @@ async def test_sim_process_with_inkjet(procs):
     assert ready["inkjet_url"].startswith("socket://127.0.0.1:")
     st = await control(ready["control_port"], {"op": "status"})
     assert st["ok"] and st["inkjet"] is not None and st["drive"]["state"] == "switch on disabled"
-    assert st["inkjet"]["version"] == "1.1" and st["inkjet"]["record"]["job_id"] is None
+    assert st["inkjet"]["version"] == "1.2" and st["inkjet"]["record"]["job_id"] is None
     ans = await control(ready["control_port"], {"op": "inject", "target": "inkjet", "fault": "nonsense"})
     assert ans["ok"] is False and "nonsense" in ans["error"]
     assert (await control(ready["control_port"], {"op": "clear"}))["ok"]

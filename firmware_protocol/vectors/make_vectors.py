@@ -110,6 +110,9 @@ def messages() -> dict:
         ("tile_end", tmsgs[-1], 14, 0, None),
         ("tile_status", P.TileStatus(tile_id=tid, period=3, nozzles=8, bits_per_pixel=2, tile_state=2, received=12,
                                      total_bytes=12, capacity=32 << 20), 0, 15, None),
+        ("hello_v1_2", P.Hello(version_major=1, version_minor=2, max_payload=16384, nonce=NONCE), 0, 0,
+         "a 1.2 host: the same 8 bytes, minor 2 asks a 1.2 driver for the idle STATUS period (PROTOCOL.md 3; "
+         "idle_status.json)"),
         ("lines_codec2", c2_block, 15, 0,
          "codec 2, 40 nozzles: lines 100..106 = 2:6 (LITERAL), 2:6 (REPEAT), 3:7 (DELTA), none (ZERO), 0:3+5:8 "
          "(LITERAL), 0:3+6:8 (DELTA), 0:1+30:40 (DELTA with escape); the levels it fires on a 40-nozzle tile: "
@@ -379,7 +382,7 @@ def driver_errors() -> dict:
         ("reserved_nonzero", [P.encode(P.Configure(**cfg, reserved=1), seq=0)], E.BAD_MESSAGE, 0x02, 0,
          "4 reserved fields"),
         ("short_payload", [raw_frame(0x04, 1, 0, 0, b"\x01\x00")], E.BAD_MESSAGE, 0x04, 0, "2 bad message"),
-        ("hello_tiny_max_payload", [P.encode(P.Hello(max_payload=32, nonce=1))], E.BAD_MESSAGE, 0x01, 0,
+        ("hello_tiny_max_payload", [P.encode(P.Hello(version_minor=1, max_payload=32, nonce=1))], E.BAD_MESSAGE, 0x01, 0,
          "4 HELLO max_payload"),
         ("version", [P.encode(P.Hello(version_major=2, version_minor=0, nonce=2))], E.VERSION, 0x01, 0, "5 HELLO"),
         ("config_nozzles_zero", [P.encode(P.Configure(**{**cfg, "nozzles": 0}), seq=0)], E.BAD_CONFIG, 0x02, 0,
@@ -432,8 +435,31 @@ def driver_errors() -> dict:
             "cases": out}
 
 
+# ------------------------------------------------------------------------------------------ idle_status.json
+def idle_status() -> dict:
+    """Protocol 1.2: the periodic STATUS a driver sends, by its version, the last HELLO's version and its state
+    (PROTOCOL.md 3, Idle STATUS period); and the host's periods to match."""
+    fast, slow = 50, int(P.IDLE_STATUS_S * 1000)
+    idle = {int(s) for s in P.IDLE_STATUS_STATES}
+    cases = []
+    for drv in ((1, 1), (1, 2)):
+        for hello in ((1, 1), (1, 2)):
+            for st in sorted(P.State.NAMES):
+                slow_ok = drv >= (1, 2) and hello >= (1, 2) and st in idle
+                cases.append({"driver": f"{drv[0]}.{drv[1]}", "hello": f"{hello[0]}.{hello[1]}",
+                              "state": P.State.NAMES[st], "status_period_ms": slow if slow_ok else fast})
+    return {"doc": "protocol 1.2 idle STATUS period: the period of the driver's periodic STATUS (it still sends "
+                   "one at once after each poll that took sequenced frames, after HELLO and ABORT, on a NAK and on "
+                   "every state change); power-up = no HELLO yet = 50 ms; the host's heartbeat period and "
+                   "driver-lost timeout while the driver reports such a state and nothing is unacked",
+            "idle_states": [P.State.NAMES[s] for s in sorted(idle)],
+            "host": {"heartbeat_ms": 100, "driver_lost_ms": 1000, "idle_heartbeat_ms": slow,
+                     "idle_driver_lost_ms": int(P.IDLE_LOST_S * 1000)},
+            "cases": cases}
+
+
 FILES = {"messages.json": messages, "lines.json": lines, "codec2.json": codec2, "bad_blocks.json": bad_blocks,
-         "bad_frames.json": bad_frames, "driver_errors.json": driver_errors}
+         "bad_frames.json": bad_frames, "driver_errors.json": driver_errors, "idle_status.json": idle_status}
 
 
 def render() -> dict[str, str]:

@@ -76,6 +76,8 @@ CHECKS = [
     CheckDef("hello", "§4 HELLO_REPLY", "HELLO: nonce echo, version 1.x, limits, next_seq kept, TILE_STATUS", "c_hello"),
     CheckDef("version", "§9 Versions", "HELLO 1.0 gets no TILE_STATUS; HELLO 2.0 gets ERROR VERSION", "c_version"),
     CheckDef("status", "§3 Ack", "STATUS every 50 ms with ack = expected", "c_status"),
+    CheckDef("idle_status", "§3 Idle STATUS period (1.2)", "HELLO 1.2: STATUS every 500 ms with no job, 50 ms with "
+             "one; HELLO 1.1: 50 ms", "c_idle_status"),
     CheckDef("configure", "§5 CONFIGURE", "CONFIGURE sets job, lines, credits, state ACTIVE", "c_configure"),
     CheckDef("bad_config", "§5 CONFIGURE invalid", "invalid CONFIGUREs get ERROR BAD_CONFIG, the job stays",
              "c_bad_config"),
@@ -218,7 +220,7 @@ class DriverSuite:
         ensure(len(bl) == 1, "test block did not fit one frame")
         return bl[0]
 
-    async def hello(self, major=P.VERSION[0], minor=P.VERSION[1], max_payload=P.MAX_PAYLOAD):
+    async def hello(self, major=P.VERSION[0], minor=1, max_payload=P.MAX_PAYLOAD):
         nonce = random.getrandbits(32)
         m = self.link.mark()
         self.link.send(P.Hello(version_major=major, version_minor=minor, max_payload=max_payload, nonce=nonce))
@@ -415,6 +417,35 @@ class DriverSuite:
         bad = [s.ack for s in sts if s.ack != self.seq]
         ensure(not bad, f"STATUS ack {bad[0] if bad else ''} while the driver expects {self.seq}")
         return f"{len(sts)} STATUS in {dt:.2f} s (median gap {gap * 1000:.0f} ms), ack = {self.seq}"
+
+    async def _status_gaps(self, seconds: float) -> tuple[int, float]:
+        m = self.link.mark()
+        await asyncio.sleep(seconds)
+        t = [a for a, x in self.link.inbox[m:] if isinstance(x, P.Status)]
+        return len(t), (float(np.median(np.diff(t))) if len(t) >= 2 else float("inf"))
+
+    async def c_idle_status(self):
+        if (self.info.version_major, self.info.version_minor) < (1, 2):
+            raise CheckSkipped(f"a {self.info.version_major}.{self.info.version_minor} board (the idle period is 1.2)")
+        slow, lo, hi = P.IDLE_STATUS_S, 0.6 * P.IDLE_STATUS_S, 1.5 * P.IDLE_STATUS_S
+        rep, _, _ = await self.hello(minor=2)
+        ensure(rep is not None, "no HELLO_REPLY to a 1.2 HELLO")
+        await self.abort_all()
+        await asyncio.sleep(0.2)                 # the answers to HELLO and ABORT are not periodic
+        n, gap = await self._status_gaps(4 * slow)
+        ensure(lo <= gap <= hi, f"HELLO 1.2, no job: STATUS every {gap * 1000:.0f} ms ({n} in {4 * slow:g} s), "
+                                f"expected {slow * 1000:.0f} ms (section 3, Idle STATUS period)")
+        await self.configure(0, 999)
+        n2, gap2 = await self._status_gaps(0.6)
+        ensure(gap2 <= 0.1, f"HELLO 1.2, a job ACTIVE: STATUS every {gap2 * 1000:.0f} ms, expected 50 ms")
+        await self.abort_all()
+        rep, _, _ = await self.hello(minor=1)
+        await asyncio.sleep(0.1)
+        n3, gap3 = await self._status_gaps(0.6)
+        ensure(gap3 <= 0.1, f"HELLO 1.1 after 1.2, no job: STATUS every {gap3 * 1000:.0f} ms, expected 50 ms "
+                            f"(each HELLO asks anew)")
+        return (f"idle {gap * 1000:.0f} ms after HELLO 1.2, {gap2 * 1000:.0f} ms with a job, "
+                f"{gap3 * 1000:.0f} ms idle after HELLO 1.1")
 
     async def c_configure(self):
         job = self.next_job()

@@ -783,6 +783,21 @@ class InkjetLink(ReopenMixin):
         finally:
             self._status_waiters.remove(w)
 
+    def _idle_slow(self) -> bool:
+        """Protocol 1.2 idle STATUS period (PROTOCOL.md 3): the driver said 1.2 (our HELLO asked for it), its last
+        report holds no job that can fire or resume, and nothing of ours is unacked or waiting. Then it reports
+        every ``IDLE_STATUS_S``, we heartbeat as often and call it lost after ``IDLE_LOST_S``."""
+        st, info = self._status, self.info
+        return (st is not None and info is not None and st.state in P.IDLE_STATUS_STATES
+                and (info.get("version_major"), info.get("version_minor", 0)) >= (1, 2)
+                and not self._unacked and not self._pending)
+
+    def _periods(self) -> tuple[float, float]:
+        """(heartbeat period, driver-lost timeout) now: the spec's 100 ms / 1 s, or the 1.2 idle ones."""
+        if self._idle_slow():
+            return max(self.heartbeat_s, P.IDLE_STATUS_S), max(self.driver_timeout_s, P.IDLE_LOST_S)
+        return self.heartbeat_s, self.driver_timeout_s
+
     def _tick_delay(self, now: float) -> float:
         """How long the ticker may sleep: TICK_S while frames are unacked or waiting (RTO, tail-loss probe,
         credit) or the driver holds a running or stopped job; otherwise until the next heartbeat or the
@@ -790,10 +805,11 @@ class InkjetLink(ReopenMixin):
         st = self._status
         if self._unacked or self._pending or (st is not None and st.state in (P.State.ACTIVE, P.State.STOPPED)):
             return self.TICK_S
-        due = self._last_tx + self.heartbeat_s
+        hb, lost = self._periods()
+        due = self._last_tx + hb
         if self._connected:
-            due = min(due, self._last_rx + self.driver_timeout_s)
-        return min(self.heartbeat_s, max(self.TICK_S, due - now + 0.001))
+            due = min(due, self._last_rx + lost)
+        return min(hb, max(self.TICK_S, due - now + 0.001))
 
     async def _tick_sleep(self, delay: float) -> float:
         """Sleep ``delay`` s (cut short by :meth:`_wake_ticker`); returns when the tick was due."""
@@ -827,7 +843,8 @@ class InkjetLink(ReopenMixin):
             self._stats["ticks"] += 1
             if late:
                 self._stats["late_ticks"] += 1
-            if now - self._last_tx >= (self.PROBE_S if self._unacked else self.heartbeat_s):
+            hb, lost = self._periods()
+            if now - self._last_tx >= (self.PROBE_S if self._unacked else hb):
                 # header ack = our next sequence number: a driver that has not seen every frame before it
                 # NAKs. With frames unacked it goes out PROBE_S after the last one (tail-loss probe: the last
                 # frame of a burst lost is found in ~PROBE_S + RTT, not after an RTO)
@@ -840,7 +857,7 @@ class InkjetLink(ReopenMixin):
                         self._last_status_t > self._timer_t0 + self._wire_s(oldest):
                     self.rto = min(self.rto_max_s, self.rto * 2)
                     self._retransmit("rto")
-            if self._connected and now - self._last_rx > self.driver_timeout_s:
+            if self._connected and now - self._last_rx > lost:
                 self._connected = False
                 msg = (f"inkjet driver at {self.url} lost: no frame for {now - self._last_rx:.1f} s: stop the "
                        f"machine; check its power and cable")

@@ -16,7 +16,8 @@ OVERHEAD = HEADER_LEN + TRAILER_LEN
 MAX_PAYLOAD = 16384            # hard limit of the spec; a driver may announce less in HelloReply
 DEFAULT_PAYLOAD = 4096         # default payload budget of a line block
 FLAG_SEQUENCED = 0x01
-VERSION = (1, 1)               # 1.1: tile upload + codec 2 (TILE); a 1.0 peer keeps working with codec 1
+VERSION = (1, 2)               # 1.1: tile upload + codec 2 (TILE); a 1.0 peer keeps working with codec 1
+                               # 1.2: the idle STATUS period (PROTOCOL.md 3): no byte layout changes
 NO_LINE = -(2 ** 31)           # "no line" in i32 line fields
 CODEC_DRLE = 1                 # codec 1: packed drop levels, delta/literal skip-copy runs (every 1.x driver)
 CODEC_TILE = 2                 # codec 2 (protocol 1.1): coverage runs; levels = driver's tile row (A mod P)
@@ -43,6 +44,14 @@ class State:
     HOST_LOST = 5   # no frame from the host for host_timeout: fires nothing until CONFIGURE
     ABORTED = 6     # ABORT received: buffer flushed, fires nothing until CONFIGURE
     NAMES = {0: "IDLE", 1: "ACTIVE", 2: "STOPPED", 3: "DONE", 4: "UNDERRUN", 5: "HOST_LOST", 6: "ABORTED"}
+
+
+# (1.2, PROTOCOL.md 3 "Idle STATUS period") a driver whose last HELLO said 1.2 or later sends its periodic STATUS
+# every IDLE_STATUS_S instead of 50 ms while its state is one of IDLE_STATUS_STATES (no job that can fire or resume);
+# the host then heartbeats at the same period and calls the driver lost after IDLE_LOST_S without a frame
+IDLE_STATUS_S = 0.5
+IDLE_STATUS_STATES = (State.IDLE, State.DONE, State.ABORTED)
+IDLE_LOST_S = 2.0
 
 
 class Fault:

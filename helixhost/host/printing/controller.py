@@ -84,7 +84,7 @@ class PrintController:
     MONITOR_PERIOD_S = 0.05
     JOURNAL_PERIOD_S = 0.1
     DRIVER_QUIET_S = 0.5
-    IDLE_POLL_HZ = 5.0                   # drive polls per second while no job is in hand
+    IDLE_POLL_HZ = 2.0                   # drive polls per second while no job is in hand (1 s watchdog: 2 feeds)
 
     def __init__(self, settings, store, machine, *, record_dir=None, worker_delay_s: float = 0.0,
                  mp_context: str = "spawn"):
