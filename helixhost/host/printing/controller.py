@@ -197,6 +197,9 @@ class PrintController:
     async def start(self) -> None:
         """Connect to the driver and the drive; recover a print the daemon left behind."""
         self._lag.start()
+        from .idleguard import IdleGuard          # the arm must not turn while idle (slow idle poll, issue 12)
+        self.idleguard = IdleGuard(self)
+        self.idleguard.start()
         self._wake = asyncio.Event()
         # not there yet (the PC booted first) or lost while idle: the keeper retries with backoff by itself
         self.keeper = ConnectionKeeper(self, self._after_connect)
@@ -234,6 +237,8 @@ class PrintController:
     async def close(self) -> None:
         """Stop what runs (a print in progress is paused where possible) and disconnect."""
         self.tiles.cancel_preload()
+        if getattr(self, "idleguard", None) is not None:
+            await self.idleguard.stop()
         if getattr(self, "keeper", None) is not None:
             await self.keeper.stop()
         await self.healer.stop()
