@@ -54,15 +54,26 @@ async def test_an_arm_turning_while_idle_is_stopped_within_the_bound(procs, tmp_
     try:
         assert pc.state == "idle", pc.message
         assert pc.drive.poll_hz == min(pc.cfg.poll_hz, PrintController.IDLE_POLL_HZ) == 2.0
-        # idle: the controller's poll is slow (3 registers per sample on this map: <= ~2.5 samples a second)
-        p0, t0 = pc.drive.polls, time.monotonic()
-        await asyncio.sleep(2.0)
-        rate = (pc.drive.polls - p0) / (time.monotonic() - t0)
-        assert 1.0 <= rate <= 2.6, rate
-        # someone else on the bus enables the drive and turns the arm at 1 turn/s
+
+        async def rate(seconds=3.0):
+            p0, t0 = pc.drive.polls, time.monotonic()
+            await asyncio.sleep(seconds)
+            return (pc.drive.polls - p0) / (time.monotonic() - t0)
+        # idle, the drive not enabled (no comm watchdog, it cannot turn): 1 sample a second
+        assert cia402_state(await raw.read("statusword")) != OPERATION_ENABLED
+        r = await rate()
+        assert 0.6 <= r <= 1.4, r
+        # someone else on the bus enables the drive: 2 samples a second, which feed its 1 s comm watchdog
+        # (this client stays quiet now: were the watchdog not fed, the drive would fault)
         for cw in (0x06, 0x07, 0x0F):
             await raw.write("controlword", cw, raw=True)
         assert cia402_state(await raw.read("statusword")) == OPERATION_ENABLED
+        await asyncio.sleep(1.2)
+        r = await rate()
+        assert 1.4 <= r <= 2.6, r
+        st = await raw.read("statusword")
+        assert cia402_state(st) == OPERATION_ENABLED, f"the drive left operation enabled: {cia402_state(st)}"
+        # ... and turns the arm at 1 turn/s
         await raw.write("target_velocity", 1.0)
         t_turn = None
         t_end = time.monotonic() + 5
@@ -73,7 +84,7 @@ async def test_an_arm_turning_while_idle_is_stopped_within_the_bound(procs, tmp_
             await asyncio.sleep(0.02)
         assert t_turn is not None, "the simulated drive never turned"
         # stopped: the guard's bound (idle sample + its period) plus the quick stop's ramp and slack for load
-        bound = 1.0 / PrintController.IDLE_POLL_HZ + IdleGuard.PERIOD_S + 1.0 / 20.0 + 1.5
+        bound = 1.0 / PrintController.IDLE_POLL_HZ + IdleGuard.PERIOD_S + 1.0 / 20.0 + 1.5   # 2.55 s
         t_stop = None
         while time.monotonic() < t_turn + bound + 3.0:
             if abs(await raw.velocity()) <= 0.01:

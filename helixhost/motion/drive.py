@@ -128,6 +128,9 @@ class DriveClient:
             raise DriveError(f"poll_hz must be 0 (as fast as possible) or 0.1..10000, got {poll_hz!r}")
         self.device_id = device_id
         self.poll_hz = float(poll_hz)
+        # polls per second while the drive is neither operation-enabled nor turning (None: poll_hz always); the
+        # controller sets it while idle: the comm watchdog is live only while enabled, a disabled drive cannot turn
+        self.disabled_poll_hz: float | None = None
         self.timeout_s = float(timeout_s)
         self.max_failed_polls = int(max_failed_polls)
         period = 1.0 / poll_hz if poll_hz else 0.0
@@ -245,6 +248,10 @@ class DriveClient:
     def _poll_period(self) -> float:
         """Seconds between polls: ``poll_hz`` (re-read each poll), no faster than the line allows on rtu."""
         hz = self.poll_hz
+        st, slow = self.state, self.disabled_poll_hz
+        if slow and hz and st is not None and st.connected and st.state != OPERATION_ENABLED \
+                and abs(st.velocity_rps) <= self.map.standstill_rps:
+            hz = min(hz, slow)
         if self._poll_cap is not None and (not hz or hz > self._poll_cap):
             hz = self._poll_cap
         return 1.0 / hz if hz else 0.0
@@ -443,7 +450,6 @@ class DriveClient:
         period = 1.0 / self.poll_hz if self.poll_hz else 0.0
         nxt = loop.time()
         while not self._closing:
-            period = self._poll_period()     # poll_hz may change (slower while idle); the line's cap on rtu
             if self.connected:
                 try:
                     await self._poll_once()
@@ -451,14 +457,36 @@ class DriveClient:
                     self._poll_failed(str(e))
                 except DriveCommError as e:
                     self._poll_failed(str(e))
+            period = self._poll_period()     # poll_hz may change (slower while idle); the line's cap on rtu
             if period:
                 nxt += period
                 now = loop.time()
                 if nxt < now:
                     nxt = now
-                await asyncio.sleep(nxt - now)
+                if await self._poll_sleep(nxt - now):
+                    nxt = loop.time()        # woken: a faster poll starts now, not after the idle period
             else:
                 await asyncio.sleep(0)
+
+    _poll_waiter: asyncio.Future | None = None
+
+    async def _poll_sleep(self, delay: float) -> bool:
+        """Sleep until the next poll (as ``asyncio.sleep``); True when :meth:`wake_poll` cut it short."""
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        h = loop.call_later(delay, lambda: fut.done() or fut.set_result(False))
+        self._poll_waiter = fut
+        try:
+            return await fut
+        finally:
+            h.cancel()
+            self._poll_waiter = None
+
+    def wake_poll(self) -> None:
+        """Poll now (``poll_hz`` was raised: a job starts while the idle poll sleeps up to a second)."""
+        w = self._poll_waiter
+        if w is not None and not w.done():
+            w.set_result(True)
 
     def _poll_failed(self, why: str) -> None:
         self.failed_polls += 1

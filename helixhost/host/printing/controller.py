@@ -85,6 +85,7 @@ class PrintController:
     JOURNAL_PERIOD_S = 0.1
     DRIVER_QUIET_S = 0.5
     IDLE_POLL_HZ = 2.0                   # drive polls per second while no job is in hand (1 s watchdog: 2 feeds)
+    IDLE_DISABLED_POLL_HZ = 1.0          # ... and while the drive is not enabled (no watchdog, cannot turn)
 
     def __init__(self, settings, store, machine, *, record_dir=None, worker_delay_s: float = 0.0,
                  mp_context: str = "spawn"):
@@ -160,6 +161,9 @@ class PrintController:
         self._lag.active = state not in ("disconnected", "idle", "error", "estop")    # fast probe only with a job
         if self.drive is not None:       # idle: a slow drive poll, well inside its 1 s comm watchdog
             self.drive.poll_hz = self.cfg.poll_hz if self._lag.active else min(self.cfg.poll_hz, self.IDLE_POLL_HZ)
+            self.drive.disabled_poll_hz = None if self._lag.active else self.IDLE_DISABLED_POLL_HZ
+            if self._lag.active and hasattr(self.drive, "wake_poll"):
+                self.drive.wake_poll()
         self.message = message
         (log.warning if state in ("error", "estop") else log.info)("printer %s%s", state,
                                                                    f": {message}" if message else "")
