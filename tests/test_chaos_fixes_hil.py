@@ -76,6 +76,9 @@ async def test_short_modbus_drop_while_printing_pauses_stops_the_arm_and_resumes
 async def test_a_drive_turning_with_no_print_is_stopped_when_the_host_reconnects(procs, tmp_path, mini):
     async with Rig(procs, tmp_path, mini, time_scale=3.0) as r:
         assert r.pc.state == "idle"
+        # the idle guard would stop the arm within ~1 s (tests/test_idle_guard_hil.py); this test is about the
+        # keeper's stop on connect, the other line of defence, so the guard is off here
+        await r.pc.idleguard.stop()
         # someone else (a service tool on the same Modbus TCP server) leaves the arm turning; the host's own poll
         # keeps the drive's comm watchdog fed, so the drive does not stop by itself
         other = DriveClient(f"tcp://127.0.0.1:{r.sim.modbus_port}", poll_hz=20, auto_reconnect=False)

@@ -40,8 +40,8 @@ EXPECT = {
 
 
 def sim_cmd(*args):
-    exe = shutil.which("helixhost-sim")
-    return ([exe] if exe else [sys.executable, "-m", "helixsim"]) + list(args)
+    # this interpreter's own sim: a helixhost-sim found on PATH may be another install (a pyenv shim)
+    return [sys.executable, "-m", "helixsim"] + list(args)
 
 
 def start_sim(procs, *args, inkjet=("--inkjet-port", "0")):

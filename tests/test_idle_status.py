@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import shutil
 import statistics
 import subprocess
 import sys
@@ -30,8 +29,8 @@ VEC = json.loads((Path(__file__).resolve().parents[1] / "firmware_protocol" / "v
 
 
 def start_sim(procs, *args):
-    exe = shutil.which("helixhost-sim")
-    cmd = ([exe] if exe else [sys.executable, "-m", "helixsim"]) + ["--modbus-port", "0", "--inkjet-port", "0",
+    # this interpreter's own sim: a helixhost-sim found on PATH may be another install (a pyenv shim)
+    cmd = [sys.executable, "-m", "helixsim"] + ["--modbus-port", "0", "--inkjet-port", "0",
                                                                      "--control-port", "0", *args]
     p = procs.start(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     line = p.stdout.readline()
