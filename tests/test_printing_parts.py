@@ -141,8 +141,9 @@ def test_sync_checker_stops_after_three_misses_in_a_row():
     assert sc.check(seg, st, bad, 5.0, 3600.0, 10 ** 6) is None
     assert sc.check(seg, st, drive_line, 5.0, 3600.0, 10 ** 6) is None        # back in sync: strikes reset
     for i in range(STRIKES - 1):
+        st = SimpleNamespace(turns=10.0, t_host=4.99 - 0.01 * i)      # strikes count new samples only
         assert sc.check(seg, st, bad, 5.0, 3600.0, 10 ** 6) is None
-    why = sc.check(seg, st, bad, 5.0, 3600.0, 10 ** 6)
+    why = sc.check(seg, SimpleNamespace(turns=10.0, t_host=4.9), bad, 5.0, 3600.0, 10 ** 6)
     assert why is not None and "out of sync" in why and str(bad) in why and "2000 lines" in why
 
 

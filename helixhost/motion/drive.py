@@ -49,7 +49,10 @@ log = logging.getLogger("helixhost.motion")   # the logger keeps its name: opera
 
 @dataclass(frozen=True)
 class DriveState:
-    """One poll sample. ``t_host`` is ``time.monotonic()`` when the answer arrived."""
+    """One poll sample. ``t_host`` is ``time.monotonic()`` when the answer arrived (decoded); ``t_sent``
+    when the request was about to go out (before the first block's request; 0.0: unknown). The drive
+    sampled its position between the two, so ``now - t_sent`` bounds the reading's age from above and
+    ``now - t_host`` from below (a busy event loop or a multi-block read puts them apart)."""
     turns: float
     velocity_rps: float
     statusword: int
@@ -58,6 +61,7 @@ class DriveState:
     t_host: float
     position_counts: int = 0
     connected: bool = True
+    t_sent: float = 0.0
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -381,6 +385,7 @@ class DriveClient:
     async def read_status(self) -> DriveState:
         """One read of the status block (statusword, position, velocity) -> DriveState."""
         vals: dict[str, int] = {}
+        t_sent = time.monotonic()        # the position is sampled no earlier than this
         for table, addr, count, regs in self._status_blocks:
             words = await self._raw_read(table, addr, count, regs, retries=0)
             for r in regs:
@@ -391,7 +396,7 @@ class DriveClient:
         return DriveState(turns=vals["position_actual"] * self.map.position_factor,
                           velocity_rps=vals["velocity_actual"] * self.map.velocity_factor,
                           statusword=sw, state=cia402_state(sw), fault=bool(sw & SW_FAULT), t_host=t,
-                          position_counts=vals["position_actual"], connected=True)
+                          position_counts=vals["position_actual"], connected=True, t_sent=t_sent)
 
     async def _poll_once(self) -> DriveState:
         st = await self.read_status()

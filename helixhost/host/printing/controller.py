@@ -887,9 +887,10 @@ class PrintController:
             # event pauses the job; chaos watchdog_trip@ramp failed it "out of sync" on a stale sample)
             drive_fresh = st is not None and st.connected and now - st.t_host < max(0.3, 5.0 / max(drive.poll_hz, 1))
             if st is not None and seg.ramped and status_age < 0.15 and drive_fresh:
-                why = self.sync.check(seg, st, last, now, self.rate.value, info.last_line)
-                if why is not None:
-                    raise _Stop(why)
+                why = self.sync.check(seg, st, last, now, self.rate.value, info.last_line,
+                                      status_age if ls.get("uptime_ms") is not None else None)
+                if why is not None:          # the arm stops; the job pauses for the operator (finding B)
+                    raise _Stop(why, state="paused", cause="sync")
             # pause request
             if self._pause_req is not None and seg.stop_line is None:
                 await self._begin_pause(seg, st, last)
