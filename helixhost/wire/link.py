@@ -97,6 +97,7 @@ class InkjetLink(ReopenMixin):
     TICK_LATE_S = 0.05      # the 10 ms ticker ran this much later than due: the host itself was starved
     TICK_S = 0.01           # ticker period while frames are in flight or a job runs (slower when idle)
     READ_TIMEOUT_S = 0.1    # the reader thread's port timeout (a read returns as soon as a byte arrives)
+    STALE_ABORT_S = 10.0    # a desync this soon after an ABORT sends a fresh one (the old may poison the new boot)
     PROBE_S = 0.02          # heartbeat this soon after the last frame while frames are unacked (tail-loss probe)
 
     def __init__(self, url: str, baudrate: int = 3_000_000, *, open_timeout_s: float = 3.0,
@@ -133,6 +134,8 @@ class InkjetLink(ReopenMixin):
         self._tile: P.TileStatus | None = None
         self._tile_waiters: list = []
         self._seq = 0
+        self._seq_reset = False          # a desync moved _seq to the driver's (it restarted): serialreopen
+        self._abort_t = float("-inf")    # when we last sent an ABORT (a desync soon after re-sends it)
         self._unacked: collections.OrderedDict[int, _Tx] = collections.OrderedDict()
         self._pending: collections.deque[_Tx] = collections.deque()
         self._hello_waiter = None
@@ -313,9 +316,12 @@ class InkjetLink(ReopenMixin):
                 if f is not None and not f.done():
                     f.set_exception(exc)
                     f.exception()
-        msg = P.Abort(job_id=int(job_id) & 0xFFFFFFFF, through_seq=self._seq)
         t_end = time.monotonic() + timeout_s
         while True:
+            # through_seq afresh each time: a driver that rebooted meanwhile (a desync moved our seq to its
+            # 0) would otherwise take the old boot's number and discard our next frames unrun (finding A)
+            msg = P.Abort(job_id=int(job_id) & 0xFFFFFFFF, through_seq=self._seq)
+            self._abort_t = time.monotonic()
             self._send_raw(P.encode(msg))
             try:
                 st = await self._wait_status(lambda s: s.state in (P.State.ABORTED, P.State.IDLE), 0.2)
@@ -543,6 +549,7 @@ class InkjetLink(ReopenMixin):
                                f"this host speaks {P.VERSION[0]}.{P.VERSION[1]}: update the driver firmware or the host")
         self.max_payload = min(self.max_payload, rep.max_payload)
         self._seq = rep.next_seq
+        self._seq_reset = False
         self.info = {f: getattr(rep, f) for f in rep.FIELDS if f != "reserved"}
         self.info["codecs"] = sorted(P.codecs_of(rep.codec_mask)) if rep.version_minor >= 1 else [P.CODEC_DRLE]
         self.info["firmware"] = rep.firmware
@@ -704,6 +711,12 @@ class InkjetLink(ReopenMixin):
                     tx.acked_fut.set_exception(exc)
             self._unacked.clear()
             self._seq = ack
+            self._seq_reset = True           # a later re-HELLO must not call this driver "the same"
+            if now - self._abort_t < self.STALE_ABORT_S:
+                # an ABORT we sent lately may have reached the rebooted driver after its reset, carrying the
+                # old boot's through_seq: it would ack and discard our next frames unrun (the recovery's
+                # tile upload never confirmed, finding A). A fresh one, through our new seq, cancels that.
+                self._send_raw(P.encode(P.Abort(job_id=0, through_seq=self._seq)))
             self._status = s
             self._pump()
             return

@@ -135,9 +135,13 @@ class ReopenMixin:
         if rep is None:
             same, what = None, f"no HELLO_REPLY within {self.REHELLO_TIMEOUT_S:g} s"
         else:
-            same = (rep.next_seq - lo) % (1 << 16) <= (self._seq - lo) % (1 << 16)
+            # a desync before this HELLO already moved our seq to the rebooted driver's 0, so its next_seq 0
+            # falls in our window: restarted all the same (it said so first; finding A's "state kept")
+            same = (rep.next_seq - lo) % (1 << 16) <= (self._seq - lo) % (1 << 16) and \
+                not getattr(self, "_seq_reset", False)
             what = (f"the driver answers HELLO ({rep.firmware or 'firmware ?'}, next seq {rep.next_seq}"
                     f"{', its state kept: the stream goes on' if same else ', outside our window: it restarted'})")
+            self._seq_reset = False          # reported once; from here the stream is this boot's
         msg = f"inkjet port {self._device_name()} reopened: {what}"
         (log.info if same else log.warning)(msg)
         self._emit({"type": "reconnected", "message": msg, "same_driver": same,
