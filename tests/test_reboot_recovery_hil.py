@@ -51,7 +51,12 @@ def _printer(api: Api) -> dict:
 
 
 @pytest.mark.slow
-def test_driver_reboot_while_the_restarted_daemon_recovers_fires_every_line_once(procs, tmp_path, request):
+@pytest.mark.parametrize("moment", ["idle", "tile"])
+def test_driver_reboot_while_the_restarted_daemon_recovers_fires_every_line_once(procs, tmp_path, request, moment):
+    """``idle``: the reboot strikes as soon as the new daemon is up, before its recovery stops the machine
+    (its ABORT then reached the rebooted driver); ``tile``: that, and a second reboot while the recovery
+    uploads the drop tile again (its first segment pauses before streaming: the job must stay paused, not
+    ``interrupted`` beside a live print task, and a resume finishes it)."""
     mini = Machine.load("helix-mini")
     L = mini.lines_per_rev
     rec = tmp_path / "rec"
@@ -86,9 +91,10 @@ def test_driver_reboot_while_the_restarted_daemon_recovers_fires_every_line_once
     t_end = time.monotonic() + 60
     while True:
         try:
-            ps = _printer(api).get("state")
+            pr = _printer(api)
         except (AssertionError, OSError):
-            ps = None
+            pr = {}
+        ps = pr.get("state")
         if ps in ("idle", "starting"):
             break
         assert time.monotonic() < t_end, f"the restarted daemon never came up idle: {ps}"
@@ -97,6 +103,15 @@ def test_driver_reboot_while_the_restarted_daemon_recovers_fires_every_line_once
     res = sim.control(op="reboot")["result"]
     assert res["previous_boot_id"] == boot0, res
     struck_in = ps
+    boot_ids = [boot0, res["boot_id"]]
+    if moment == "tile":
+        t_end = time.monotonic() + 90
+        while not ((pr := _printer(api)).get("state") == "starting"
+                   and "uploading drop tile" in (pr.get("message") or "")):
+            assert time.monotonic() < t_end, f"the recovery never uploaded the tile again: {pr.get('message')}"
+            assert pr.get("state") != "printing", f"printing without a tile upload: {pr.get('message')}"
+            time.sleep(0.005)
+        boot_ids.append(sim.control(op="reboot")["result"]["boot_id"])
 
     # the operator: a paused job is resumed, an interrupted one started again; never `failed`
     answers, seen, acted = [], [], 0
@@ -128,7 +143,7 @@ def test_driver_reboot_while_the_restarted_daemon_recovers_fires_every_line_once
         store.close()
     st = assert_fired_exactly(sim, rep["first_line"], rep["last_line"], job_id=jid)
     boots = st["record"]["boots"]
-    assert [b["boot_id"] for b in boots] == [boot0, res["boot_id"]], boots
+    assert [b["boot_id"] for b in boots] == boot_ids, boots
     # the reboot struck before the restarted daemon fired anything: the first boot's part ends where the kill left it
     assert boots[0]["last_fired"] == killed_at, (boots, killed_at, struck_in)
     assert sum(b["firings"] for b in boots) == rep["last_line"] - rep["first_line"] + 1, boots

@@ -1048,6 +1048,12 @@ class PrintController:
             self._start_paused = job.get("state") == "paused" and last is not None
             await self._begin(dict(job), resume_from=None if last is None else last + 1)
         except PrintError as e:
+            if self.state == "paused" and self._task is not None and not self._task.done():
+                # the recovery's first segment paused before streaming (drivestop.not_started: a transient such
+                # as a driver reboot during its tile upload): the job waits paused with the reason and a resume
+                # continues it; not `interrupted` beside a live print task that no start could replace
+                log.warning("job %s: the recovery paused before printing: %s", job["id"], e)
+                return
             self.job_id = job["id"]
             self._job_state("interrupted", f"not resumed after the restart: {e}")
             await self.storeguard.settle(self.storeguard.REPORT_WAIT_S)
