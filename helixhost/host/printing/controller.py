@@ -546,7 +546,14 @@ class PrintController:
             new_job = resume_from is None
             paused_first = bool(self._start_paused)
             self._start_paused = False
-            while True:
+            # recovered after the driver had fired the last line (the daemon died in the last revolution):
+            # nothing is left to print, and a CONFIGURE from past the last line is refused: the job completes
+            finished = not new_job and not paused_first and start_line > self.info.last_line
+            if finished:
+                self._job_state("printing", f"recovered after the last line {start_line - 1}: nothing left to print")
+                if ready is not None and not ready.done():
+                    ready.set_result(None)
+            while not finished:
                 if paused_first:
                     # recovered a job the operator had paused: it stays paused until resume()
                     paused_first, new_job = False, False
