@@ -48,7 +48,7 @@ from . import recovery
 from .. import exclusion
 from .keeper import ConnectionKeeper
 from ...motion.errors import DriveError
-from ...wire.link import LinkError
+from ...wire.link import DriverLostError, LinkClosedError, LinkError, LinkTimeout
 from . import bounded, drivestop
 from .base import (ACTIVE_JOB_STATES, LoopLag, PrintConfig, PrintError, StopPrint as _Stop, as_dict as _as_dict,
                    block_range, read_settings, wire_job_id)
@@ -795,6 +795,13 @@ class PrintController:
                 st_ = self._stop_reason
                 return await self._interrupted(seg, st_ if st_ is not None and st_.state == "paused" else
                                                _Stop(f"drive: {e}", state="paused", cause="drive_link"))
+            if isinstance(e, (DriverLostError, LinkTimeout, LinkClosedError)):
+                # the inkjet link went away during the pre-fill or the ramp (the sender saw it before the link's
+                # event came): pause at the driver's last fired line, as that event does; the heal resumes it
+                sender.cancel()
+                st_ = self._stop_reason
+                return await self._interrupted(seg, st_ if st_ is not None and st_.state == "paused" else
+                                               _Stop(f"inkjet driver: {e}", state="paused", cause="driver_lost"))
             lf = self._read_last_fired()
             where = f"after line {lf}" if lf is not None and lf >= start_line else f"before line {start_line}"
             raise _Stop(f"printing stopped {where}: {type(e).__name__}: {e}") from e
