@@ -481,15 +481,24 @@ class RevolutionPipeline:
         """Start the workers (once per job) and learn the job's revolutions."""
         if self.record_dir:
             Path(self.record_dir, "sliced").mkdir(parents=True, exist_ok=True)
-        self._pool = self._new_pool()
         loop = asyncio.get_running_loop()
-        try:
-            self.info = await loop.run_in_executor(self._pool, _worker_info)
-        except concurrent.futures.process.BrokenProcessPool as e:
-            raise PipelineError(f"the slicing workers died while starting: {e}") from None
-        # warm the other workers (imports, slicer set-up) before the clock starts
-        await asyncio.gather(*(loop.run_in_executor(self._pool, _worker_cpu) for _ in range(self.workers)))
-        return self.info
+        for attempt in range(1, self.MAX_BROKEN_IN_ROW + 1):
+            old, self._pool = self._pool, self._new_pool()
+            if old is not None:
+                old.shutdown(wait=False, cancel_futures=True)
+            try:
+                self.info = await loop.run_in_executor(self._pool, _worker_info)
+                # warm the other workers (imports, slicer set-up) before the clock starts
+                await asyncio.gather(*(loop.run_in_executor(self._pool, _worker_cpu) for _ in range(self.workers)))
+                return self.info
+            except concurrent.futures.process.BrokenProcessPool as e:
+                # a worker killed while the pool starts (nothing is in flight yet): a fresh pool, as mid-job
+                self.pool_restarts += 1
+                log.warning("a slicing worker died while the workers started (%s): worker pool restarted "
+                            "(attempt %d of %d)", e, attempt, self.MAX_BROKEN_IN_ROW)
+                err = e
+        raise PipelineError(f"the slicing workers died {self.MAX_BROKEN_IN_ROW} times in a row while starting "
+                            f"({err}): check memory (dmesg: OOM killer) and start the job again")
 
     def seek(self, abs_line: int) -> None:
         """Stream from absolute line ``abs_line`` on: drops everything queued, refills from there."""
