@@ -110,7 +110,9 @@ def test_fixed_selection_every_line_exactly_once(tmp_path):
     assert len(kills) == 2 and kills[1]["seen"].startswith("recovery"), rows[0]["fired"]
     assert rows[1]["proxy"]["duplicated"] >= 1 and rows[1]["proxy"]["reordered"] >= 1, rows[1]["proxy"]
     assert rows[1]["fired"][0]["seen"] == "tile", rows[1]["fired"]
-    assert [f["seen"] for f in rows[2]["fired"]] == ["idle", "ramp"], rows[2]["fired"]
+    assert [f["seen"] for f in rows[2]["fired"]] == ["idle", "pause"], rows[2]["fired"]
+    # the pause moment: the harness paused and the resume after the clock step was taken (finding 7: it hung)
+    assert any(a["post"].endswith("/resume") and a["code"] == 200 for a in rows[2]["actions"]), rows[2]["actions"]
     assert [s["state"] for s in rows[3]["stops"]] == ["paused", "paused"], rows[3]["stops"]    # not failed
     # the serial unplug ran in pty mode (no proxy), and the simulator's own cable record says it was pulled
     # once and plugged back once

@@ -79,8 +79,10 @@ def wait_job(api: Api, jid, states, timeout=60.0, proc=None) -> dict:
 def sliced_revs(rec: Path, timeout: float = 20.0) -> list[int]:
     """The revolutions the host recorded as sliced, once no ``rev_N.tmp.png`` is being written any more (the
     record writer renames each file into place; a listing mid-write saw 'rev_00012.tmp' and failed)."""
-    wait_until(lambda: not list((rec / "sliced").glob("*.tmp.png")), timeout, f"{rec}/sliced: still writing")
-    return sorted(int(p.stem.split("_")[1]) for p in (rec / "sliced").glob("rev_*.png"))
+    def writing():      # a tmp file the killed daemon left behind stays for good: only fresh ones are writes
+        return [p for p in (rec / "sliced").glob("*.tmp.png") if time.time() - p.stat().st_mtime < 3.0]
+    wait_until(lambda: not writing(), timeout, f"{rec}/sliced: still writing")
+    return sorted(int(p.name[4:-4]) for p in (rec / "sliced").glob("rev_*.png") if p.name[4:-4].isdigit())
 
 
 def wait_machine_at_rest(sim, timeout: float = 30.0) -> dict:

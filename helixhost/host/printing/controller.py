@@ -510,6 +510,8 @@ class PrintController:
 
     async def _ensure_tile(self) -> int:
         """Make the driver hold this machine's drop tile (:class:`.tiles.TileManager`); returns its id."""
+        if self.link is None:          # dropped while the segment started (a resume: the job waits, .drivestop)
+            raise LinkClosedError(f"the inkjet driver at {self.cfg.inkjet_url} is not connected")
         tid, upload_s = await self.tiles.ensure(self.link, self.job_id)
         if upload_s is not None:
             self._totals["tile_upload_s"] = round(self._totals["tile_upload_s"] + upload_s, 3)
