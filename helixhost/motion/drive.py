@@ -493,6 +493,17 @@ class DriveClient:
         if w is not None and not w.done():
             w.set_result(True)
 
+    def silence_note(self, min_s: float = 0.3) -> str:
+        """'' while the drive answers; else what its silence looks like (for a pause whose own reason, e.g. an
+        underrun, may be the drive's doing: the host cannot see the arm while the drive says nothing)."""
+        silent = time.monotonic() - self._last_good
+        if self._consecutive_fail == 0 and silent < min_s:
+            return ""
+        rtu = (f"; RTU line: {self.failed_polls} failed polls, {self.rtu_retries} commands retried, "
+               f"{self.rtu_settles} settles since connect") if self.kind == "rtu" else ""
+        return (f"; the drive at {self.url} had not answered for {silent:.2f} s ({self._consecutive_fail} failed "
+                f"polls in a row{rtu}): check the drive's link")
+
     def _poll_failed(self, why: str) -> None:
         self.failed_polls += 1
         self._consecutive_fail += 1

@@ -1004,6 +1004,8 @@ class PrintController:
             log.warning("driver abort after %s failed: %s", stop, e)
         self._pause_req = self._pause_req or asyncio.get_running_loop().create_future()
         seg.pause_reason = str(stop)
+        if stop.cause == "underrun" and self.drive is not None:
+            seg.pause_reason += self.drive.silence_note()      # the host starved the driver of a silent drive
         seg.pause_cause = stop.cause
         return await self._finish_pause(seg)
 
