@@ -10,21 +10,10 @@ import signal
 import numpy as np
 import pytest
 
-from helixhost.geometry.builtin import propeller
-from helixhost.geometry.machine import Machine
+from test_pipeline import mini, model  # noqa: F401 (the module's fixtures)
 from helixhost.host.pipeline import PipelineBroken, RevolutionPipeline
 
 pytestmark = pytest.mark.timeout(180)
-
-
-@pytest.fixture(scope="module")
-def mini():
-    return Machine.load("helix-mini")
-
-
-@pytest.fixture(scope="module")
-def model(mini):
-    return propeller(mini)
 
 
 async def kill_workers(pipe, times: int, seen: set) -> None:

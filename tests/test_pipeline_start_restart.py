@@ -9,21 +9,10 @@ import signal
 
 import pytest
 
-from helixhost.geometry.builtin import propeller
-from helixhost.geometry.machine import Machine
+from test_pipeline import mini, model  # noqa: F401 (the module's fixtures)
 from helixhost.host.pipeline import PipelineError, RevolutionPipeline
 
 pytestmark = pytest.mark.timeout(180)
-
-
-@pytest.fixture(scope="module")
-def mini():
-    return Machine.load("helix-mini")
-
-
-@pytest.fixture(scope="module")
-def model(mini):
-    return propeller(mini)
 
 
 async def kill_starting_workers(pipe, pools: int, seen: set) -> int:
