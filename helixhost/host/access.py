@@ -371,7 +371,7 @@ class FailureLimiter:
 # the access layer of the API
 # ------------------------------------------------------------------------------------------------
 def _err(status: int, code: str, message: str, **extra):
-    from .api import ApiError
+    from .http.errors import ApiError
     return ApiError(status, code, message, extra or None)
 
 

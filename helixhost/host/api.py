@@ -36,6 +36,9 @@ from .. import __version__
 from .access import Access
 from ..config import ConfigError
 from .openapi import spec as openapi_spec
+from .http.errors import HTTP_CODES as _HTTP_CODES, ApiError, EngineUnavailable, error_response
+from .http.hub import Hub
+from .http.jsonutil import jsonable as _jsonable
 from . import store_calls
 from .store import (ACTIVE_STATES, Conflict, IllegalTransition, InvalidName, JobStore, NotFound, StoreError,
                     sanitize_filename)
@@ -55,28 +58,6 @@ PLACEHOLDER = """<!doctype html><html lang="en"><head><meta charset="utf-8"><tit
 # ------------------------------------------------------------------------------------------------
 # errors
 # ------------------------------------------------------------------------------------------------
-class ApiError(Exception):
-    def __init__(self, status: int, code: str, message: str, extra: dict | None = None):
-        super().__init__(message)
-        self.status, self.code, self.message, self.extra = status, code, message, extra or {}
-
-
-class EngineUnavailable(ApiError):
-    def __init__(self, message: str):
-        super().__init__(503, "engine_unavailable", message)
-
-
-def error_response(status: int, code: str, message: str, extra: dict | None = None) -> web.Response:
-    body = {"error": {"code": code, "message": message}}
-    body.update(extra or {})
-    return web.json_response(body, status=status)
-
-
-_HTTP_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found",
-               405: "method_not_allowed", 409: "conflict", 413: "payload_too_large", 422: "invalid_model",
-               503: "engine_unavailable"}
-
-
 def _store_error(e: StoreError) -> ApiError:
     if isinstance(e, store_calls.StoreBusy):       # locked / full / read-only: try again later (s12h)
         return ApiError(503, e.code, str(e))
@@ -94,46 +75,6 @@ def _store_error(e: StoreError) -> ApiError:
 # ------------------------------------------------------------------------------------------------
 # WebSocket fan-out
 # ------------------------------------------------------------------------------------------------
-class Hub:
-    """One outgoing queue per WebSocket client; ``publish(msg)`` to all (slow clients drop messages)."""
-
-    def __init__(self):
-        self.clients: set[asyncio.Queue] = set()
-
-    def add(self) -> asyncio.Queue:
-        q: asyncio.Queue = asyncio.Queue(500)
-        self.clients.add(q)
-        return q
-
-    def remove(self, q) -> None:
-        self.clients.discard(q)
-
-    def publish(self, msg: dict) -> None:
-        for q in list(self.clients):
-            try:
-                q.put_nowait(msg)
-            except asyncio.QueueFull:
-                pass
-
-
-def _jsonable(x: Any):
-    """Make controller output JSON-safe (numpy scalars, paths, tuples, NaN)."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float):
-        return x if x == x and x not in (float("inf"), float("-inf")) else None
-    if x is None or isinstance(x, (str, int, bool)):
-        return x
-    if hasattr(x, "item"):
-        try:
-            return _jsonable(x.item())
-        except Exception:
-            pass
-    return str(x)
-
-
 # ------------------------------------------------------------------------------------------------
 # the application
 # ------------------------------------------------------------------------------------------------
@@ -190,6 +131,23 @@ class Api:
         msg = {"type": "job", "event": event, "job": job}
         msg.update(extra)
         self.hub.publish(_jsonable(msg))
+
+    # -- the surface route components use (helixhost.host.http): public names for the helpers above --
+    def machine_profile(self):
+        """The daemon's machine profile (loaded on first use)."""
+        return self._machine()
+
+    async def call(self, fn, *a, **kw):
+        """A store call on a worker thread, errors mapped to ApiError (see ``_call``)."""
+        return await self._call(fn, *a, **kw)
+
+    def job_id(self, request) -> int:
+        """The ``{id}`` of the route as a job number, 404 if it is not one."""
+        return self._job_id(request)
+
+    async def json_body(self, request) -> dict:
+        """The request's JSON body (``{}`` if none), 400 if it is not JSON."""
+        return await self._json_body(request)
 
     async def _json_body(self, request) -> dict:
         if not request.can_read_body:

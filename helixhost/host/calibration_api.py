@@ -23,7 +23,7 @@ __all__ = ["add_routes", "openapi_paths"]
 
 
 def _kind(request) -> str:
-    from .api import ApiError
+    from .http.errors import ApiError
     k = request.match_info["kind"]
     if k not in KINDS:
         raise ApiError(404, "not_found", f"no calibration {k!r}; there are: {', '.join(KINDS)}")
@@ -34,7 +34,7 @@ def add_routes(router, api) -> None:
     """Register the calibration routes on the daemon's aiohttp router (``api``: helixhost.api.Api)."""
     from aiohttp import web
 
-    from .api import ApiError
+    from .http.errors import ApiError
     from ..config import ConfigError
 
     def make(kind: str, machine):

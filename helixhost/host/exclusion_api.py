@@ -8,7 +8,7 @@ import asyncio
 async def exclude_part(api, request):
     """200 ``{"job": ..., "exclusion": {"part", "label", "from_line", "message"}}``; 400 without a part,
     404 for no such job, 409 when the job is not the print in progress or the part is unknown/excluded."""
-    from .api import ApiError
+    from .http.errors import ApiError
     jid = api._job_id(request)
     body = await api._json_body(request)
     part = body.get("part")

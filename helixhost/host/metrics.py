@@ -95,7 +95,7 @@ class FaultCounter:
                 pass
 
     async def _run(self) -> None:
-        from .api import ApiError
+        from .http.errors import ApiError
         try:
             ctl = await self.api.engine.get(timeout=3600)
         except ApiError:

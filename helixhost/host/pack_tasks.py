@@ -66,7 +66,7 @@ def _publish(api, task: PackTask, force: bool = False) -> None:
 async def start_task(api, req: dict):
     from aiohttp import web
 
-    from .api import ApiError
+    from .http.errors import ApiError
     tasks = _tasks(api)
     running = [t for t in tasks.values() if t.state == "running"]
     if running:
@@ -87,7 +87,7 @@ async def start_task(api, req: dict):
         loop.call_soon_threadsafe(update)
 
     async def run():
-        from .api import ApiError as _ApiError
+        from .http.errors import ApiError as _ApiError
         from .planning_api import pack_answer, run_pack
         from ..planning.pack import PackCancelled
         try:
@@ -124,7 +124,7 @@ async def start_task(api, req: dict):
 def add_routes(router, api) -> None:
     from aiohttp import web
 
-    from .api import ApiError
+    from .http.errors import ApiError
 
     def find(request) -> PackTask:
         tid = request.match_info["task"]

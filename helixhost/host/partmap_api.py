@@ -15,7 +15,7 @@ IMAGE_CACHE = 32         # label images kept (job, revolution)
 def add_routes(router, api) -> None:
     from aiohttp import web
 
-    from .api import ApiError
+    from .http.errors import ApiError
     meshes: "collections.OrderedDict[tuple, list]" = collections.OrderedDict()
     images: "collections.OrderedDict[tuple, bytes]" = collections.OrderedDict()
     locks: dict[int, asyncio.Lock] = {}

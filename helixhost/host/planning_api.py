@@ -31,7 +31,7 @@ async def pack_job(api, request):
 
 async def pack_request(api, body: dict) -> dict:
     """The checked packing request: specs, gap, rotate, name, partial, machine; ApiError naming the field."""
-    from .api import ApiError
+    from .http.errors import ApiError
     from ..planning.pack import ROTATE_MODES, PartSpec
     raw = body.get("parts")
     if not isinstance(raw, list) or not raw:
@@ -65,7 +65,7 @@ async def pack_request(api, body: dict) -> dict:
 
 async def run_pack(api, req: dict, progress=None, cancel=None):
     """Pack in a worker thread; the packer's errors as ApiErrors (PackCancelled passes through)."""
-    from .api import ApiError
+    from .http.errors import ApiError
     from ..planning.pack import PackError, pack
     try:
         return await asyncio.to_thread(pack, req["specs"], req["machine"], req["gap"], req["rotate"], None,
@@ -79,7 +79,7 @@ async def run_pack(api, req: dict, progress=None, cancel=None):
 async def pack_answer(api, req: dict, res) -> dict:
     """Store the packed job file (and answer with it, its picture, summary and placements); 422
     ``does_not_fit`` with ``unplaced`` when not all fit (unless partial)."""
-    from .api import ApiError
+    from .http.errors import ApiError
     from ..planning.pack import pack_picture, write_job
     machine, gap, name = req["machine"], req["gap"], req["name"]
     if res.unplaced and not req["partial"]:
@@ -115,7 +115,7 @@ async def pack_answer(api, req: dict, res) -> dict:
 async def estimate_job(api, request):
     """``GET /api/jobs/{id}/estimate[?preflight=0]`` -> the estimate of the job's file (one worker: the
     daemon does not fork its worker pool for this), cached per job and file content."""
-    from .api import ApiError
+    from .http.errors import ApiError
     from ..planning.estimate import PreflightError, estimate
     jid = api._job_id(request)
     job = await api._call(api.store.get_job, jid)
