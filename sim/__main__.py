@@ -93,9 +93,7 @@ async def run(args) -> int:
 
     clock = SimClock(args.time_scale)
     try:
-        drive = DriveSim(clock, args.drive_map, comm_timeout_s=args.comm_timeout)
-        if args.drive_turns:
-            drive.motor.shift(args.drive_turns)
+        drive = DriveSim(clock, args.drive_map, comm_timeout_s=args.comm_timeout, start_turns=args.drive_turns)
     except ConfigError as e:
         print(f"helixhost-sim: {e}", file=sys.stderr)
         return 2

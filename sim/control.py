@@ -10,6 +10,18 @@ Requests (one JSON object per line; each gets exactly one JSON line back):
 - ``{"op": "clear"}`` -> undo injected link/encoder faults on both devices
 - ``{"op": "reboot", "notice": true}`` -> the inkjet driver board resets: buffer, tile and job lost, a new
   boot id (``{"ok": true, "result": {"boot_id": ..., "previous_boot_id": ..., "reboots": N}}``)
+- ``{"op": "reset"}`` -> the whole machine back to its power-on state, for the next test on a shared rig
+  (a session-scoped simulator): injected faults cleared on the drive, the RTU line and the inkjet driver;
+  the drive switch-on disabled at standstill at its power-up position (``--drive-turns``), default ramps, no
+  fault, its link restored (a host's Modbus session stays open); the inkjet driver rebooted without notice
+  (job, buffer, tile and sequence lost, a new boot id, a TCP host connection closed: a daemon reconnects and
+  says HELLO again) with a fresh record (fired lines, ``lines_fired_twice``, boot sections, ``reboots`` and
+  ``tiles_loaded`` 0 again). Kept across it, the counts since the simulator started: the inkjet status's
+  ``since_start`` = ``{"tile_uploads": N (TILE_ENDs taken), "tile_uploads_started": N (TILE_BEGINs taken),
+  "resets": N, "connections": N}`` and the drive's ``requests`` and ``resets``. Answer: ``{"ok": true,
+  "result": {"drive": {"reset": true, "state", "turns", "requests", "resets"}, "inkjet": {"reset": true,
+  "boot_id", "since_start": {...}} | null, "rtu": {...} | null}}``. A pty cable pulled with ``unplug`` is not
+  plugged back by it (wait for the replug first).
 - ``{"op": "shutdown"}`` -> ``{"ok": true}``, then the simulator stops
 
 A bad request gets ``{"ok": false, "error": "..."}`` and never stops the simulator.
@@ -136,14 +148,29 @@ class ControlServer:
                 if self.inkjet is None or not hasattr(self.inkjet, "reboot"):
                     return {"ok": False, "error": "no inkjet driver in this simulator to reboot"}, False
                 return {"ok": True, "result": self.inkjet.reboot(notice=bool(req.get("notice", True)))}, False
+            if op == "reset":                  # power-on state between tests of a shared rig (docstring)
+                return {"ok": True, "result": await self.reset()}, False
             if op == "shutdown":
                 return {"ok": True}, True
-            return {"ok": False, "error": f"unknown op {op!r}; known: status, inject, unplug, clear, reboot, shutdown"}, False
+            return {"ok": False, "error": f"unknown op {op!r}; known: status, inject, unplug, clear, reboot, reset, "
+                                          f"shutdown"}, False
         except (ValueError, TypeError, KeyError) as e:
             return {"ok": False, "error": f"{op}: {e}"}, False
         except Exception as e:  # the sim must survive any request
             log.exception("control request failed")
             return {"ok": False, "error": f"{op}: internal error {type(e).__name__}: {e}"}, False
+
+
+    async def reset(self) -> dict:
+        """The ``reset`` op: every device of the simulated machine to its power-on state (module docstring)."""
+        out = {"drive": await self.drive.reset(), "inkjet": None, "rtu": None}
+        rtu = getattr(self, "rtu", None)
+        if rtu is not None:
+            rtu.clear()
+            out["rtu"] = rtu.status()
+        if self.inkjet is not None:
+            out["inkjet"] = self.inkjet.reset()
+        return out
 
 
 def _jsonable(o):

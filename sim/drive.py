@@ -112,13 +112,32 @@ class DriveSim:
         self.device_id = device_id
         self.comm_timeout_s = float(comm_timeout_s)
         self.tau = float(follow_tau_s)
+        self.start_turns = float(start_turns)     # the position at power-up (an absolute multi-turn encoder)
+        self.requests = 0                         # Modbus requests since the simulator started (a reset keeps it)
+        self.resets = 0
+        self.link_up = True
+        self.link_silent = False
+        self.link_restore_at: float | None = None
+        self._power_on()
+        self.host = "127.0.0.1"
+        self.port: int | None = None
+        self._server = None
+        self._tasks: list[asyncio.Task] = []
+        self._silence_over: asyncio.Event | None = None
+        self._regs_by_addr = {}
+        for r in self.map.registers.values():
+            for i in range(r.words):
+                self._regs_by_addr[r.address + i] = r
+
+    def _power_on(self) -> None:
+        """The drive as it powers up: switch-on disabled, standstill at ``start_turns``, default ramps."""
+        m = self.map
         self.motor = MotorModel()
-        self.motor.segs[0].p0 = float(start_turns)
+        self.motor.segs[0].p0 = self.start_turns
         self.state = SWITCH_ON_DISABLED
         self.controlword = 0
         self.mode = MODE_PROFILE_VELOCITY
         self.target_velocity_raw = 0
-        m = self.map
         self.accel = m.default_accel_rps2
         self.decel = m.default_accel_rps2
         self.qs_decel = m.quick_stop_decel_rps2
@@ -130,22 +149,21 @@ class DriveSim:
         self.stop_at: float | None = None        # sim time the current quick stop / fault reaction ends
         self.glitch_counts = 0
         self.glitch_until: float | None = None   # wall time
-        self.link_up = True
-        self.link_silent = False
-        self.link_restore_at: float | None = None
-        self.requests = 0
         self.last_request_wall = time.monotonic()
         self.last_position_change_wall: float | None = None
-        self.host = "127.0.0.1"
-        self.port: int | None = None
-        self._server = None
-        self._tasks: list[asyncio.Task] = []
-        self._silence_over: asyncio.Event | None = None
-        self._regs_by_addr = {}
-        for r in m.registers.values():
-            for i in range(r.words):
-                self._regs_by_addr[r.address + i] = r
         self.events: list[dict] = []
+        self.__dict__.pop("silence", None)       # the moving-while-silent record starts again (_watch_silence)
+
+    async def reset(self) -> dict:
+        """Back to the power-on state between tests of a shared rig: link and encoder faults cleared (the link
+        restored), the state machine, ramps, homing and motor as at power-up (standstill at ``start_turns``).
+        A host's Modbus session stays open. Kept: ``requests`` and ``resets`` (since the simulator started)."""
+        await self.clear()
+        self._power_on()
+        self.resets += 1
+        self._event("reset", f"reset to the power-on state (reset {self.resets} since start)")
+        return {"reset": True, "state": self.state, "turns": self.start_turns, "requests": self.requests,
+                "resets": self.resets}
 
     # -- the Encoder ----------------------------------------------------------------
     def turns_at(self, t: float) -> float:
