@@ -13,11 +13,18 @@ request is 8 bytes (device id, function, address, count, CRC), its reply 5 + 2 x
 preceded by 3.5 characters of silence (t3.5, 1.750 ms above 19200 baud), and the drive needs some turnaround
 before it answers. :func:`poll_budget` adds that up; :func:`fit_poll_hz` says whether the configured poll
 rate fits the line and what rate does (``DriveClient.connect`` warns and clamps with the reason).
+
+*Retries.* :class:`RtuLineMixin` is the request path of :class:`helixhost.motion.drive.DriveClient`: every
+request waits for a settle in progress; on ``rtu://`` a command or read without a good answer marks the line
+for a settle and is sent again up to ``rtu_retries`` times (the status poll passes 0: the next poll is its
+retry), counted in ``status()["rtu_retries"]`` and ``status()["rtu_settles"]``.
 """
 from __future__ import annotations
 
 import asyncio
 import logging
+
+from .errors import DriveCommError
 
 log = logging.getLogger("helixhost.motion")
 
@@ -80,3 +87,43 @@ async def settle(client, quiet_s: float) -> bool:
         log.debug("rtu: flushing the input failed: %s", e)
         return False
     return True
+
+
+class RtuLineMixin:
+    """The request path over the line (see the module docstring); on Modbus TCP just the timeout."""
+
+    def _rtu_note(self) -> str:
+        """The RTU line's counts for a message about the drive's silence ('' on TCP)."""
+        if self.kind != "rtu":
+            return ""
+        return (f"; RTU line: {self.failed_polls} failed polls, {self.rtu_retries} commands retried, "
+                f"{self.rtu_settles} settles since connect")
+
+    async def _exchange(self, make, what: str, retries: int | None = None):
+        """One request (``make()`` -> its coroutine), settled first on rtu; on rtu a request without a good
+        answer is sent again up to ``retries`` times (default ``rtu_retries``; the status poll passes 0: the
+        next poll is its retry), each counted in ``status()["rtu_retries"]``."""
+        from pymodbus.exceptions import ModbusException
+        n = (self.rtu_retry_limit if retries is None else int(retries)) if self.kind == "rtu" else 0
+        for attempt in range(n + 1):
+            await self._rtu_settle()
+            try:
+                return await asyncio.wait_for(make(), timeout=self.timeout_s + 0.5)
+            except (ModbusException, asyncio.TimeoutError, OSError, AttributeError) as e:
+                self._rtu_dirty = self.kind == "rtu"
+                if attempt < n and self._client is not None:
+                    self.rtu_retries += 1
+                    continue
+                how = (f" ({attempt + 1} attempt{'s' if attempt else ''}; on RTU: no reply, or a reply with a bad "
+                       f"CRC that was dropped)") if self.kind == "rtu" else ""
+                raise DriveCommError(f"drive {self.url}: no answer {what}{how}: {type(e).__name__}: {e}") from None
+
+    async def _rtu_settle(self) -> None:
+        """rtu, after a failed request or a reopen: let a late reply come unasked, flush (:func:`rtuline.settle`)."""
+        t = self._settle_task
+        if (t is None or t.done()) and self._rtu_dirty and self._client is not None:
+            self._rtu_dirty = False
+            self.rtu_settles += 1
+            t = self._settle_task = asyncio.ensure_future(settle(self._client, self.rtu_settle_s))
+        if t is not None and not t.done():
+            await asyncio.shield(t)      # every request waits for it: none may go out while the line settles
