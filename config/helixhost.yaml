@@ -43,6 +43,10 @@ drive:
   map: generic-cia402      # drive register map, config/drives/<map>.yaml
   device_id: 1             # Modbus device (unit) id of the drive
   poll_hz: 50              # drive status polls per second
+  timeout_s: 0.5           # one Modbus request's response timeout, seconds (0.05 .. 2)
+  max_failed_polls: 3      # failed status polls in a row that call the drive's link lost (1 .. 20)
+  rtu_retries: 2           # rtu:// only: a command without a good answer is sent again (0 .. 5)
+  #                        # why these values: firmware_protocol/DRIVES.md, "Timeouts and retries"
 
 print:
   lookahead_revs: 3        # revolutions sliced and encoded ahead of the arm

@@ -56,6 +56,7 @@ import os
 import random
 import time
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 
@@ -124,7 +125,7 @@ class InkjetSim(SimPortMixin, LineBufferMixin):
             status_interval_s = 0.2
         self._dec_max = 0xFFFF if "oversize" in self.breaks else int(max_payload)   # broken: never too_long
         self.clock, self.encoder = clock, encoder
-        self.record_dir = record_dir
+        self.record_dir = Path(record_dir) if record_dir else None
         self.keep_levels = keep_levels
         self.buffer_lines, self.buffer_bytes = int(buffer_lines), int(buffer_bytes)
         self.baudrate = int(baudrate)

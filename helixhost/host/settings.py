@@ -93,6 +93,9 @@ class DriveSettings:
     map: str = "generic-cia402"
     device_id: int = 1
     poll_hz: float = 50.0
+    timeout_s: float = 0.5              # one Modbus request's response timeout (firmware_protocol/DRIVES.md)
+    max_failed_polls: int = 3           # failed status polls in a row that call the drive's link lost
+    rtu_retries: int = 2                # rtu://: a command without a good answer is sent again this often
 
 
 @dataclass(frozen=True)
@@ -208,7 +211,11 @@ class Settings:
         drive = DriveSettings(url=_url(d, "url", DriveSettings.url, ("tcp://", "rtu://")),
                               map=d.getstr("map", "generic-cia402"),
                               device_id=d.getint("device_id", 1, minval=0, maxval=247),
-                              poll_hz=d.getfloat("poll_hz", 50.0, minval=1.0, maxval=1000.0))
+                              poll_hz=d.getfloat("poll_hz", 50.0, minval=1.0, maxval=1000.0),
+                              timeout_s=d.getfloat("timeout_s", DriveSettings.timeout_s, minval=0.05, maxval=2.0),
+                              max_failed_polls=d.getint("max_failed_polls", DriveSettings.max_failed_polls,
+                                                        minval=1, maxval=20),
+                              rtu_retries=d.getint("rtu_retries", DriveSettings.rtu_retries, minval=0, maxval=5))
 
         # print ------------------------------------------------------------------------------
         pr = top.getsection("print", {})

@@ -235,7 +235,8 @@ class PrintController:
             self.link.add_listener(self._on_link_event)
         if self.drive is None:
             self.drive = DriveClient(self.cfg.drive_url, drive_map=self.cfg.drive_map,
-                                     device_id=self.cfg.device_id, poll_hz=self.cfg.poll_hz)
+                                     device_id=self.cfg.device_id, poll_hz=self.cfg.poll_hz,
+                                     **(self.cfg.drive_options or {}))
             await self.drive.connect()
             self.drive.add_listener(self._on_drive_event)
 
