@@ -13,6 +13,10 @@ quick stop and fault reaction), a servo loop that follows the reference with a d
 machine's :class:`~helixsim.clock.Encoder`: ``turns_at(t)`` is the lead screw's position at
 simulated time ``t``, which the simulated inkjet driver's line ticks come from.
 
+By concern: the Modbus server and the link faults on it (transport) in :mod:`helixsim.modbus_serve`, the
+motor's velocity reference in :mod:`helixsim.motor`, the CiA 402 device (state machine, registers, comm
+watchdog, faults, ``reset()`` to the power-on state) here.
+
 Faults: ``inject("drive_fault", code=0x2310)``, ``inject("drop_link", duration_s=1.0,
 mode="close"|"silent")``, ``inject("encoder_glitch", counts=5000, duration_s=None)``; ``clear()``.
 Communication watchdog: no Modbus request for ``comm_timeout_s`` *wall* seconds while operation is
@@ -21,11 +25,9 @@ enabled -> fault reaction (quick-stop ramp) and fault "communication lost" (erro
 from __future__ import annotations
 
 import asyncio
-import bisect
 import logging
 import math
 import time
-from dataclasses import dataclass
 
 from helixhost.motion.maps import DriveMap, wrap_raw
 from helixhost.motion.cia402 import (CW_FAULT_RESET, FAULT, FAULT_REACTION_ACTIVE, MODE_HOMING,
@@ -34,72 +36,17 @@ from helixhost.motion.cia402 import (CW_FAULT_RESET, FAULT, FAULT_REACTION_ACTIV
                               SW_TARGET_REACHED, SWITCH_ON_DISABLED, SWITCHED_ON, HOMING_CURRENT_POSITION)
 
 from .clock import SimClock
+from .motor import MotorModel, _Seg  # noqa: F401  (their old home)
+from .modbus_serve import ModbusServeMixin
 
 log = logging.getLogger("helixsim.drive")
 
 ERR_COMM_LOST = 0x8130        # CANopen: life guard / heartbeat error (communication lost)
 ERR_GENERIC = 0x1000
-READ_CODES = (3, 4)
 FAULTS = ("drive_fault", "drop_link", "encoder_glitch")
 
 
-@dataclass
-class _Seg:
-    t0: float      # simulated start time
-    p0: float      # reference position (turns) at t0
-    v0: float      # reference velocity (turns/s) at t0
-    a: float       # constant acceleration over the segment (turns/s^2)
-
-
-class MotorModel:
-    """Piecewise-constant-acceleration velocity reference, evaluated exactly at any simulated time.
-
-    ``command(t, v_target, accel)`` replans from time t; ``ref(t) -> (position, velocity)``.
-    Segments older than ``history_s`` before the newest command are dropped."""
-
-    def __init__(self, history_s: float = 5.0):
-        self.segs: list[_Seg] = [_Seg(0.0, 0.0, 0.0, 0.0)]
-        self.starts = [0.0]
-        self.history_s = history_s
-        self.v_target = 0.0
-        self.t_reach = 0.0
-
-    def ref(self, t: float) -> tuple[float, float]:
-        i = max(0, bisect.bisect_right(self.starts, t) - 1)
-        s = self.segs[i]
-        dt = max(0.0, t - s.t0)
-        return s.p0 + s.v0 * dt + 0.5 * s.a * dt * dt, s.v0 + s.a * dt
-
-    def command(self, t: float, v_target: float, accel: float) -> None:
-        p, v = self.ref(t)
-        i = bisect.bisect_right(self.starts, t)
-        del self.segs[i:], self.starts[i:]
-        dv = v_target - v
-        if abs(dv) > 1e-12 and accel > 0:
-            dur = abs(dv) / accel
-            self._add(_Seg(t, p, v, math.copysign(accel, dv)))
-            t1 = t + dur
-            self._add(_Seg(t1, p + v * dur + 0.5 * math.copysign(accel, dv) * dur * dur, v_target, 0.0))
-            self.t_reach = t1
-        else:
-            self._add(_Seg(t, p, v_target if accel > 0 else v, 0.0))
-            self.t_reach = t
-        self.v_target = v_target
-        cut = bisect.bisect_right(self.starts, t - self.history_s) - 1
-        if cut > 0:
-            del self.segs[:cut], self.starts[:cut]
-
-    def _add(self, seg: _Seg) -> None:
-        self.segs.append(seg)
-        self.starts.append(seg.t0)
-
-    def shift(self, dp: float) -> None:
-        """Move every reference position by ``dp`` (a change of coordinates: zeroing)."""
-        for s in self.segs:
-            s.p0 += dp
-
-
-class DriveSim:
+class DriveSim(ModbusServeMixin):
     """A simulated CiA 402 servo drive on Modbus TCP (see the module docstring).
 
     ``drive_map``: a map name, path or :class:`helixhost.motion.DriveMap`. ``comm_timeout_s`` (wall
@@ -395,103 +342,6 @@ class DriveSim:
             return ExcCodes.ILLEGAL_ADDRESS
         return None
 
-    async def _action(self, function_code, start_address, address, count, registers, set_values):
-        """pymodbus SimDevice action: runs for every request before the registers are read or written."""
-        from pymodbus.constants import ExcCodes
-        if not self.link_up:
-            # "silent": the drive hears nothing and answers nothing until the link is back
-            if self._silence_over is not None:
-                await self._silence_over.wait()
-            return ExcCodes.GATEWAY_NO_RESPONSE
-        self.requests += 1
-        self.last_request_wall = time.monotonic()
-        now = self._update()
-        table = "input" if function_code == 4 else "holding"
-        for a in range(address, address + count):
-            r = self._regs_by_addr.get(a)
-            if r is None or r.table != table:
-                return ExcCodes.ILLEGAL_ADDRESS
-        if set_values is None or function_code in READ_CODES:
-            self._refresh(start_address, registers, now)
-            return None
-        # a write: decode every register the request touches from the registers as they will be
-        new = list(registers)
-        o = address - start_address
-        new[o:o + len(set_values)] = [int(v) for v in set_values]
-        touched = []
-        for r in self.map.registers.values():
-            if r.table == "holding" and r.address < address + count and r.address + r.words > address:
-                if r.access != "rw":
-                    return ExcCodes.ILLEGAL_ADDRESS
-                touched.append(r)
-        for r in sorted(touched, key=lambda r: r.address):
-            ro = r.address - start_address
-            raw = self.map.decode(r, new[ro:ro + r.words])
-            exc = self._write(r.name, raw, now)
-            if exc is not None:
-                return exc
-        return None
-
-    # -- server ---------------------------------------------------------------------------
-    def _device(self):
-        from pymodbus.simulator import DataType, SimData, SimDevice
-        blocks = []
-        for r in sorted(self.map.registers.values(), key=lambda r: r.address):
-            blocks.append(SimData(address=r.address, count=r.words, values=0, datatype=DataType.REGISTERS,
-                                  readonly=(r.access == "r")))
-        return SimDevice(id=self.device_id, simdata=blocks, action=self._action)
-
-    async def _listen(self) -> None:
-        from pymodbus.server import ModbusTcpServer
-        if getattr(self, "_rtu", None) is not None:
-            await self._listen_rtu()
-            return
-        self._server = ModbusTcpServer(self._device(), address=(self.host, self.port))
-        await self._server.serve_forever(background=True)
-        if self.port == 0:
-            self.port = self._server.transport.sockets[0].getsockname()[1]
-
-    async def serve(self, host: str = "127.0.0.1", port: int = 0) -> int:
-        """Start serving Modbus TCP on host:port (0 = any free port); returns the port."""
-        if host not in ("127.0.0.1", "localhost", "::1"):
-            raise ValueError(f"the simulated drive binds loopback only, got host {host!r}")
-        self.host, self.port = "127.0.0.1" if host == "localhost" else host, int(port)
-        await self._listen()
-        self.last_request_wall = time.monotonic()
-        self._tasks.append(asyncio.create_task(self._watchdog(), name="drive-sim-watchdog"))
-        return self.port
-
-    async def _listen_rtu(self) -> None:
-        from pymodbus import FramerType
-        from pymodbus.server import ModbusSerialServer
-        path, baudrate = self._rtu
-        self._server = ModbusSerialServer(self._device(), framer=FramerType.RTU, port=path, baudrate=baudrate,
-                                          timeout=1.0, reconnect_delay=0.1)
-        await self._server.serve_forever(background=True)
-
-    async def serve_rtu(self, path: str, baudrate: int = 115200) -> None:
-        """Serve Modbus RTU on the serial device ``path`` (the drive end of a :class:`helixsim.rtu.RtuPtyLine`)."""
-        self._rtu = (path, int(baudrate))
-        self.port = None
-        await self._listen()
-        self.last_request_wall = time.monotonic()
-        self._tasks.append(asyncio.create_task(self._watchdog(), name="drive-sim-watchdog"))
-
-    async def close(self) -> None:
-        for t in self._tasks:
-            t.cancel()
-        for t in self._tasks:
-            try:
-                await t
-            except (asyncio.CancelledError, Exception):
-                pass
-        self._tasks.clear()
-        if self._silence_over is not None:
-            self._silence_over.set()
-        if self._server is not None:
-            await self._server.shutdown()
-            self._server = None
-
     async def _watchdog(self) -> None:
         while True:
             await asyncio.sleep(0.02)
@@ -504,30 +354,6 @@ class DriveSim:
                     and wall - self.last_request_wall > self.comm_timeout_s):
                 self.fault(f"communication lost: no Modbus request for {wall - self.last_request_wall:.2f} s "
                            f"(comm timeout {self.comm_timeout_s} s)", ERR_COMM_LOST)
-
-    async def _drop_link(self, duration_s: float | None, mode: str) -> None:
-        self.link_up = False
-        self._silence_over = asyncio.Event()
-        self.link_restore_at = None if duration_s is None else time.monotonic() + duration_s
-        if mode == "close" and self._server is not None:
-            srv, self._server = self._server, None
-            await srv.shutdown()
-        self._event("drop_link", f"link dropped ({mode}) for {duration_s if duration_s is not None else 'ever'} s")
-
-    async def _restore_link(self) -> None:
-        self.link_restore_at = None
-        if self._server is None:
-            for _ in range(50):
-                try:
-                    await self._listen()
-                    break
-                except (OSError, RuntimeError):
-                    await asyncio.sleep(0.05)
-        self.link_up = True
-        if self._silence_over is not None:
-            self._silence_over.set()
-        self.last_request_wall = time.monotonic()
-        self._event("restore_link", "link restored")
 
     def _watch_silence(self, wall: float) -> None:
         """The drive's own record for "the arm stops when the host goes quiet" (bench/chaos.py checks it):
