@@ -24,20 +24,26 @@ async def wait_until(pred, timeout=5.0):
         await asyncio.sleep(0.01)
 
 
-async def test_transport_over_a_socket_carries_bytes_and_reopens_after_the_peer_goes():
+async def opened(on_bytes, on_failed, on_reopened):
+    """A listening socket and a transport opened to it: (server socket, its port, the transport, the peer)."""
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
     srv.listen(2)
     srv.setblocking(False)
     port = srv.getsockname()[1]
-    loop = asyncio.get_running_loop()
-    got, failed, reopened = bytearray(), [], []
     tr = SerialTransport(f"socket://127.0.0.1:{port}", reconnect=True)
     tr.REOPEN_FIRST_S = 0.05
+    opening = asyncio.ensure_future(tr.open(on_bytes, on_failed, on_reopened))
+    peer, _ = await asyncio.get_running_loop().sock_accept(srv)
+    await opening
+    return srv, port, tr, peer
+
+
+async def test_transport_over_a_socket_carries_bytes_and_reopens_after_the_peer_goes():
+    loop = asyncio.get_running_loop()
+    got, failed, reopened = bytearray(), [], []
+    srv, port, tr, peer = await opened(got.extend, failed.append, lambda: reopened.append(1))
     try:
-        opening = asyncio.ensure_future(tr.open(got.extend, failed.append, lambda: reopened.append(1)))
-        peer, _ = await loop.sock_accept(srv)
-        await opening
         assert tr.ok and tr.problem() is None
         await loop.sock_sendall(peer, b"hello host")
         await wait_until(lambda: bytes(got) == b"hello host")
@@ -59,18 +65,9 @@ async def test_transport_over_a_socket_carries_bytes_and_reopens_after_the_peer_
 
 
 async def test_transport_names_the_device_while_it_cannot_reopen():
-    srv = socket.socket()
-    srv.bind(("127.0.0.1", 0))
-    srv.listen(1)
-    srv.setblocking(False)
-    port = srv.getsockname()[1]
-    loop = asyncio.get_running_loop()
     failed = []
-    tr = SerialTransport(f"socket://127.0.0.1:{port}", reconnect=True)
+    srv, port, tr, peer = await opened(lambda d: None, failed.append, lambda: None)
     try:
-        opening = asyncio.ensure_future(tr.open(lambda d: None, failed.append, lambda: None))
-        peer, _ = await loop.sock_accept(srv)
-        await opening
         srv.close()                                  # nothing listens any more: every reopen fails
         peer.close()
         await wait_until(lambda: failed and tr.reopen_attempts >= 2)
