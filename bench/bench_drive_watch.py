@@ -27,6 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine_info import machine_info  # noqa: E402
+from bench_motion import control  # noqa: E402  (the control-port client, one copy)
 
 from helixhost.host.settings import DriveSettings  # noqa: E402
 from helixhost.motion import DriveClient  # noqa: E402
@@ -35,15 +36,6 @@ from helixhost.motion import DriveClient  # noqa: E402
 def _spin():
     while True:
         pass
-
-
-async def control(port, req):
-    r, w = await asyncio.open_connection("127.0.0.1", port)
-    w.write(json.dumps(req).encode() + b"\n")
-    await w.drain()
-    ans = json.loads(await r.readline())
-    w.close()
-    return ans
 
 
 async def run(mport, cport, seconds, stall_ms, stalls):
