@@ -1,19 +1,27 @@
-"""Shared test fixtures: the shared model corpus, free loopback ports, and processes that never outlive a test."""
+"""Shared test fixtures: the shared model corpus, free loopback ports (distinct per pytest-xdist worker),
+processes that never outlive a test, and a watch on every asyncio loop for slow callbacks (tests/loopwatch.py:
+a callback of the daemon's loop that holds it 100 ms or more fails the test that ran it)."""
 from __future__ import annotations
 
+import json
 import os
+import random
 import signal
 import socket
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
 
+import loopwatch
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
 MODELS = SHARED / "models"
+TESTS = Path(__file__).resolve().parent
 
 
 @pytest.fixture(scope="session")
@@ -24,11 +32,37 @@ def shared_models() -> Path:
     return MODELS
 
 
+_PORTS_LO, _PORTS_HI = 20000, 32767      # below Linux's ephemeral range (32768..60999): no client socket takes them
+_handed: set[int] = set()
+
+
+def _worker() -> tuple[int, int]:
+    """(index, count) of this pytest-xdist worker; (0, 1) without xdist."""
+    wid = os.environ.get("PYTEST_XDIST_WORKER", "")
+    n = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
+    return (int(wid[2:]) if wid.startswith("gw") and wid[2:].isdigit() else 0), max(n, 1)
+
+
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nobody listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that nobody listens on right now, and that no other xdist worker and no earlier
+    call of this process hands out: each worker draws from its own residue class of 20000..32767, below the
+    ephemeral range the kernel gives client sockets and ``bind(0)`` (a port picked here and bound a moment
+    later by a simulator or daemon cannot be taken meanwhile by another test's connection)."""
+    idx, n = _worker()
+    rng = random.Random()
+    for _ in range(2000):
+        p = rng.randrange(_PORTS_LO, _PORTS_HI)
+        p -= (p - idx) % n
+        if p < _PORTS_LO or p in _handed:
+            continue
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", p))
+            except OSError:
+                continue
+        _handed.add(p)
+        return p
+    raise RuntimeError(f"no free port in {_PORTS_LO}..{_PORTS_HI} for xdist worker {idx} of {n}")
 
 
 @pytest.fixture
@@ -137,3 +171,63 @@ def pytest_runtest_setup(item):
     for mark in item.iter_markers("needs"):
         if mark.kwargs.get("reason"):
             skip_or_fail(mark.kwargs["reason"])
+
+
+# ------------------------------------------------------------------ slow callbacks (issue 20, deliverable 2)
+def _product(rec: dict) -> bool:
+    """A slow callback the host is answerable for. In a subprocess: the host's (not the simulator's). In this
+    process: a task of the host, or a step of the test's own coroutine during which the sampler saw the host's
+    coroutine code on the stack (``await pc.pause()`` that blocks); a test body that builds a model with a
+    plain call before it awaits is test code."""
+    argv = rec.get("argv")
+    if argv is not None:
+        return "helixsim" not in argv and "helixhost" in argv
+    f = rec.get("file") or ""
+    if os.sep + "sim" + os.sep in f:            # a simulator run in this process: the device, not the host
+        return False
+    if f.startswith(str(TESTS)):
+        return bool(rec.get("host_code")) and "/sim/" not in rec["host_code"]
+    return True
+
+
+@pytest.fixture(scope="session")
+def _loopwatch_file(tmp_path_factory) -> Path:
+    """One file per xdist worker: the slow callbacks of every process its tests start (tests/_site)."""
+    path = tmp_path_factory.getbasetemp() / f"loopwatch-{os.getpid()}.jsonl"
+    path.touch()
+    site = str(TESTS / "_site")
+    old = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = site + (os.pathsep + old if old else "")
+    os.environ["HELIX_LOOPWATCH_FILE"] = str(path)
+    yield path
+    os.environ.pop("HELIX_LOOPWATCH_FILE", None)
+    if old is None:
+        os.environ.pop("PYTHONPATH", None)
+    else:
+        os.environ["PYTHONPATH"] = old
+
+
+@pytest.fixture(autouse=True)
+def _no_slow_callbacks(_loopwatch_file):
+    """Fails a test during which an asyncio loop of the host (in this process, or a daemon it started) ran a
+    callback that held the loop >= 100 ms, net of time the kernel had the thread waiting to run."""
+    start = _loopwatch_file.stat().st_size
+    with loopwatch.watching() as w:
+        yield
+    with open(_loopwatch_file) as f:
+        f.seek(start)
+        sub = [json.loads(x) for x in f.read().splitlines() if x.strip()]
+    recs = w.slow + sub
+    bad = [r for r in recs if _product(r)]
+    other = [r for r in recs if not _product(r)]
+    if other:
+        warnings.warn("slow callbacks outside the host's loop (the test's own body or the simulator; not failed): "
+                      + "; ".join(f"{r['ms']} ms {r['callback']}" + (f" [{r['argv'][:80]}]" if r.get("argv") else "")
+                                  for r in other[:5]))
+    if bad:
+        pytest.fail(f"{len(bad)} callback(s) held the host's event loop >= {loopwatch.THRESHOLD_S * 1000:.0f} ms "
+                    f"(net of run-queue wait; tests/loopwatch.py): "
+                    + "; ".join(f"{r['ms']} ms (wall {r['wall_ms']}) {r['callback']}"
+                                + (f" in {r['host_code']}" if r.get("host_code") else "")
+                                + (f" in pid {r['pid']} [{r['argv'][:120]}]" if r.get("argv") else " in the test process")
+                                for r in bad[:8]), pytrace=False)
