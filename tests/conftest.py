@@ -175,19 +175,18 @@ def pytest_runtest_setup(item):
 
 # ------------------------------------------------------------------ slow callbacks (issue 20, deliverable 2)
 def _product(rec: dict) -> bool:
-    """A slow callback the host is answerable for. In a subprocess: the host's (not the simulator's). In this
-    process: a task of the host, or a step of the test's own coroutine during which the sampler saw the host's
-    coroutine code on the stack (``await pc.pause()`` that blocks); a test body that builds a model with a
-    plain call before it awaits is test code."""
+    """A slow callback the host is answerable for: the sampler (tests/loopwatch.py) caught the host's code on
+    the loop's stack during it, in this process or in a daemon a test started (not the simulator's process).
+    A step of the test's own coroutine counts only where a host *coroutine* was running (``await pc.start()``
+    that blocks), not where the test body called a host function itself (a model built before it awaits).
+    Callbacks with no host code on their stack (a timer held up by the machine's load, a library's callback)
+    are reported as warnings, not failed."""
     argv = rec.get("argv")
-    if argv is not None:
-        return "helixsim" not in argv and "helixhost" in argv
-    f = rec.get("file") or ""
-    if os.sep + "sim" + os.sep in f:            # a simulator run in this process: the device, not the host
+    if argv is not None and ("helixsim" in argv or "helixhost" not in argv):
         return False
-    if f.startswith(str(TESTS)):
-        return bool(rec.get("host_code")) and "/sim/" not in rec["host_code"]
-    return True
+    if (rec.get("file") or "").startswith(str(TESTS)):
+        return bool(rec.get("host_coroutine"))
+    return bool(rec.get("host_code"))
 
 
 @pytest.fixture(scope="session")
@@ -228,6 +227,6 @@ def _no_slow_callbacks(_loopwatch_file):
         pytest.fail(f"{len(bad)} callback(s) held the host's event loop >= {loopwatch.THRESHOLD_S * 1000:.0f} ms "
                     f"(net of run-queue wait; tests/loopwatch.py): "
                     + "; ".join(f"{r['ms']} ms (wall {r['wall_ms']}) {r['callback']}"
-                                + (f" in {r['host_code']}" if r.get("host_code") else "")
+                                + f" in {r.get('host_coroutine') or r.get('host_code')}"
                                 + (f" in pid {r['pid']} [{r['argv'][:120]}]" if r.get("argv") else " in the test process")
                                 for r in bad[:8]), pytrace=False)

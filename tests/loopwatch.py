@@ -31,7 +31,7 @@ _orig_run = asyncio.events.Handle._run
 _sinks: list = []           # callables(record) that want every slow callback of this process
 _installed = False
 _running: dict[int, list] = {}  # thread id -> [t0, seen_product_coroutine] of the callback it runs now
-_HOST = tuple(os.sep + d + os.sep for d in ("helixhost", "sim", "helixsim"))
+_HOST = os.sep + "helixhost" + os.sep
 
 
 def _run_delay_ns() -> int:
@@ -75,19 +75,24 @@ def task_file(handle) -> str | None:
     return None
 
 
-def _host_coroutine(frame) -> str | None:
-    """The host's coroutine (or async generator) on this stack, innermost first, as file:line, else None."""
-    while frame is not None:
+def _host_frames(frame) -> tuple[str | None, str | None]:
+    """(the host's innermost coroutine frame, the host's innermost frame of any kind) on this stack, as
+    "file:line name", or None: "host" is helixhost/ (the simulator in sim/ is the device, not the host)."""
+    coro = anyf = None
+    while frame is not None and coro is None:
         code = frame.f_code
-        if code.co_flags & 0x380 and any(d in code.co_filename for d in _HOST):   # CO_COROUTINE|ITERABLE|ASYNC_GEN
-            return f"{code.co_filename}:{frame.f_lineno} {code.co_name}"
+        if _HOST in code.co_filename:
+            where = f"{code.co_filename}:{frame.f_lineno} {code.co_name}"
+            anyf = anyf or where
+            if code.co_flags & 0x380:       # CO_COROUTINE | CO_ITERABLE_COROUTINE | CO_ASYNC_GENERATOR
+                coro = where
         frame = frame.f_back
-    return None
+    return coro, anyf
 
 
 def _sampler() -> None:
-    """Every 20 ms: a callback running for more than half the threshold is looked at; if the host's own
-    coroutine code is on its stack, the time is the host's even when a test's coroutine awaited it."""
+    """Every 20 ms: a callback running for more than half the threshold is looked at, and what host code is on
+    its stack then is kept with it (the host caught in the act, not a callback held up by the machine)."""
     while True:
         time.sleep(0.02)
         now = time.monotonic()
@@ -95,14 +100,16 @@ def _sampler() -> None:
         for tid, slot in list(_running.items()):
             if slot[1] is None and now - slot[0] > THRESHOLD_S / 2:
                 frames = frames if frames is not None else sys._current_frames()
-                slot[1] = _host_coroutine(frames.get(tid))
+                coro, anyf = _host_frames(frames.get(tid))
+                if anyf:
+                    slot[1], slot[2] = coro, anyf
 
 
 def _timed_run(self):
     if not _sinks:
         return _orig_run(self)
     tid = threading.get_ident()
-    slot = [time.monotonic(), None]
+    slot = [time.monotonic(), None, None]
     outer = _running.get(tid)
     _running[tid] = slot
     t0 = slot[0]
@@ -119,7 +126,7 @@ def _timed_run(self):
             held = dt - (_run_delay_ns() - w0) / 1e9
             if held >= THRESHOLD_S:
                 rec = {"pid": os.getpid(), "thread": threading.current_thread().name, "callback": describe(self),
-                       "file": task_file(self), "host_code": slot[1],
+                       "file": task_file(self), "host_coroutine": slot[1], "host_code": slot[2],
                        "ms": round(held * 1000, 1), "wall_ms": round(dt * 1000, 1)}
                 for sink in list(_sinks):
                     try:

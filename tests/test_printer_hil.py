@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import PYTHON, free_port
+from conftest import PYTHON
 from driver_record import assert_fired_exactly, assert_fired_prefix, wait_record_written
 from helixhost.builtin import propeller
 from helixhost.machine import Machine
@@ -33,9 +33,9 @@ class Sim:
     def __init__(self, procs, record: Path, time_scale: float = 10.0, extra=()):
         self.record = Path(record)
         self.time_scale = time_scale
-        self.modbus_port, self.inkjet_port, self.control_port = free_port(), free_port(), free_port()
-        self.proc = procs.start([PYTHON, "-m", "helixsim", "--modbus-port", str(self.modbus_port),
-                                 "--inkjet-port", str(self.inkjet_port), "--control-port", str(self.control_port),
+        # port 0: the simulator binds what is free and says which in its ready line (no race with other workers)
+        self.proc = procs.start([PYTHON, "-m", "helixsim", "--modbus-port", "0", "--inkjet-port", "0",
+                                 "--control-port", "0",
                                  "--time-scale", str(time_scale), "--record", str(self.record), *extra],
                                 stdout=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline()
@@ -43,6 +43,8 @@ class Sim:
             raise RuntimeError(f"helixhost-sim exited ({self.proc.wait()}) before it was ready")
         self.ready = json.loads(line)
         assert self.ready["ready"] is True
+        self.modbus_port, self.control_port = self.ready["modbus_port"], self.ready["control_port"]
+        self.inkjet_port = int(self.ready["inkjet_url"].rsplit(":", 1)[1])
 
     def control(self, **op) -> dict:
         with socket.create_connection(("127.0.0.1", self.control_port), timeout=5) as s:
@@ -138,14 +140,30 @@ async def wait_state(pc: PrintController, states, timeout: float = 60.0) -> None
         await asyncio.sleep(0.02)
 
 
+_SMALL: dict[tuple, bytes] = {}
+
+
+def small_stl(machine: Machine, height_mm: float = 2.0) -> bytes:
+    """The built-in propeller cut to ``height_mm`` as STL bytes; cut once per machine and height in a test
+    process (the boolean is ~1 s of CPU, and the same part every time)."""
+    key = (machine.r_min_mm, machine.r_max_mm, machine.build_height_mm, machine.z0_mm, float(height_mm))
+    if key not in _SMALL:
+        import io
+        import trimesh
+        m = propeller(machine)
+        box = trimesh.creation.box(bounds=[m.bounds[0] - 1, [m.bounds[1][0] + 1, m.bounds[1][1] + 1, height_mm]])
+        part = trimesh.boolean.intersection([m, box], engine="manifold")
+        buf = io.BytesIO()
+        part.export(buf, file_type="stl")
+        _SMALL[key] = buf.getvalue()
+    return _SMALL[key]
+
+
 def small_job(store: JobStore, tmp: Path, machine: Machine, height_mm: float = 2.0) -> dict:
-    """The built-in propeller cut to its first few revolutions (a few seconds of printing)."""
-    import trimesh
-    m = propeller(machine)
-    box = trimesh.creation.box(bounds=[m.bounds[0] - 1, [m.bounds[1][0] + 1, m.bounds[1][1] + 1, height_mm]])
-    part = trimesh.boolean.intersection([m, box], engine="manifold")
+    """The built-in propeller cut to its first few revolutions (a few seconds of printing), as ``tmp/small.stl``
+    and a job of ``store``."""
     p = tmp / "small.stl"
-    part.export(p)
+    p.write_bytes(small_stl(machine, height_mm))
     name = store.add_file("small.stl", p.read_bytes())
     return store.create_job(name)
 

@@ -12,7 +12,7 @@ import subprocess
 
 import pytest
 
-from conftest import PYTHON, free_port
+from conftest import PYTHON
 from helixhost.motion import DriveClient
 from helixhost.motion.errors import DriveCommError
 
@@ -23,15 +23,15 @@ class RtuSim:
     """helixhost-sim with only the drive, on Modbus RTU over the paced pty line."""
 
     def __init__(self, procs, baud=115200, extra=()):
-        self.control_port = free_port()
         self.proc = procs.start([PYTHON, "-m", "helixsim", "--modbus-rtu-pty", "--rtu-baudrate", str(baud),
-                                 "--control-port", str(self.control_port), *extra],
+                                 "--control-port", "0", *extra],
                                 stdout=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline()
         if not line:
             raise RuntimeError(f"helixhost-sim exited ({self.proc.wait()}) before it was ready")
         self.ready = json.loads(line)
         self.url = self.ready["drive_url"]
+        self.control_port = self.ready["control_port"]
 
     def control(self, **op) -> dict:
         from test_printer_hil import Sim
@@ -158,16 +158,27 @@ async def test_rtu_faults_below_the_threshold_are_retried_and_the_print_is_exact
         store.close()
 
 
-async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(procs, tmp_path):
+@pytest.mark.parametrize("order", ["drive_lost_first", "underrun_first"])
+async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(procs, tmp_path, order):
     """The drive stops answering for many frames (more in a row than max_failed_polls): the print stops, the
     job paused (the part is not ruined: a drive event pauses, issue 12) with a reason naming the lost drive link
     and the RTU line's counts; the driver stops firing (a prefix, each line once) and the arm comes to a
-    standstill (the simulated drive's own status). Automatic resume is off here, so the stop is what is seen."""
+    standstill (the simulated drive's own status). Automatic resume is off here, so the stop is what is seen.
+
+    Two things race here: the drive's link called lost (failed polls) and the driver's underrun (the host
+    cannot stream ahead of an arm it cannot see). Both orderings are forced (issue 20): ``drive_lost_first``
+    calls the link lost at the first failed poll, well before the driver's buffer can run dry;
+    ``underrun_first`` never calls it lost (thresholds out of reach), so the underrun stops the print and its
+    reason must still say the drive was silent (e182c96)."""
     import asyncio
     from driver_record import assert_fired_prefix
     from test_printer_hil import small_job, wait_line, wait_state
     mini, sim, store, pc = _rtu_print_rig(procs, tmp_path, auto_resume_max=0)
     await pc.start()
+    if order == "underrun_first":
+        pc.drive.max_failed_polls, pc.drive.link_timeout_s = 10 ** 6, 1e6
+    else:
+        pc.drive.max_failed_polls = 1
     try:
         job = small_job(store, tmp_path, mini, height_mm=3.0)
         await pc.start_job(job["id"])
@@ -182,6 +193,10 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
             # first, that command's own error ("3 attempts; on RTU: no reply ..."): both name the line and count
             assert "drive" in text and (("failed polls" in text and "RTU line" in text)
                                         or ("attempts; on RTU" in text)), text
+            if order == "underrun_first":
+                assert "underrun" in text and "had not answered" in text, text
+            else:
+                assert "underrun" not in text, text
         # safe: the driver fires nothing more (its own record: a prefix, each line once) ...
         last = assert_fired_prefix(sim, pc.info.first_line, job_id=job["id"])
         assert last < pc.info.last_line

@@ -15,7 +15,7 @@ import termios
 
 import pytest
 
-from conftest import PYTHON, free_port, needs
+from conftest import PYTHON, needs
 from driver_record import assert_fired_exactly, wait_record_written
 from helixhost.geometry.machine import Machine
 from helixhost.host.printing import PrintController
@@ -33,9 +33,9 @@ class SerialSim(Sim):
         import json
         self.record = record
         self.time_scale = time_scale
-        self.modbus_port, self.inkjet_port, self.control_port = None, None, free_port()
+        self.modbus_port, self.inkjet_port = None, None
         self.proc = procs.start([PYTHON, "-m", "helixsim", "--modbus-rtu-pty", "--rtu-baudrate", str(rtu_baud),
-                                 "--inkjet-pty", "--control-port", str(self.control_port),
+                                 "--inkjet-pty", "--control-port", "0",
                                  "--time-scale", str(time_scale), "--record", str(record), *extra],
                                 stdout=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline()
@@ -43,6 +43,7 @@ class SerialSim(Sim):
             raise RuntimeError(f"helixhost-sim exited ({self.proc.wait()}) before it was ready")
         self.ready = json.loads(line)
         assert self.ready["ready"] is True
+        self.control_port = self.ready["control_port"]
 
     def settings_dict(self, data_dir, **print_kw):
         d = super().settings_dict(data_dir, **print_kw)

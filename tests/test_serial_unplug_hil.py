@@ -17,7 +17,7 @@ import time
 
 import pytest
 
-from conftest import PYTHON, free_port
+from conftest import PYTHON
 from driver_record import assert_fired_exactly, wait_record_written
 from helixhost.geometry.machine import Machine
 from helixhost.host.printing import PrintController
@@ -35,9 +35,9 @@ class PtySim(Sim):
         self.record = record
         self.time_scale = time_scale
         self.link = str(link)
-        self.modbus_port, self.inkjet_port, self.control_port = free_port(), None, free_port()
-        self.proc = procs.start([PYTHON, "-m", "helixsim", "--modbus-port", str(self.modbus_port),
-                                 "--inkjet-pty", "--inkjet-link", self.link, "--control-port", str(self.control_port),
+        self.inkjet_port = None
+        self.proc = procs.start([PYTHON, "-m", "helixsim", "--modbus-port", "0",
+                                 "--inkjet-pty", "--inkjet-link", self.link, "--control-port", "0",
                                  "--time-scale", str(time_scale), "--record", str(record), *extra],
                                 stdout=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline()
@@ -45,6 +45,7 @@ class PtySim(Sim):
             raise RuntimeError(f"helixhost-sim exited ({self.proc.wait()}) before it was ready")
         self.ready = json.loads(line)
         assert self.ready["ready"] is True
+        self.modbus_port, self.control_port = self.ready["modbus_port"], self.ready["control_port"]
 
     def settings_dict(self, data_dir, **print_kw):
         d = super().settings_dict(data_dir, **print_kw)
