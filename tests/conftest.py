@@ -209,7 +209,9 @@ def _loopwatch_file(tmp_path_factory) -> Path:
 @pytest.fixture(autouse=True)
 def _no_slow_callbacks(_loopwatch_file):
     """Fails a test during which an asyncio loop of the host (in this process, or a daemon it started) ran a
-    callback that held the loop >= 100 ms, net of time the kernel had the thread waiting to run."""
+    callback that held the loop >= 100 ms, net of time the kernel had the thread waiting to run.
+    ``HELIX_LOOPWATCH=warn`` turns the failure into a warning (to time the suite while known slow callbacks
+    are being fixed); the default is to fail."""
     start = _loopwatch_file.stat().st_size
     with loopwatch.watching() as w:
         yield
@@ -223,7 +225,10 @@ def _no_slow_callbacks(_loopwatch_file):
         warnings.warn("slow callbacks outside the host's loop (the test's own body or the simulator; not failed): "
                       + "; ".join(f"{r['ms']} ms {r['callback']}" + (f" [{r['argv'][:80]}]" if r.get("argv") else "")
                                   for r in other[:5]))
-    if bad:
+    if bad and os.environ.get("HELIX_LOOPWATCH", "fail") == "warn":
+        warnings.warn(f"HELIX_LOOPWATCH=warn: {len(bad)} slow callback(s) of the host not failed: "
+                      + "; ".join(f"{r['ms']} ms {r.get('host_coroutine') or r.get('host_code')}" for r in bad[:8]))
+    elif bad:
         pytest.fail(f"{len(bad)} callback(s) held the host's event loop >= {loopwatch.THRESHOLD_S * 1000:.0f} ms "
                     f"(net of run-queue wait; tests/loopwatch.py): "
                     + "; ".join(f"{r['ms']} ms (wall {r['wall_ms']}) {r['callback']}"
