@@ -164,8 +164,10 @@ async def test_persisting_sqlite_lock_pauses_naming_the_database(procs, tmp_path
         assert "locked" in r.pc.message and str(tmp_path / "jobs.db") in r.pc.message, r.pc.message
         assert "driver" not in r.pc.message.split(";")[0], r.pc.message
         t.join(10)
-        await asyncio.sleep(0.6)
-        assert r.pc.status()["store_problem"] is None
+        t_end = time.monotonic() + 20            # the store problem clears once the lock is gone: waited for
+        while r.pc.status()["store_problem"] is not None:
+            assert time.monotonic() < t_end, r.pc.status()["store_problem"]
+            await asyncio.sleep(0.05)
         last = assert_fired_prefix(r.sim, r.pc.info.first_line, job_id=job["id"])
         assert r.store.journal_read(job["id"]) == last and r.store.get_job(job["id"])["state"] == "paused"
         await r.pc.resume()

@@ -28,14 +28,17 @@ async def test_a_persistent_desync_stops_the_arm_and_pauses_for_the_operator(pro
         j = r.store.get_job(job["id"])
         assert r.pc.state == "paused" and j["state"] == "paused", (r.pc.state, j)
         assert "out of sync" in j["message"] and "encoder" in j["message"], j["message"]
-        # the arm stopped and nothing more fires
-        await asyncio.sleep(0.3)
-        s = r.pc.status()
-        assert abs(s["speed_rps"]) < 1e-3, s
+        # the arm stops (waited for, with a generous deadline: how fast is a benchmark's claim) ...
+        t_end = asyncio.get_running_loop().time() + 20
+        while abs(r.pc.status()["speed_rps"]) >= 1e-3:
+            assert asyncio.get_running_loop().time() < t_end, r.pc.status()
+            await asyncio.sleep(0.02)
+        # ... and nothing more fires: what the driver fired is a prefix, and stays it while we look
         last = assert_fired_prefix(r.sim, r.pc.info.first_line, job_id=job["id"])
         assert last < r.pc.info.last_line and r.store.journal_read(job["id"]) == last
-        await asyncio.sleep(0.5)
+        await asyncio.sleep(0.5)                         # a window to see nothing happen in, not a wait for something
         assert r.pc.state == "paused"                    # a desync never resumes by itself
+        assert assert_fired_prefix(r.sim, r.pc.info.first_line, job_id=job["id"]) == last
         # the operator fixed the wiring: the job resumes from the driver's last fired line
         r.sim.control(op="clear")
         await r.pc.resume()

@@ -1,0 +1,99 @@
+"""Hardware in the loop: the inkjet link lost during a resume's pre-fill, both orderings of the race forced
+(issue 20, deliverable 4; a race from the last release).
+
+When the driver goes quiet while the resume pre-fills its buffer, two things reach the print controller: the
+sender's ``DriverLostError`` (its send fails) and the link's own ``driver_lost`` event. Whichever comes first,
+the job must end up paused at the driver's last fired line with a reason naming the lost driver, and the next
+resume must print the rest, every line once by the simulated driver's own record.
+
+The hook: the first pre-fill block of the resume mutes the simulated driver (``inject mute``) and is held until
+the link has called the driver lost, then sent (and refused: the link is down). ``event_first`` lets the link's
+event reach the controller at once (as it does in the link's ticker); ``sender_first`` holds the event back
+from the controller until the sender's error has been handled, so the other path is taken. The hook records
+which one the controller had seen when the sender's error came, so each run proves its ordering.
+"""
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from driver_record import assert_fired_exactly
+from helixhost.wire.link import DriverLostError
+from test_printer_hil import Rig, mini, small_job, wait_line, wait_state  # noqa: F401  (mini: fixture)
+
+pytestmark = pytest.mark.timeout(240)
+
+
+@pytest.mark.parametrize("order", ["event_first", "sender_first"])
+async def test_link_lost_during_the_resume_prefill_pauses_and_the_next_resume_prints_every_line_once(
+        procs, tmp_path, mini, order):
+    async with Rig(procs, tmp_path, mini, time_scale=3.0, auto_resume_max=0) as r:
+        pc, link = r.pc, r.pc.link
+        job = small_job(r.store, tmp_path, mini, height_mm=3.0)
+        await pc.start_job(job["id"])
+        await wait_line(pc, pc.info.first_line + mini.lines_per_rev, 60)
+        await pc.pause()
+        assert pc.state == "paused", pc.message
+
+        lost = asyncio.Event()
+        link.add_listener(lambda ev: ev.get("type") == "driver_lost" and lost.set())
+        held_back: list = []
+        hook = {"armed": True, "stop_seen": None, "handled": False}
+        if order == "sender_first":
+            # the controller's listener gets driver_lost only after the sender's error was handled
+            ctl = pc._on_link_event
+            i = link._listeners.index(ctl)
+
+            def deferred(ev, _ctl=ctl):
+                if ev.get("type") == "driver_lost" and not hook["handled"]:
+                    held_back.append(ev)
+                    return None
+                return _ctl(ev)
+            link._listeners[i] = deferred
+
+        orig_send = link.send_block
+
+        async def send_block(block):
+            if not hook["armed"]:
+                return await orig_send(block)
+            hook["armed"] = False
+            await asyncio.to_thread(r.sim.control, op="inject", target="inkjet", fault="mute")
+            await asyncio.wait_for(lost.wait(), 30)       # the link calls the driver lost (no frame for its limit)
+            try:
+                return await orig_send(block)
+            except DriverLostError:
+                hook["stop_seen"] = pc._stop_reason is not None
+                raise
+        link.send_block = send_block
+
+        try:
+            await pc.resume()
+        except Exception:          # the resume may come back with the pause it ran into: the state is judged below
+            pass
+        await wait_state(pc, ("paused", "error", "idle"), 60)
+        hook["handled"] = True
+        for ev in held_back:                              # late, to a paused printer: it must change nothing
+            pc._on_link_event(ev)
+        assert hook["stop_seen"] is not None, "the resume's pre-fill sent no block after the driver was muted"
+        assert hook["stop_seen"] is (order == "event_first"), hook
+        assert pc.state == "paused", pc.message
+        assert r.store.get_job(job["id"])["state"] == "paused"
+        assert "inkjet driver" in pc.message and "lost" in pc.message, pc.message
+
+        link.send_block = orig_send
+        if order == "sender_first":
+            link._listeners[link._listeners.index(deferred)] = ctl
+        await asyncio.to_thread(r.sim.control, op="clear")
+        t_end = asyncio.get_running_loop().time() + 30
+        while not link.connected:
+            assert asyncio.get_running_loop().time() < t_end, "the driver does not answer again after the mute"
+            await asyncio.sleep(0.05)
+        for _ in range(4):          # the operator resumes; a loaded machine may pause once more (underrun)
+            await pc.resume()
+            await wait_state(pc, ("idle", "error", "paused"), 120)
+            if pc.state != "paused":
+                break
+        assert pc.state == "idle", pc.message
+        assert r.store.get_job(job["id"])["state"] == "completed"
+        assert_fired_exactly(r.sim, pc.info.first_line, pc.info.last_line, job_id=job["id"])
