@@ -32,6 +32,8 @@ _sinks: list = []           # callables(record) that want every slow callback of
 _installed = False
 _running: dict[int, list] = {}  # thread id -> [t0, seen_product_coroutine] of the callback it runs now
 _HOST = os.sep + "helixhost" + os.sep
+_sampler_thread = None
+_sampler_lock = threading.Lock()
 
 
 def _run_delay_ns() -> int:
@@ -105,9 +107,19 @@ def _sampler() -> None:
                     slot[1], slot[2] = coro, anyf
 
 
+def _start_sampler() -> None:
+    global _sampler_thread
+    with _sampler_lock:
+        if _sampler_thread is None:
+            _sampler_thread = threading.Thread(target=_sampler, name="loopwatch-sampler", daemon=True)
+            _sampler_thread.start()
+
+
 def _timed_run(self):
     if not _sinks:
         return _orig_run(self)
+    if _sampler_thread is None:          # started with the first callback: processes without a loop get no thread
+        _start_sampler()
     tid = threading.get_ident()
     slot = [time.monotonic(), None, None]
     outer = _running.get(tid)
@@ -142,7 +154,6 @@ def install() -> None:
         return
     asyncio.events.Handle._run = _timed_run
     _installed = True
-    threading.Thread(target=_sampler, name="loopwatch-sampler", daemon=True).start()
     if os.environ.get("HELIX_LOOP_DEBUG") == "1":
         orig_init = asyncio.BaseEventLoop.__init__
 
