@@ -10,7 +10,9 @@ The hook: the first pre-fill block of the resume mutes the simulated driver (``i
 the link has called the driver lost, then sent (and refused: the link is down). ``event_first`` lets the link's
 event reach the controller at once (as it does in the link's ticker); ``sender_first`` holds the event back
 from the controller until the sender's error has been handled, so the other path is taken. The hook records
-which one the controller had seen when the sender's error came, so each run proves its ordering.
+the order in which the controller got the two, so each run proves its ordering. (Found on the way: during a
+resume's pre-fill the controller is still "paused", so it ignores the link's event; the sender's error is what
+pauses the job in both orderings.)
 """
 from __future__ import annotations
 
@@ -39,18 +41,19 @@ async def test_link_lost_during_the_resume_prefill_pauses_and_the_next_resume_pr
         lost = asyncio.Event()
         link.add_listener(lambda ev: ev.get("type") == "driver_lost" and lost.set())
         held_back: list = []
-        hook = {"armed": True, "stop_seen": None, "handled": False}
-        if order == "sender_first":
-            # the controller's listener gets driver_lost only after the sender's error was handled
-            ctl = pc._on_link_event
-            i = link._listeners.index(ctl)
+        seen: list = []              # the order in which the controller got the two: "event", "sender"
+        hook = {"armed": True, "handled": False}
+        ctl = pc._on_link_event
+        i = link._listeners.index(ctl)
 
-            def deferred(ev, _ctl=ctl):
-                if ev.get("type") == "driver_lost" and not hook["handled"]:
-                    held_back.append(ev)
+        def relay(ev, _ctl=ctl):
+            if ev.get("type") == "driver_lost":
+                if order == "sender_first" and not hook["handled"]:
+                    held_back.append(ev)           # to the controller after the sender's error was handled
                     return None
-                return _ctl(ev)
-            link._listeners[i] = deferred
+                seen.append("event")
+            return _ctl(ev)
+        link._listeners[i] = relay             # before the test's own listener: the controller hears it first
 
         orig_send = link.send_block
 
@@ -63,7 +66,7 @@ async def test_link_lost_during_the_resume_prefill_pauses_and_the_next_resume_pr
             try:
                 return await orig_send(block)
             except DriverLostError:
-                hook["stop_seen"] = pc._stop_reason is not None
+                seen.append("sender")
                 raise
         link.send_block = send_block
 
@@ -74,16 +77,16 @@ async def test_link_lost_during_the_resume_prefill_pauses_and_the_next_resume_pr
         await wait_state(pc, ("paused", "error", "idle"), 60)
         hook["handled"] = True
         for ev in held_back:                              # late, to a paused printer: it must change nothing
-            pc._on_link_event(ev)
-        assert hook["stop_seen"] is not None, "the resume's pre-fill sent no block after the driver was muted"
-        assert hook["stop_seen"] is (order == "event_first"), hook
+            relay(ev)
+        assert "sender" in seen, f"the resume's pre-fill sent no block after the driver was muted: {seen}"
+        assert seen[0] == order.split("_")[0], (order, seen)      # the ordering this run forced
         assert pc.state == "paused", pc.message
         assert r.store.get_job(job["id"])["state"] == "paused"
-        assert "inkjet driver" in pc.message and "lost" in pc.message, pc.message
+        # the reason names the driver that went quiet ("lost: no frame for ..." or "is not answering")
+        assert "inkjet driver" in pc.message and ("lost" in pc.message or "not answering" in pc.message), pc.message
 
         link.send_block = orig_send
-        if order == "sender_first":
-            link._listeners[link._listeners.index(deferred)] = ctl
+        link._listeners[link._listeners.index(relay)] = ctl
         await asyncio.to_thread(r.sim.control, op="clear")
         t_end = asyncio.get_running_loop().time() + 30
         while not link.connected:

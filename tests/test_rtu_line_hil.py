@@ -158,6 +158,7 @@ async def test_rtu_faults_below_the_threshold_are_retried_and_the_print_is_exact
         store.close()
 
 
+@pytest.mark.timeout(240)        # a whole RTU print and a silence (a hang guard: 120 s ran out at load 30)
 @pytest.mark.parametrize("order", ["drive_lost_first", "underrun_first"])
 async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(procs, tmp_path, order):
     """The drive stops answering for many frames (more in a row than max_failed_polls): the print stops, the
