@@ -194,6 +194,9 @@ def _loopwatch_file(tmp_path_factory) -> Path:
     """One file per xdist worker: the slow callbacks of every process its tests start (tests/_site)."""
     path = tmp_path_factory.getbasetemp() / f"loopwatch-{os.getpid()}.jsonl"
     path.touch()
+    if os.environ.get("HELIX_LOOPWATCH") == "off":
+        yield path
+        return
     site = str(TESTS / "_site")
     old = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = site + (os.pathsep + old if old else "")
@@ -211,7 +214,10 @@ def _no_slow_callbacks(_loopwatch_file):
     """Fails a test during which an asyncio loop of the host (in this process, or a daemon it started) ran a
     callback that held the loop >= 100 ms, net of time the kernel had the thread waiting to run.
     ``HELIX_LOOPWATCH=warn`` turns the failure into a warning (to time the suite while known slow callbacks
-    are being fixed); the default is to fail."""
+    are being fixed), ``off`` does not watch at all (to measure what watching costs); the default is to fail."""
+    if os.environ.get("HELIX_LOOPWATCH") == "off":
+        yield
+        return
     start = _loopwatch_file.stat().st_size
     with loopwatch.watching() as w:
         yield
