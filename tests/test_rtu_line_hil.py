@@ -167,24 +167,45 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
     standstill (the simulated drive's own status). Automatic resume is off here, so the stop is what is seen.
 
     Two things race here: the drive's link called lost (failed polls) and the driver's underrun (the host
-    cannot stream ahead of an arm it cannot see). Both orderings are forced (issue 20): ``drive_lost_first``
-    calls the link lost at the first failed poll, well before the driver's buffer can run dry;
-    ``underrun_first`` never calls it lost (thresholds out of reach), so the underrun stops the print and its
-    reason must still say the drive was silent (e182c96)."""
+    cannot stream ahead of an arm it cannot see). Both orderings are forced (issue 20), at the controller:
+    ``drive_lost_first`` holds the link's underrun events back from the controller until the drive has been
+    called lost (the drive's own threshold, unchanged); ``underrun_first`` never calls the drive lost
+    (thresholds out of reach), so the underrun stops the print and its reason must still say that the drive
+    was silent (e182c96)."""
     import asyncio
     from driver_record import assert_fired_prefix
     from test_printer_hil import small_job, wait_line, wait_state
     mini, sim, store, pc = _rtu_print_rig(procs, tmp_path, auto_resume_max=0)
     await pc.start()
+    drive_lost = asyncio.Event()
+    pc.drive.add_listener(lambda ev: ev.get("type") == "link_lost" and drive_lost.set())   # after the controller's
+    held: list = []
     if order == "underrun_first":
         pc.drive.max_failed_polls, pc.drive.link_timeout_s = 10 ** 6, 1e6
     else:
-        pc.drive.max_failed_polls = 1
+        ctl = pc._on_link_event
+        i = pc.link._listeners.index(ctl)
+
+        def relay(ev, _ctl=ctl):
+            if ev.get("type") == "underrun" and not drive_lost.is_set():
+                held.append(ev)
+                return None
+            return _ctl(ev)
+        pc.link._listeners[i] = relay
     try:
         job = small_job(store, tmp_path, mini, height_mm=3.0)
         await pc.start_job(job["id"])
         await wait_line(pc, pc.info.first_line + mini.lines_per_rev // 2, 60)
         assert sim.control(op="inject", target="rtu", fault="silent", count=40)["ok"]
+        if order == "drive_lost_first":
+            try:
+                await asyncio.wait_for(drive_lost.wait(), 30)
+            except asyncio.TimeoutError:
+                raise AssertionError(f"the silent drive was not called lost within 30 s (its threshold: "
+                                     f"{pc.drive.max_failed_polls} failed polls); drive {pc.drive.status()}; "
+                                     f"underruns held back: {len(held)}") from None
+            for ev in held:
+                relay(ev)
         await wait_state(pc, ("error", "idle", "paused"), 30)
         assert pc.state == "paused", pc.message
         j = store.get_job(job["id"])
