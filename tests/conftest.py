@@ -233,11 +233,11 @@ def _no_slow_callbacks(_loopwatch_file):
                                   for r in other[:5]))
     if bad and os.environ.get("HELIX_LOOPWATCH", "fail") == "warn":
         warnings.warn(f"HELIX_LOOPWATCH=warn: {len(bad)} slow callback(s) of the host not failed: "
-                      + "; ".join(f"{r['ms']} ms {r.get('host_coroutine') or r.get('host_code')}" for r in bad[:8]))
+                      + "; ".join(f"{r['ms']} ms {r.get('host_code')}" for r in bad[:8]))
     elif bad:
         pytest.fail(f"{len(bad)} callback(s) held the host's event loop >= {loopwatch.THRESHOLD_S * 1000:.0f} ms "
                     f"(net of run-queue wait; tests/loopwatch.py): "
                     + "; ".join(f"{r['ms']} ms (wall {r['wall_ms']}) {r['callback']}"
-                                + f" in {r.get('host_coroutine') or r.get('host_code')}"
+                                + f" in {r.get('host_code')} (coroutine {r.get('host_coroutine')})"
                                 + (f" in pid {r['pid']} [{r['argv'][:120]}]" if r.get("argv") else " in the test process")
                                 for r in bad[:8]), pytrace=False)

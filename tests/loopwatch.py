@@ -94,17 +94,26 @@ def _host_frames(frame) -> tuple[str | None, str | None]:
 
 def _sampler() -> None:
     """Every 20 ms: a callback running for more than half the threshold is looked at, and what host code is on
-    its stack then is kept with it (the host caught in the act, not a callback held up by the machine)."""
+    its stack then is counted with it (the host caught in the act, not a callback held up by the machine)."""
     while True:
         time.sleep(0.02)
         now = time.monotonic()
         frames = None
         for tid, slot in list(_running.items()):
-            if slot[1] is None and now - slot[0] > THRESHOLD_S / 2:
+            if now - slot[0] > THRESHOLD_S / 2:
                 frames = frames if frames is not None else sys._current_frames()
                 coro, anyf = _host_frames(frames.get(tid))
                 if anyf:
-                    slot[1], slot[2] = coro, anyf
+                    slot[1] = slot[1] or coro
+                    slot[2][anyf] = slot[2].get(anyf, 0) + 1
+
+
+def _where(counts: dict) -> str | None:
+    """The host code a slow callback was caught in, most samples first: "file:line name (N samples)"."""
+    if not counts:
+        return None
+    top = sorted(counts.items(), key=lambda kv: -kv[1])[:3]
+    return "; ".join(f"{w} ({n}x)" for w, n in top)
 
 
 def _start_sampler() -> None:
@@ -121,7 +130,7 @@ def _timed_run(self):
     if _sampler_thread is None:          # started with the first callback: processes without a loop get no thread
         _start_sampler()
     tid = threading.get_ident()
-    slot = [time.monotonic(), None, None]
+    slot = [time.monotonic(), None, {}]
     outer = _running.get(tid)
     _running[tid] = slot
     t0 = slot[0]
@@ -138,7 +147,7 @@ def _timed_run(self):
             held = dt - (_run_delay_ns() - w0) / 1e9
             if held >= THRESHOLD_S:
                 rec = {"pid": os.getpid(), "thread": threading.current_thread().name, "callback": describe(self),
-                       "file": task_file(self), "host_coroutine": slot[1], "host_code": slot[2],
+                       "file": task_file(self), "host_coroutine": slot[1], "host_code": _where(slot[2]),
                        "ms": round(held * 1000, 1), "wall_ms": round(dt * 1000, 1)}
                 for sink in list(_sinks):
                     try:

@@ -169,7 +169,8 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
     Two things race here: the drive's link called lost (failed polls) and the driver's underrun (the host
     cannot stream ahead of an arm it cannot see). Both orderings are forced (issue 20), at the controller:
     ``drive_lost_first`` holds the link's underrun events back from the controller until the drive has been
-    called lost (the drive's own threshold, unchanged); ``underrun_first`` never calls the drive lost
+    called lost (the drive's own threshold, unchanged; an underrun then, while pausing, is the reason shown,
+    with the drive's silence in it); ``underrun_first`` never calls the drive lost
     (thresholds out of reach), so the underrun stops the print and its reason must still say that the drive
     was silent (e182c96)."""
     import asyncio
@@ -178,7 +179,13 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
     mini, sim, store, pc = _rtu_print_rig(procs, tmp_path, auto_resume_max=0)
     await pc.start()
     drive_lost = asyncio.Event()
-    pc.drive.add_listener(lambda ev: ev.get("type") == "link_lost" and drive_lost.set())   # after the controller's
+    seen: list = []              # what reached the controller, in order: "drive_lost", "underrun"
+
+    def on_drive(ev):            # registered after the controller's own listener: it heard it already
+        if ev.get("type") == "link_lost" and not drive_lost.is_set():
+            seen.append("drive_lost")
+            drive_lost.set()
+    pc.drive.add_listener(on_drive)
     held: list = []
     if order == "underrun_first":
         pc.drive.max_failed_polls, pc.drive.link_timeout_s = 10 ** 6, 1e6
@@ -187,9 +194,11 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
         i = pc.link._listeners.index(ctl)
 
         def relay(ev, _ctl=ctl):
-            if ev.get("type") == "underrun" and not drive_lost.is_set():
-                held.append(ev)
-                return None
+            if ev.get("type") == "underrun":
+                if not drive_lost.is_set():
+                    held.append(ev)
+                    return None
+                seen.append("underrun")
             return _ctl(ev)
         pc.link._listeners[i] = relay
     try:
@@ -217,8 +226,10 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
                                         or ("attempts; on RTU" in text)), text
             if order == "underrun_first":
                 assert "underrun" in text and "had not answered" in text, text
-            else:
-                assert "underrun" not in text, text
+        if order == "drive_lost_first":
+            # the drive was called lost (by its own threshold) before any underrun reached the controller; an
+            # underrun after it, while pausing, may still be the reason shown: it then names the silent drive too
+            assert seen and seen[0] == "drive_lost", seen
         # safe: the driver fires nothing more (its own record: a prefix, each line once) ...
         last = assert_fired_prefix(sim, pc.info.first_line, job_id=job["id"])
         assert last < pc.info.last_line
