@@ -241,3 +241,16 @@ def _no_slow_callbacks(_loopwatch_file):
                                 + f" in {r.get('host_code')} (coroutine {r.get('host_coroutine')})"
                                 + (f" in pid {r['pid']} [{r['argv'][:120]}]" if r.get("argv") else " in the test process")
                                 for r in bad[:8]), pytrace=False)
+
+
+# ------------------------------------------------------------------ xdist: what a module shares stays together
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (``--dist loadgroup``, pyproject addopts) the tests of a module that share a
+    module-scoped fixture (a daemon, a browser, a sliced model, the demo's print) go to one worker, so the
+    fixture is built once, as in a serial run; every other test is balanced across the workers one by one."""
+    for item in items:
+        fi = getattr(item, "_fixtureinfo", None)
+        if fi is None:
+            continue
+        if any(getattr(d, "scope", None) == "module" for defs in fi.name2fixturedefs.values() for d in defs):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
