@@ -41,8 +41,9 @@ from collections import OrderedDict
 
 import numpy as np
 
-__all__ = ["BleedEroder", "vanishing_parts"]
+from .runs import merge_sorted, to_csr, transpose_runs
 
+__all__ = ["BleedEroder", "vanishing_parts", "transpose_runs"]
 
 
 class _Head:
@@ -169,7 +170,7 @@ class BleedEroder:
             lines.append(rr + (k0 - e.H))
             starts.append(ra + e.first + j0)
             stops.append(rb + e.first + j0)
-        return _csr(lines, starts, stops, L, N)
+        return to_csr(lines, starts, stops, L, N)
 
     def _block(self, e: _Head, n: int, k0: int, k1: int, j0: int, j1: int):
         """Kept samples of head e's real nozzles j0:j1, lines k0:k1 of revolution n, as column runs
@@ -212,67 +213,7 @@ class BleedEroder:
         cnt = np.cumsum(d)                                     # terms covering [p[i], p[i+1])
         seg = np.flatnonzero((cnt[:-1] == T) & (c[1:] == c[:-1]) & (p[1:] > p[:-1]))
         jr, u, v = c[seg], p[seg], p[seg + 1]
-        if len(jr) > 1:                                        # join pieces that touch
-            new = np.ones(len(jr), bool)
-            new[1:] = (jr[1:] != jr[:-1]) | (u[1:] != v[:-1])
-            last = np.empty(len(jr), bool)
-            last[:-1] = new[1:]
-            last[-1] = True
-            jr, u, v = jr[new], u[new], v[last]
-        return jr, u, v
-
-
-def transpose_runs(major, a, b):
-    """Runs (major, a, b) (minor a:b inside in row ``major``; no two overlap) -> the same set as runs
-    (minor, u, v) (major u:v inside in column ``minor``), sorted by minor then u.
-
-    Column runs begin and end where the coverage of consecutive rows differs, so the work follows the
-    boundaries, never rows x columns: the difference of rows t-1 and t is the running sum of +-1 events
-    at the ends of both rows' runs."""
-    e = np.empty(0, np.int64)
-    if len(major) == 0:
-        return e, e, e
-    major = np.asarray(major, np.int64)
-    a = np.asarray(a, np.int64)
-    b = np.asarray(b, np.int64)
-    one = np.ones(len(major), np.int64)
-    # at boundary t = row: +1 at a, -1 at b (row enters); at t = row + 1: the reverse (row leaves)
-    t = np.concatenate([major, major, major + 1, major + 1])
-    x = np.concatenate([a, b, a, b])
-    dl = np.concatenate([one, -one, -one, one])
-    order = np.lexsort((x, t))
-    t, x, dl = t[order], x[order], dl[order]
-    g = np.cumsum(dl)                                         # f_t - f_(t-1) on [x[i], x[i+1])
-    seg = np.flatnonzero((g[:-1] != 0) & (t[1:] == t[:-1]) & (x[1:] > x[:-1]))
-    x0, x1, gt, tt = x[seg], x[seg + 1], g[seg], t[seg]
-    width = x1 - x0
-    cols = np.repeat(x0 - np.cumsum(width) + width, width) + np.arange(int(width.sum()))
-    rows = np.repeat(tt, width)
-    sign = np.repeat(gt, width)
-    st = sign > 0
-    so = np.lexsort((rows[st], cols[st]))
-    eo = np.lexsort((rows[~st], cols[~st]))
-    return cols[st][so], rows[st][so], rows[~st][eo]
-
-
-def _csr(lines, starts, stops, L: int, N: int):
-    """Per-head runs -> sorted CSR with touching runs (head seams) merged."""
-    if not lines or sum(len(x) for x in lines) == 0:
-        return np.zeros(L + 1, dtype=np.int64), np.empty(0, np.int64), np.empty(0, np.int64)
-    line = np.concatenate(lines).astype(np.int64)
-    start = np.concatenate(starts).astype(np.int64)
-    stop = np.concatenate(stops).astype(np.int64)
-    order = np.argsort(line * N + start, kind="stable")
-    line, start, stop = line[order], start[order], stop[order]
-    new = np.ones(len(line), dtype=bool)
-    new[1:] = (line[1:] != line[:-1]) | (start[1:] > stop[:-1])
-    grp = np.cumsum(new) - 1
-    stop_m = np.zeros(int(grp[-1]) + 1, dtype=np.int64)
-    np.maximum.at(stop_m, grp, stop)
-    line, start = line[new], start[new]
-    offsets = np.zeros(L + 1, dtype=np.int64)
-    np.cumsum(np.bincount(line, minlength=L), out=offsets[1:])
-    return offsets, start, stop_m
+        return merge_sorted(jr, u, v)                          # join pieces that touch
 
 
 def vanishing_parts(parts, bleed_xy_mm: float, bleed_z_mm: float, max_voxels: int = 200_000):

@@ -18,7 +18,7 @@ Such a job is a YAML file with a ``pattern:`` key, printable like any job:
       fill: [...]                     # fraction of the mark's samples fired (1 = all; thinned by a
                                       #   fixed hash of (layer mod 4, line, nozzle), for density ladders)
 
-Hooks (smallest possible): :func:`helixhost.model.prepare` hands such a file to :func:`prepare_pattern`,
+Hooks (smallest possible): :func:`helixhost.geometry.model.prepare` hands such a file to :func:`prepare_pattern`,
 which returns the usual ``PreparedModel`` whose ``mesh`` is the pattern's envelope (an annulus: bounds,
 placement checks, the pipeline's record) carrying the pattern in ``mesh.metadata``; ``HelixSlicer`` then
 takes ``runs(n)`` and ``revolutions`` from the pattern (:func:`pattern_of`).  A pattern is printed as it is
@@ -34,6 +34,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 import yaml
+
+from ..config import ConfigError, Section, load_yaml
+from .prepared import MeshError, PlacedPart, PreparedModel, RepairReport, check_fit
+from .runs import to_csr, transpose_runs, union
 
 __all__ = ["GridPattern", "PatternError", "is_pattern_file", "prepare_pattern", "pattern_of", "MARK_KEYS"]
 
@@ -82,7 +86,6 @@ class GridPattern:
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<pattern>") -> "GridPattern":
-        from ..config import Section
         sec = Section(d, source)
         kind = sec.getstr("pattern")
         name = sec.getstr("machine")
@@ -114,7 +117,6 @@ class GridPattern:
     def load(cls, path) -> "GridPattern":
         """Load a pattern file (libyaml's C loader where PyYAML has it: a nozzle check of helix-ref
         holds 43,000 numbers, 23 s with the pure-Python loader)."""
-        from ..config import ConfigError, load_yaml
         loader = getattr(yaml, "CSafeLoader", None)
         if loader is None:
             return cls.from_dict(load_yaml(path), source=str(path))
@@ -159,7 +161,6 @@ class GridPattern:
 
     def runs(self, machine, n: int):
         """CSR runs of revolution n (as HelixSlicer.runs): every mark printing in revolution n."""
-        from .bleed import _csr, transpose_runs
         L, N = machine.lines_per_rev, machine.num_nozzles
         m = self.marks
         sel = np.flatnonzero((m["n0"] <= n) & (n < m["n1"]))
@@ -186,7 +187,7 @@ class GridPattern:
             fills = [m["fill"][mark], m["fill"][mark][b]]
             groups = [2 * mark, 2 * mark[b] + 1]         # a mark's pieces, before and after line L
         if not cols:
-            return _csr([], [], [], L, N)
+            return to_csr([], [], [], L, N)
         col = np.concatenate(cols)
         u = np.concatenate(us)
         v = np.concatenate(vs)
@@ -196,7 +197,7 @@ class GridPattern:
         col, u, v, f, grp = col[ok], u[ok], v[ok], f[ok], grp[ok]
         full = f >= 1.0
         # overlapping marks in one column: union by a per-column sweep
-        rows, ra, rb = transpose_runs(*_union(col[full], u[full], v[full]))
+        rows, ra, rb = transpose_runs(*union(col[full], u[full], v[full]))
         lines, starts, stops = [rows], [ra], [rb]
         if (~full).any():                            # thinned marks: a dense block per mark piece
             layer = (n % THIN_LAYERS) * L
@@ -220,32 +221,13 @@ class GridPattern:
                 starts.append(a1 + c0)
                 stops.append(b1 + c0)
         if len(lines) > 1:                           # union of full and thinned marks, per line
-            ln, a, b = _union(np.concatenate(lines), np.concatenate(starts), np.concatenate(stops))
+            ln, a, b = union(np.concatenate(lines), np.concatenate(starts), np.concatenate(stops))
             lines, starts, stops = [ln], [a], [b]
-        out = _csr(lines, starts, stops, L, N)
+        out = to_csr(lines, starts, stops, L, N)
         if len(cache) > 16:
             cache.clear()
         cache[key] = tuple(x.copy() for x in out)
         return out
-
-
-def _union(major, a, b):
-    """Intervals (major, a, b), possibly overlapping -> their union as disjoint sorted intervals."""
-    e = np.empty(0, np.int64)
-    if len(major) == 0:
-        return e, e, e
-    major, a, b = (np.asarray(x, np.int64) for x in (major, a, b))
-    o = np.lexsort((a, major))
-    major, a, b = major[o], a[o], b[o]
-    # running max of b within each major: a new interval starts where a > max(b so far)
-    key_b = b + major * (1 << 40)
-    runmax = np.maximum.accumulate(key_b)
-    new = np.ones(len(a), bool)
-    new[1:] = (major[1:] != major[:-1]) | (a[1:] + major[1:] * (1 << 40) > runmax[:-1])
-    grp = np.cumsum(new) - 1
-    stop = np.zeros(int(grp[-1]) + 1, np.int64)
-    np.maximum.at(stop, grp, b)
-    return major[new], a[new], stop
 
 
 def is_pattern_file(path) -> bool:
@@ -258,7 +240,6 @@ def is_pattern_file(path) -> bool:
 
 def prepare_pattern(path, machine):
     """helixhost.model.prepare for a pattern file: a PreparedModel whose mesh is the envelope."""
-    from .model import MeshError, PlacedPart, PreparedModel, RepairReport, check_fit
     try:
         pat = GridPattern.load(path)
         pat.check_machine(machine)
@@ -278,13 +259,10 @@ def prepare_pattern(path, machine):
 
 
 def pattern_of(mesh, machine):
-    """The GridPattern a mesh stands for (HelixSlicer's hook), checked against the machine; else None."""
+    """The GridPattern a mesh stands for (HelixSlicer's hook), checked against the machine (PatternError
+    when it was made for another one; the slicer says it as its SlicerError); else None."""
     pat = getattr(mesh, "metadata", {}).get(META_KEY) if mesh is not None else None
     if pat is None:
         return None
-    try:
-        pat.check_machine(machine)
-    except PatternError as e:
-        from .slicer import SlicerError
-        raise SlicerError(str(e)) from None
+    pat.check_machine(machine)
     return pat

@@ -64,8 +64,11 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from . import sweep, sweep_jit
+from . import model as _model, sweep, sweep_jit
+from .bleed import BleedEroder
 from .machine import Machine
+from .pattern import PatternError, pattern_of
+from .runs import csr_offsets, merge_sorted, sort_runs
 
 __all__ = ["HelixSlicer", "SlicerError"]
 
@@ -105,24 +108,7 @@ def _load_mesh(model, machine: Machine) -> trimesh.Trimesh:
         return model
     if isinstance(getattr(model, "mesh", None), trimesh.Trimesh):   # a helixhost.model.PreparedModel
         return model.mesh
-    try:
-        from . import model as _model_mod          # written by another engineer; optional
-    except ModuleNotFoundError as e:
-        if e.name not in ("helixhost.model", "helixhost.geometry.model"):
-            raise
-        _model_mod = None
-    if _model_mod is not None and hasattr(_model_mod, "prepare"):
-        return _model_mod.prepare(model, machine).mesh
-    if isinstance(model, (str, os.PathLike)):
-        if not os.path.isfile(model):
-            raise SlicerError(f"model file {os.fspath(model)!r} does not exist; give a mesh file "
-                              f"(STL, OBJ, PLY, 3MF), a job file or a trimesh.Trimesh")
-        mesh = trimesh.load(os.fspath(model), force="mesh")
-        if not isinstance(mesh, trimesh.Trimesh):
-            raise SlicerError(f"{os.fspath(model)!r} holds no triangle mesh")
-        return mesh
-    raise SlicerError(f"cannot slice a {type(model).__name__}: give a trimesh.Trimesh, a mesh file path "
-                      f"or a job (helixhost.model is needed for jobs)")
+    return _model.prepare(model, machine).mesh       # a mesh or job file, a Job, builtin:propeller
 
 
 def _axis_distance(tri_xy: np.ndarray) -> float:
@@ -162,8 +148,10 @@ class HelixSlicer:
             machine = Machine.load(machine)
         self.machine = machine
         mesh = _load_mesh(model, machine)
-        from .pattern import pattern_of     # print-grid calibration jobs (issue 14)
-        self._pattern = pattern_of(mesh, machine)
+        try:
+            self._pattern = pattern_of(mesh, machine)     # print-grid calibration jobs (issue 14)
+        except PatternError as e:                         # made for another machine
+            raise SlicerError(str(e)) from None
         self._prepare_mesh(mesh)
         self._prepare_machine()
         self._revolutions = None
@@ -320,7 +308,6 @@ class HelixSlicer:
             return self._pattern.runs(self.machine, n)
         if self.machine.compensation.bleeds:
             if getattr(self, "_eroder", None) is None:
-                from .bleed import BleedEroder
                 self._eroder = BleedEroder(self)
             out = self._eroder.runs(n)
             self.last_faces = None                     # eroded runs: no face labels
@@ -428,27 +415,14 @@ class HelixSlicer:
             e = np.empty(0, np.int64)
             self.last_faces = (n, np.zeros(L + 1, dtype=np.int64), e, e, e) if self._labels_ok() else None
             return np.zeros(L + 1, dtype=np.int64), np.empty(0, np.int64), np.empty(0, np.int64)
-        line = np.concatenate(lines).astype(np.int64)
-        start = np.concatenate(starts).astype(np.int64)
-        stop = np.concatenate(stops).astype(np.int64)
-        order = np.argsort(line * N + start, kind="stable")
-        line, start, stop = line[order], start[order], stop[order]
+        line, start, stop, order = sort_runs(lines, starts, stops, N)
         if self._labels_ok() and len(fids):      # the unmerged runs and their faces (runs_faces)
-            off_u = np.zeros(L + 1, dtype=np.int64)
-            np.cumsum(np.bincount(line, minlength=L), out=off_u[1:])
-            self.last_faces = (n, off_u, start, stop, np.concatenate(fids)[order])
+            self.last_faces = (n, csr_offsets(line, L), start, stop, np.concatenate(fids)[order])
         else:
             self.last_faces = None
         # merge runs that touch (head seams, outside gaps narrower than the nozzle pitch)
-        new = np.ones(len(line), dtype=bool)
-        new[1:] = (line[1:] != line[:-1]) | (start[1:] != stop[:-1])
-        last = np.empty(len(line), dtype=bool)
-        last[:-1] = new[1:]
-        last[-1] = True
-        line, start, stop = line[new], start[new], stop[last]
-        offsets = np.zeros(L + 1, dtype=np.int64)
-        np.cumsum(np.bincount(line, minlength=L), out=offsets[1:])
-        return offsets, start, stop
+        line, start, stop = merge_sorted(line, start, stop)
+        return csr_offsets(line, L), start, stop
 
     def _labels_ok(self) -> bool:
         return self._sweep and sweep_jit.available() and bool(getattr(self, "_face_bits", 0))
@@ -470,7 +444,6 @@ class HelixSlicer:
         if self._sweep:                          # the same crossings, less work (geometry.sweep)
             return sweep.crossings(self, g, n)
         m = self.machine
-        L = m.lines_per_rev
         zl = m.z0_mm + (n + self._kL) * m.layer_mm + g.dz          # (L,) the contract's z_k
         faces = self._band_faces(float(zl[0]), float(zl[-1]))
         if len(faces):
@@ -481,41 +454,18 @@ class HelixSlicer:
         self.last_stats["faces"] += len(faces)
         klo = np.searchsorted(zl, self._f_zmin[faces], "left")     # first line with z_k >= zmin
         khi = np.searchsorted(zl, self._f_zmax[faces], "left")     # first line with z_k >= zmax
-        scale = L / (2 * math.pi)
-        a0 = (self._f_a0[faces] - m.phi0_rad - g.phase) * scale
-        ka = np.floor(a0).astype(np.int64) - 2
-        kb = np.ceil(a0 + self._f_aw[faces] * scale).astype(np.int64) + 3
-        length = kb - ka
-        allf = self._f_all[faces] | (length >= L)
-        ka = np.mod(ka, L)
-        s1 = np.where(allf, klo, np.maximum(klo, ka))
-        e1 = np.where(allf, khi, np.minimum(khi, ka + length))
-        s2 = np.where(allf, 0, np.maximum(klo, ka - L))
-        e2 = np.where(allf, 0, np.minimum(khi, ka + length - L))
-        face = np.concatenate([faces, faces])
-        start = np.concatenate([s1, s2])
-        cnt = np.maximum(np.concatenate([e1 - s1, e2 - s2]), 0)
-        nz = cnt > 0
-        face, start, cnt = face[nz], start[nz], cnt[nz]
-        if len(face) == 0:
+        face, start, cnt = sweep.sector_lines(self._f_a0[faces], self._f_aw[faces], self._f_all[faces],
+                                              klo, khi, m, g, pad=2)
+        if len(cnt) == 0:
             return empty
-        cum = np.cumsum(cnt)
-        self.last_stats["pairs"] += int(cum[-1])
+        face = faces[face]
+        self.last_stats["pairs"] += int(cnt.sum())
         out_k, out_r, out_s = [], [], []
-        i = 0
-        npieces = len(cnt)
-        while i < npieces:
-            base = cum[i - 1] if i else 0
-            j = int(np.searchsorted(cum, base + CHUNK_PAIRS, "right"))
-            j = max(j, i + 1)
-            c = cnt[i:j]
-            tri = np.repeat(face[i:j], c)
-            kk = np.arange(len(tri), dtype=np.int64) - np.repeat(np.cumsum(c) - c - start[i:j], c)
-            kr, rr, sr = self._kernel(g, zl, tri, kk)
+        for i, j, kk in sweep.chunks(cnt, start, CHUNK_PAIRS):
+            kr, rr, sr = self._kernel(g, zl, np.repeat(face[i:j], cnt[i:j]), kk)
             out_k.append(kr)
             out_r.append(rr)
             out_s.append(sr)
-            i = j
         k = np.concatenate(out_k)
         self.last_stats["crossings"] += len(k)
         return k, np.concatenate(out_r), np.concatenate(out_s)
@@ -540,17 +490,4 @@ class HelixSlicer:
         xb = B[:, 2] + t * B[:, 3]
         yb = B[:, 4] + t * B[:, 5]
         del A, B, t
-        ypa = ya * c - xa * s
-        ypb = yb * c - xb * s
-        pb = ypb > 0
-        hit = np.flatnonzero((ypa > 0) != pb)
-        if len(hit) == 0:
-            return np.empty(0, np.int64), np.empty(0, np.float64), np.empty(0, np.int8)
-        c, s = c[hit], s[hit]
-        xpa = xa[hit] * c + ya[hit] * s
-        xpb = xb[hit] * c + yb[hit] * s
-        ya_, yb_ = ypa[hit], ypb[hit]
-        r = xpa + (xpb - xpa) * (ya_ / (ya_ - yb_))
-        keep = r > g.rmin
-        sign = np.where(pb[hit][keep], 1, -1).astype(np.int8)
-        return k[hit][keep], r[keep], sign
+        return sweep.ray_hits(xa, ya, xb, yb, c, s, k, g.rmin)

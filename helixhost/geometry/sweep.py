@@ -84,7 +84,6 @@ def pieces(sl, g, n: int):
     """Revolution ``n``'s pieces for group ``g``: (z_k (L,), edge a, edge b, first line, line count)
     per piece, or None when no ray can cut anything."""
     m = sl.machine
-    L = m.lines_per_rev
     zl, faces = band(sl, g, n)
     if len(faces) == 0:
         return None
@@ -109,26 +108,10 @@ def pieces(sl, g, n: int):
     x3, y3 = _cut(sl._edge, eb, za)
     x4, y4 = _cut(sl._edge, eb, zb)
     a0, aw, full = _hull_sector(np.stack([x1, x2, x3, x4], axis=1), np.stack([y1, y2, y3, y4], axis=1))
-    allf = allf | full
-    scale = L / (2 * math.pi)
-    a0 = (a0 - m.phi0_rad - g.phase) * scale
-    ka = np.floor(a0).astype(np.int64) - 1
-    kb = np.ceil(a0 + aw * scale).astype(np.int64) + 2
-    length = kb - ka
-    allf |= length >= L
-    ka = np.mod(ka, L)
-    s1 = np.where(allf, s0, np.maximum(s0, ka))
-    e1 = np.where(allf, e0, np.minimum(e0, ka + length))
-    s2 = np.where(allf, 0, np.maximum(s0, ka - L))
-    e2 = np.where(allf, 0, np.minimum(e0, ka + length - L))
-    pa = np.concatenate([ea, ea])
-    pb = np.concatenate([eb, eb])
-    start = np.concatenate([s1, s2])
-    cnt = np.maximum(np.concatenate([e1 - s1, e2 - s2]), 0)
-    nz = cnt > 0
-    pa, pb, start, cnt = pa[nz], pb[nz], start[nz], cnt[nz]
+    idx, start, cnt = sector_lines(a0, aw, allf | full, s0, e0, m, g, pad=1)
     if len(cnt) == 0:
         return None
+    pa, pb = ea[idx], eb[idx]
     sl.last_stats["pairs"] += int(cnt.sum())
     return zl, pa, pb, start, cnt
 
@@ -141,21 +124,13 @@ def crossings(sl, g, n: int):
     if p is None:
         return empty
     zl, pa, pb, start, cnt = p
-    cum = np.cumsum(cnt)
     cols = sl._edge_cols
     out_k, out_r, out_s = [], [], []
-    i = 0
-    npieces = len(cnt)
-    while i < npieces:
-        base = cum[i - 1] if i else 0
-        j = max(int(np.searchsorted(cum, base + SWEEP_CHUNK, "right")), i + 1)
-        c = cnt[i:j]
-        kk = np.arange(int(cum[j - 1] - base), dtype=np.int64) - np.repeat(np.cumsum(c) - c - start[i:j], c)
-        kr, rr, sr = _kernel(cols, g, zl, pa[i:j], pb[i:j], c, kk)
+    for i, j, kk in chunks(cnt, start, SWEEP_CHUNK):
+        kr, rr, sr = _kernel(cols, g, zl, pa[i:j], pb[i:j], cnt[i:j], kk)
         out_k.append(kr)
         out_r.append(rr)
         out_s.append(sr)
-        i = j
     k = np.concatenate(out_k)
     sl.last_stats["crossings"] += len(k)
     return k, np.concatenate(out_r), np.concatenate(out_s)
@@ -178,6 +153,14 @@ def _kernel(cols, g, zl, ea, eb, cnt, k):
     s = g.sin.take(k)
     xa, ya = _cut_rep(cols, ea, cnt, zk)
     xb, yb = _cut_rep(cols, eb, cnt, zk)
+    return ray_hits(xa, ya, xb, yb, c, s, k, g.rmin)
+
+
+def ray_hits(xa, ya, xb, yb, c, s, k, rmin: float):
+    """Segments (xa, ya)-(xb, yb) at the pairs' heights and their lines' rays (cos c, sin s of theta_k)
+    -> crossings (line, radius, sign) beyond ``rmin``: the end points' sides in the line's frame
+    (``y' > 0`` positive), the radius interpolated, +1 leaving (negative to positive side), -1 entering.
+    Both the reference kernel and the sweep's call it, so their radii are bit-identical."""
     ypa = ya * c - xa * s
     ypb = yb * c - xb * s
     pb = ypb > 0
@@ -185,14 +168,49 @@ def _kernel(cols, g, zl, ea, eb, cnt, k):
     if len(hit) == 0:
         return np.empty(0, np.int64), np.empty(0, np.float64), np.empty(0, np.int8)
     c, s = c[hit], s[hit]
-    xa, ya, xb, yb = xa[hit], ya[hit], xb[hit], yb[hit]
-    xpa = xa * c + ya * s
-    xpb = xb * c + yb * s
+    xpa = xa[hit] * c + ya[hit] * s
+    xpb = xb[hit] * c + yb[hit] * s
     ya_, yb_ = ypa[hit], ypb[hit]
     r = xpa + (xpb - xpa) * (ya_ / (ya_ - yb_))
-    keep = r > g.rmin
+    keep = r > rmin
     sign = np.where(pb[hit][keep], 1, -1).astype(np.int8)
     return k[hit][keep], r[keep], sign
+
+
+def sector_lines(a0, aw, allf, s0, e0, m, g, pad: int):
+    """Pieces with an angular sector (start ``a0``, width ``aw``; ``allf``: every line) on line ranges
+    ``s0:e0`` -> the lines whose ray may meet them, as ``(piece index, first line, line count)`` per
+    non-empty window (a sector across line L gives two windows): the sector in group ``g``'s lines,
+    padded by ``pad`` lines before and ``pad + 1`` after, cut to the range."""
+    L = m.lines_per_rev
+    scale = L / (2 * math.pi)
+    a0 = (a0 - m.phi0_rad - g.phase) * scale
+    ka = np.floor(a0).astype(np.int64) - pad
+    kb = np.ceil(a0 + aw * scale).astype(np.int64) + pad + 1
+    length = kb - ka
+    allf = allf | (length >= L)
+    ka = np.mod(ka, L)
+    s1 = np.where(allf, s0, np.maximum(s0, ka))
+    e1 = np.where(allf, e0, np.minimum(e0, ka + length))
+    s2 = np.where(allf, 0, np.maximum(s0, ka - L))
+    e2 = np.where(allf, 0, np.minimum(e0, ka + length - L))
+    start = np.concatenate([s1, s2])
+    cnt = np.maximum(np.concatenate([e1 - s1, e2 - s2]), 0)
+    sel = np.flatnonzero(cnt > 0)
+    return sel % len(s0), start[sel], cnt[sel]
+
+
+def chunks(cnt, start, size: int):
+    """Pieces of ``cnt[i]`` lines from ``start[i]`` -> per chunk of about ``size`` (piece, line) pairs:
+    ``(i, j, lines)``, pieces ``i:j`` and each pair's line (piece by piece, in order): bounded memory."""
+    cum = np.cumsum(cnt)
+    i = 0
+    while i < len(cnt):
+        base = cum[i - 1] if i else 0
+        j = max(int(np.searchsorted(cum, base + size, "right")), i + 1)
+        c = cnt[i:j]
+        yield i, j, np.arange(int(cum[j - 1] - base), dtype=np.int64) - np.repeat(np.cumsum(c) - c - start[i:j], c)
+        i = j
 
 
 class GroupGrid:

@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from .store_access import KeyAuditRecords
+from .store_errors import Conflict, IllegalTransition, InvalidName, NotFound, StoreError  # noqa: F401 (public here)
 
 STATES = ("queued", "printing", "paused", "completed", "aborted", "failed", "interrupted")
 FINAL_STATES = frozenset({"completed", "aborted", "failed"})
@@ -130,31 +131,6 @@ _MIGRATIONS = {
     CREATE INDEX audit_time ON audit(time);
     """,
 }
-
-
-class StoreError(Exception):
-    """A store operation was refused; the message says why and what to do."""
-    code = "store_error"
-
-
-class NotFound(StoreError, KeyError):
-    code = "not_found"
-
-    def __str__(self):          # KeyError would quote the message
-        return str(self.args[0]) if self.args else "not found"
-
-
-class Conflict(StoreError):
-    """The request conflicts with the current state (another client, an active print)."""
-    code = "conflict"
-
-
-class IllegalTransition(Conflict):
-    code = "illegal_transition"
-
-
-class InvalidName(StoreError, ValueError):
-    code = "invalid_name"
 
 
 def sanitize_filename(name: str, extensions: Iterable[str] | None = MODEL_EXTENSIONS) -> str:

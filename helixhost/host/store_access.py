@@ -7,10 +7,11 @@ from __future__ import annotations
 import sqlite3
 import time
 
+from .store_errors import Conflict, NotFound
+
 
 class KeyAuditRecords:
     def key_insert(self, key_id: str, name: str, role: str, hash_: str, legacy: bool = False) -> dict:
-        from .store import Conflict
         try:
             with self._tx() as c:
                 c.execute("INSERT INTO api_keys (id, name, role, hash, created, legacy) VALUES (?,?,?,?,?,?)",
@@ -36,7 +37,6 @@ class KeyAuditRecords:
             c.execute("UPDATE api_keys SET hash=? WHERE id=?", (hash_, str(key_id)))
 
     def key_revoke(self, name: str) -> dict:
-        from .store import Conflict, NotFound
         with self._tx() as c:
             n = c.execute("UPDATE api_keys SET revoked=? WHERE name=? AND revoked IS NULL",
                           (time.time(), str(name))).rowcount
