@@ -216,13 +216,10 @@ def test_no_module_is_too_long():
     """The guide is about 600 lines a module; the exceptions are named here, with the reason."""
     allowed = {
         "helixhost/host/api.py": "the HTTP handlers, one per route, kept together with the route table",
-        "helixhost/geometry/model.py": "loading, repair and placement share the repair report; not split yet",
         "helixhost/wire/link.py": "transport and reliability are one state machine (window, RTO, credits)",
         "helixhost/motion/drive.py": "the CiA 402 client: state machine, poll and watchdog share one connection",
         "helixhost/host/access.py": "keys, roles, one-shot tokens, backoff and the audit middleware: the one gate "
                                     "every request passes; to be split by concern (issue 15 follow-up)",
-        "helixhost/qualify/driver.py": "the driver conformance suite: 22 checks, one short method each, sharing "
-                                       "one session with the board (sequence numbers, credits, job ids)",
         "helixhost/host/printing/controller.py": "the sequence of a print (commands, job task, segment, sender, "
                                                  "monitor, pause) is one state machine over stop/pause/wake",
     }
@@ -233,3 +230,100 @@ def test_no_module_is_too_long():
         if n > 650 and rel not in allowed:
             long[rel] = n
     assert not long, f"modules over ~600 lines: {long}"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# size limits (issue 21): no class in helixhost/ or sim/ over 500 lines, no module over 700 non-blank lines, and
+# PrintController (the sequence of a print) at most 400 lines
+# ---------------------------------------------------------------------------------------------------------------
+MAX_CLASS_LINES = 500
+MAX_MODULE_NONBLANK = 700
+MAX_CONTROLLER_LINES = 400
+CONTROLLER = ("helixhost/host/printing/controller.py", "PrintController")
+# being split by another engineer of issue 21 right now: their checks below are xfail (not strict) until the
+# split is merged; then the lead empties these two tables and every check is strict
+SPLITTING_CLASSES = {
+    ("helixhost/host/printing/controller.py", "PrintController"): "s20c-split",
+    ("helixhost/wire/link.py", "InkjetLink"): "s20c-split",
+    ("helixhost/motion/drive.py", "DriveClient"): "s20c-split",
+    ("sim/inkjet.py", "InkjetSim"): "s20c-split",
+    ("helixhost/host/api.py", "Api"): "s20b-http",
+}
+SPLITTING_MODULES = {
+    "helixhost/host/printing/controller.py": "s20c-split",
+    "helixhost/wire/link.py": "s20c-split",
+    "helixhost/motion/drive.py": "s20c-split",
+    "sim/inkjet.py": "s20c-split",
+    "helixhost/host/api.py": "s20b-http",
+}
+
+
+def source_files():
+    """Every module of helixhost/ (old paths under _compat/ included: they are modules too) and sim/."""
+    for top in (PKG, SIM):
+        for path in sorted(top.rglob("*.py")):
+            yield str(path.relative_to(ROOT)), path
+
+
+def class_sizes() -> dict:
+    """(module path, class name) -> lines from ``class`` to its last line, nested classes included."""
+    out = {}
+    for rel, path in source_files():
+        for node in ast.walk(ast.parse(path.read_text(), rel)):
+            if isinstance(node, ast.ClassDef):
+                out[(rel, node.name)] = node.end_lineno - node.lineno + 1
+    return out
+
+
+def nonblank_lines(path: Path) -> int:
+    return sum(1 for line in path.read_text().splitlines() if line.strip())
+
+
+def test_no_class_is_over_500_lines():
+    big = {f"{rel}: {name}": n for (rel, name), n in class_sizes().items()
+           if n > MAX_CLASS_LINES and (rel, name) not in SPLITTING_CLASSES}
+    assert not big, (f"classes over {MAX_CLASS_LINES} lines: {big}; split them by concern (a part the class "
+                     f"holds and calls, tested alone)")
+
+
+def test_no_module_is_over_700_nonblank_lines():
+    big = {rel: n for rel, path in source_files()
+           if (n := nonblank_lines(path)) > MAX_MODULE_NONBLANK and rel not in SPLITTING_MODULES}
+    assert not big, f"modules over {MAX_MODULE_NONBLANK} non-blank lines: {big}; split them by concern"
+
+
+@pytest.mark.xfail(CONTROLLER in SPLITTING_CLASSES, strict=False,
+                   reason=f"PrintController is being split by {SPLITTING_CLASSES.get(CONTROLLER)} (issue 21)")
+def test_print_controller_is_at_most_400_lines():
+    n = class_sizes().get(CONTROLLER)
+    assert n is not None, f"{CONTROLLER[1]} is no longer in {CONTROLLER[0]}: update this test"
+    assert n <= MAX_CONTROLLER_LINES, (f"{CONTROLLER[1]} is {n} lines (at most {MAX_CONTROLLER_LINES}): the "
+                                       f"sequence of a job over its parts, the parts in their own modules")
+
+
+@pytest.mark.parametrize("rel,name", [
+    pytest.param(rel, name, marks=pytest.mark.xfail(strict=False, reason=f"{name} ({rel}) is being split by "
+                                                    f"{owner} (issue 21)"))
+    for (rel, name), owner in sorted(SPLITTING_CLASSES.items())])
+def test_a_class_being_split_is_under_500_lines(rel, name):
+    n = class_sizes().get((rel, name))
+    assert n is not None and n <= MAX_CLASS_LINES, f"{name} ({rel}) is {n} lines, over {MAX_CLASS_LINES}"
+
+
+@pytest.mark.parametrize("rel", [
+    pytest.param(rel, marks=pytest.mark.xfail(strict=False, reason=f"{rel} is being split by {owner} (issue 21)"))
+    for rel, owner in sorted(SPLITTING_MODULES.items())])
+def test_a_module_being_split_is_under_700_nonblank_lines(rel):
+    n = nonblank_lines(ROOT / rel) if (ROOT / rel).is_file() else 0
+    assert n <= MAX_MODULE_NONBLANK, f"{rel} is {n} non-blank lines, over {MAX_MODULE_NONBLANK}"
+
+
+def test_the_size_checks_see_a_big_class_and_module(tmp_path):
+    """The counting itself, on a file made here: a class's lines run from ``class`` to its last line, blank
+    lines count for a class but not for a module."""
+    f = tmp_path / "big.py"
+    f.write_text("class Big:\n" + "    x = 1\n\n" * 300 + "\n\n\nclass Small:\n    pass\n")
+    sizes = {n.name: n.end_lineno - n.lineno + 1 for n in ast.walk(ast.parse(f.read_text()))
+             if isinstance(n, ast.ClassDef)}
+    assert sizes == {"Big": 600, "Small": 2}
+    assert nonblank_lines(f) == 1 + 300 + 2
