@@ -18,17 +18,23 @@ _E = np.empty(0, np.int64)
 def merge_sorted(major, a, b):
     """Runs sorted by (major, a) -> their union as disjoint runs, sorted: runs of one row that overlap or
     touch (``a`` of one at or before the farthest ``b`` so far: a head seam) become one."""
-    if len(major) == 0:
+    n = len(major)
+    if n == 0:
         return _E, _E, _E
+    new = np.ones(n, dtype=bool)
+    same = major[1:] == major[:-1]
+    last = np.empty(n, dtype=bool)
+    last[-1] = True
+    if not np.any(same & (a[1:] < b[:-1])):       # disjoint (the slicer's, the erosion's): join where they touch
+        np.logical_or(~same, a[1:] != b[:-1], out=new[1:])
+        last[:-1] = new[1:]
+        return major[new], a[new], b[last]
     lo = int(min(a.min(), b.min()))
     span = int(b.max()) - lo + 1
     base = (major - major[0]) * span             # rows apart by a whole span: the running max restarts
     runmax = np.maximum.accumulate(b - lo + base)
-    new = np.ones(len(major), dtype=bool)
-    new[1:] = (major[1:] != major[:-1]) | (a[1:] - lo + base[1:] > runmax[:-1])
-    last = np.empty(len(major), dtype=bool)
+    new[1:] = ~same | (a[1:] - lo + base[1:] > runmax[:-1])
     last[:-1] = new[1:]
-    last[-1] = True
     return major[new], a[new], runmax[last] - base[last] + lo
 
 
