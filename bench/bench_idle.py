@@ -20,79 +20,27 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine_info import machine_info  # noqa: E402
-
-KEY = "bench-idle-key-0123456789"
-TICK = os.sysconf("SC_CLK_TCK")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def cpu_s(pid: int) -> float:
-    """utime + stime of a process in seconds (/proc/<pid>/stat fields 14 and 15)."""
-    raw = Path(f"/proc/{pid}/stat").read_text()
-    fields = raw[raw.rindex(")") + 2:].split()
-    return (int(fields[11]) + int(fields[12])) / TICK
-
-
-def run_s(pid: int) -> float:
-    """CPU time of all threads of a process in seconds, exact (``/proc/<pid>/task/*/schedstat``: ns on the
-    CPU). The tick-sampled utime/stime of ``/proc/<pid>/stat`` miss short periodic wake-ups (a 5 ms timer
-    that runs 30 us between ticks is seldom caught), so both are reported; threads that ended are lost
-    here, which an idle daemon does not have."""
-    total = 0
-    for t in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            total += int((t / "schedstat").read_text().split()[0])
-        except (OSError, ValueError, IndexError):
-            pass
-    return total / 1e9
-
-
-def printer(port: int) -> dict:
-    req = urllib.request.Request(f"http://127.0.0.1:{port}/api/printer", headers={"X-Api-Key": KEY})
-    with urllib.request.urlopen(req, timeout=5) as r:
-        return json.loads(r.read())
-
-
-def wait_state(port: int, want, timeout: float) -> dict:
-    t_end = time.monotonic() + timeout
-    while True:
-        try:
-            st = printer(port)
-            if st.get("state") in want:
-                return st
-        except OSError:
-            st = {}
-        if time.monotonic() > t_end:
-            raise SystemExit(f"bench_idle: the daemon is {st.get('state')!r} ({st.get('message')}) after "
-                             f"{timeout} s, wanted {want}")
-        time.sleep(0.2)
+from _rig import (Http, RigError, daemon_config, free_port, proc_cpu_s, run_s, start_daemon,  # noqa: E402
+                  start_sim, stop)
 
 
 def windows(pid: int, seconds: float, reps: int) -> tuple[list[float], list[float]]:
     """(exact %, tick-sampled %) of one core per window."""
     exact, ticks = [], []
     for _ in range(reps):
-        r0, c0, t0 = run_s(pid), cpu_s(pid), time.monotonic()
+        r0, c0, t0 = run_s(pid), proc_cpu_s(pid), time.monotonic()
         time.sleep(seconds)
         dt = time.monotonic() - t0
         exact.append(100.0 * (run_s(pid) - r0) / dt)
-        ticks.append(100.0 * (cpu_s(pid) - c0) / dt)
+        ticks.append(100.0 * (proc_cpu_s(pid) - c0) / dt)
     return exact, ticks
 
 
@@ -100,51 +48,28 @@ def measure(src: str | None, seconds: float, reps: int, tmp: Path, poll_hz: floa
     modbus, inkjet, control, http = free_port(), free_port(), free_port(), free_port()
     data = tmp / f"data-{http}"
     data.mkdir()
-    cfg = data / "helixhost.yaml"
-    cfg.write_text(json.dumps({
-        "server": {"host": "127.0.0.1", "port": http, "data_dir": str(data), "api_key": KEY, "log_file": ""},
-        "machine": {"profile": "helix-mini"},
-        "inkjet": {"url": f"socket://127.0.0.1:{inkjet}"},
-        "drive": {"url": f"tcp://127.0.0.1:{modbus}", "map": "generic-cia402", "poll_hz": poll_hz}}))
-    # another tree: first on PYTHONPATH (run from the data dir: ``-c`` puts the working directory first)
-    boot = "import sys; "
-    env = dict(os.environ)
-    if src:
-        env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
-    daemon = subprocess.Popen([sys.executable, "-c", boot + "from helixhost.cli import main; sys.exit(main())", "serve",
-                               "--config", str(cfg)], env=env, cwd=data,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    cfg = daemon_config(data, http, f"socket://127.0.0.1:{inkjet}", modbus, poll_hz=poll_hz)
+    daemon = start_daemon(cfg, src)          # nothing listens on its URLs yet: the PC booted before the machine
+    api = Http(http)
     sim = None
     try:
-        st = wait_state(http, ("disconnected", "error"), 30)
+        st = api.wait_state(("disconnected", "error"), 30)
         time.sleep(2.0)                       # past the first retries: the steady state
         res = {"disconnected": windows(daemon.pid, seconds, reps), "disconnected_state": st.get("state")}
         print(f"  {'baseline' if src else 'this tree'}: disconnected, state {st.get('state')!r}: "
               f"{str(st.get('message'))[:90]}")
-        sim = subprocess.Popen([sys.executable, "-m", "helixsim", "--modbus-port", str(modbus), "--inkjet-port",
-                                str(inkjet), "--control-port", str(control)], stdout=subprocess.PIPE, text=True,
-                               start_new_session=True)
-        sim.stdout.readline()
+        sim, _ = start_sim("--modbus-port", str(modbus), "--inkjet-port", str(inkjet), "--control-port", str(control),
+                           stderr=None)
         if src:                               # the old daemon does not reconnect by itself: the operator resets
-            req = urllib.request.Request(f"http://127.0.0.1:{http}/api/printer/reset", method="POST",
-                                         headers={"X-Api-Key": KEY}, data=b"")
-            try:
-                urllib.request.urlopen(req, timeout=10).read()
-            except OSError as e:
-                print(f"  baseline reset failed: {e}")
-        wait_state(http, ("idle",), 60)
+            status, out = api.call("POST", "/api/printer/reset", timeout=10)
+            if status != 200:
+                print(f"  baseline reset failed: {status} {out}")
+        api.wait_state(("idle",), 60)
         time.sleep(2.0)
         res["connected"] = windows(daemon.pid, seconds, reps)
         return res
     finally:
-        for p in (daemon, sim):
-            if p is not None and p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(15)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+        stop(daemon, sim)
 
 
 def main(argv=None) -> int:
@@ -181,4 +106,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except RigError as e:
+        sys.exit(f"bench_idle: {e}")

@@ -26,68 +26,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import sqlite3
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
-import urllib.error
-import urllib.request
-import uuid
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine_info import machine_info  # noqa: E402
-from bench_idle import KEY, free_port, printer, wait_state  # noqa: E402
-
-
-def api(port: int, method: str, path: str, body=None, raw: bytes | None = None, ctype: str | None = None) -> dict:
-    data = raw if raw is not None else (json.dumps(body).encode() if body is not None else b"")
-    headers = {"X-Api-Key": KEY, "Content-Type": ctype or "application/json"}
-    req = urllib.request.Request(f"http://127.0.0.1:{port}{path}", method=method, data=data or None, headers=headers)
-    try:
-        with urllib.request.urlopen(req, timeout=60) as r:
-            return json.loads(r.read())
-    except urllib.error.HTTPError as e:
-        raise SystemExit(f"bench_longrun: {method} {path}: HTTP {e.code}: {e.read()[:400]!r}") from None
-
-
-def upload(port: int, name: str, data: bytes) -> str:
-    b = uuid.uuid4().hex
-    body = (f"--{b}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"{name}\"\r\n"
-            f"Content-Type: application/octet-stream\r\n\r\n").encode() + data + f"\r\n--{b}--\r\n".encode()
-    res = api(port, "POST", "/api/files", raw=body, ctype=f"multipart/form-data; boundary={b}")
-    return (res.get("file") or {}).get("name") or name
-
-
-def small_part(profile: str, height_mm: float) -> bytes:
-    """The built-in propeller cut to its first height_mm (as tests/test_printer_hil.small_job)."""
-    import io
-
-    import trimesh
-
-    from helixhost.geometry.builtin import propeller
-    from helixhost.geometry.machine import Machine
-    m = propeller(Machine.load(profile))
-    box = trimesh.creation.box(bounds=[m.bounds[0] - 1, [m.bounds[1][0] + 1, m.bounds[1][1] + 1, height_mm]])
-    part = trimesh.boolean.intersection([m, box], engine="manifold")
-    buf = io.BytesIO()
-    part.export(buf, file_type="stl")
-    return buf.getvalue()
-
-
-def control(port: int, **op) -> dict:
-    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
-        s.sendall((json.dumps(op) + "\n").encode())
-        buf = b""
-        while not buf.endswith(b"\n"):
-            chunk = s.recv(1 << 20)
-            if not chunk:
-                break
-            buf += chunk
-    return json.loads(buf)
+from _rig import (Http, RigError, daemon_config, free_port, sim_control, small_part_stl, start_daemon,  # noqa: E402
+                  start_sim, stop)
 
 
 def proc_figures(pid: int, data: Path) -> dict:
@@ -143,40 +92,18 @@ class Rig:
         self.modbus, self.inkjet, self.ctl, self.http = free_port(), free_port(), free_port(), free_port()
         self.data = tmp / f"data-{self.http}"
         self.data.mkdir()
-        cfg = self.data / "helixhost.yaml"
-        cfg.write_text(json.dumps({
-            "server": {"host": "127.0.0.1", "port": self.http, "data_dir": str(self.data), "api_key": KEY,
-                       "log_file": str(self.data / "daemon.log")},
-            "machine": {"profile": profile},
-            "inkjet": {"url": f"socket://127.0.0.1:{self.inkjet}"},
-            "drive": {"url": f"tcp://127.0.0.1:{self.modbus}", "map": "generic-cia402", "poll_hz": 50},
-            "print": {"codec": "auto"}}))
-        env = dict(os.environ)
-        if src:
-            env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
-        self.sim = subprocess.Popen([sys.executable, "-m", "helixsim", "--modbus-port", str(self.modbus),
-                                     "--inkjet-port", str(self.inkjet), "--control-port", str(self.ctl),
-                                     "--time-scale", str(time_scale)],
-                                    stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                                    start_new_session=True)
-        self.sim.stdout.readline()
-        self.daemon = subprocess.Popen(
-            [sys.executable, "-c", "import sys; from helixhost.cli import main; sys.exit(main())", "serve",
-             "--config", str(cfg)], env=env, cwd=self.data, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            start_new_session=True)
+        cfg = daemon_config(self.data, self.http, f"socket://127.0.0.1:{self.inkjet}", self.modbus, profile,
+                            log_file=str(self.data / "daemon.log"), print={"codec": "auto"})
+        self.sim, _ = start_sim("--modbus-port", str(self.modbus), "--inkjet-port", str(self.inkjet),
+                                "--control-port", str(self.ctl), "--time-scale", str(time_scale))
+        self.daemon = start_daemon(cfg, src)
+        self.api = Http(self.http)
 
     def close(self) -> None:
-        for p in (self.daemon, self.sim):
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(20)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+        stop(self.daemon, self.sim, wait_s=20)
 
     def report_of(self, jid: int) -> dict:
-        for ev in api(self.http, "GET", "/api/history?limit=200")["events"]:
+        for ev in self.api.json("GET", "/api/history?limit=200")["events"]:
             if ev.get("job_id") == jid and ev.get("kind", ev.get("type")) == "report":
                 try:
                     return json.loads(ev.get("message") or ev.get("text") or "{}")
@@ -185,29 +112,29 @@ class Rig:
         return {}
 
     def one_job(self, fname: str, timeout_s: float, abort_at_first_line: bool = False) -> dict:
-        job = api(self.http, "POST", "/api/jobs", {"file": fname})["job"]
+        job = self.api.json("POST", "/api/jobs", {"file": fname})["job"]
         jid = job["id"]
         t0 = time.monotonic()
-        api(self.http, "POST", f"/api/jobs/{jid}/start")
+        self.api.json("POST", f"/api/jobs/{jid}/start")
         first = None
         t_end = t0 + timeout_s
         while time.monotonic() < t_end:
             if first is None:
-                rec = (control(self.ctl, op="status").get("inkjet") or {}).get("record") or {}
+                rec = (sim_control(self.ctl, op="status").get("inkjet") or {}).get("record") or {}
                 if rec.get("lines", 0) > 0 and rec.get("job_id") == (jid & 0xFFFFFFFF):
                     first = time.monotonic() - t0
                     if abort_at_first_line:
-                        api(self.http, "POST", f"/api/jobs/{jid}/abort")
-            st = api(self.http, "GET", f"/api/jobs/{jid}")["job"]["state"]
+                        self.api.json("POST", f"/api/jobs/{jid}/abort")
+            st = self.api.json("GET", f"/api/jobs/{jid}")["job"]["state"]
             if st in ("completed", "failed", "aborted", "interrupted"):
                 break
             if st == "paused":                       # an underrun on a starved machine: count it, go on
-                api(self.http, "POST", f"/api/jobs/{jid}/resume")
+                self.api.json("POST", f"/api/jobs/{jid}/resume")
             time.sleep(0.02 if first is None else 0.2)
         else:
             raise SystemExit(f"bench_longrun: job {jid} not finished after {timeout_s} s "
-                             f"({printer(self.http).get('message')})")
-        wait_state(self.http, ("idle",), 60)
+                             f"({self.api.printer().get('message')})")
+        self.api.wait_state(("idle",), 60)
         rep = self.report_of(jid)
         return {"job": jid, "state": st, "first_line_s": None if first is None else round(first, 3),
                 "wall_s": round(time.monotonic() - t0, 2), "underruns": int(rep.get("underruns", 0) or 0),
@@ -218,10 +145,10 @@ class Rig:
 def run(a, src: str | None, tmp: Path, label: str) -> dict:
     rig = Rig(tmp, src, a.machine, a.time_scale)
     try:
-        wait_state(rig.http, ("idle",), 120)
+        rig.api.wait_state(("idle",), 120)
         if a.settle_s:
             time.sleep(a.settle_s)                # the operator comes some time after the daemon connected
-        fname = upload(rig.http, "longrun.stl", small_part(a.machine, a.height_mm))
+        fname = rig.api.upload("longrun.stl", small_part_stl(a.machine, a.height_mm))
         pid = rig.daemon.pid
         rows, figs = [], []
         for i in range(a.jobs):
@@ -262,8 +189,8 @@ def soak(a, tmp: Path) -> dict:
     """This tree's daemon, a fresh simulator at ``--soak-time-scale``: jobs back to back for soak_s wall s."""
     rig = Rig(tmp, None, a.machine, a.soak_time_scale)
     try:
-        wait_state(rig.http, ("idle",), 120)
-        fname = upload(rig.http, "soak.stl", small_part(a.machine, a.height_mm))
+        rig.api.wait_state(("idle",), 120)
+        fname = rig.api.upload("soak.stl", small_part_stl(a.machine, a.height_mm))
         return soak_jobs(a, rig, fname, "soak")
     finally:
         rig.close()
@@ -333,4 +260,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except RigError as e:
+        sys.exit(f"bench_longrun: {e}")

@@ -31,9 +31,6 @@ import argparse
 import asyncio
 import json
 import math
-import os
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -43,6 +40,7 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine_info import machine_info  # noqa: E402
+from _rig import free_port, proc_cpu_s, start_sim, stop  # noqa: E402
 
 from helixhost.machine import Machine  # noqa: E402
 from helixhost.printer import PrintController  # noqa: E402
@@ -73,31 +71,13 @@ def propeller_slab(machine: Machine, revs: int) -> trimesh.Trimesh:
     return slab
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def proc_cpu_s(pid: int) -> float:
-    """CPU seconds (user + system) of a process from /proc (0 if it is gone)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            parts = f.read().rsplit(")", 1)[1].split()
-        return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return 0.0
-
-
 async def one_print(stl: Path, machine: Machine, time_scale: float, work: Path, buffer_lines=None,
                     codec="auto") -> dict:
     mb, ink = free_port(), free_port()
     extra = ["--buffer-lines", str(buffer_lines)] if buffer_lines else []
-    sim = subprocess.Popen([sys.executable, "-m", "helixsim", "--modbus-port", str(mb), "--inkjet-port", str(ink),
-                            "--time-scale", str(time_scale), "--drive-map", "generic-cia402", *extra],
-                           stdout=subprocess.PIPE, text=True, start_new_session=True)
+    sim, ready = start_sim("--modbus-port", str(mb), "--inkjet-port", str(ink), "--time-scale", str(time_scale),
+                           "--drive-map", "generic-cia402", *extra, stderr=None)
     try:
-        ready = json.loads(sim.stdout.readline())
         settings = Settings.from_dict({
             "machine": {"profile": "helix-ref"}, "inkjet": {"url": ready["inkjet_url"]},
             "drive": {"url": f"tcp://127.0.0.1:{mb}", "poll_hz": 50},
@@ -137,12 +117,7 @@ async def one_print(stl: Path, machine: Machine, time_scale: float, work: Path, 
             store.close()
         return rep
     finally:
-        sim.terminate()
-        try:
-            sim.wait(10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
-            sim.wait(5)
+        stop(sim, wait_s=10)
 
 
 async def main_async(args) -> dict:

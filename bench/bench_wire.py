@@ -5,7 +5,7 @@ Codec 1 (drop levels, DRLE) and codec 2 (protocol 1.1: coverage runs on the driv
 same revolutions in the same run; codec 2's CPU is slicing + run coding (no levels on the host), and its
 one-off cost is the tile upload (bytes and seconds at 3 Mbaud, per machine profile, kept across jobs).
 
-    python bench/bench_wire.py [--revs 5]
+    python bench/bench_wire.py [--revs 5] [--models DIR]
 
 Parts: the shared propeller (metres -> mm, hub axis +y -> +z, largest body, axis at r=250 mm, bottom z=0),
 20mm-xyz-cube.stl x5 and torus.STL x40, both with their xy centre at the mid radius of the annulus, bottom z=0.
@@ -149,7 +149,10 @@ def tile_upload(m: Machine) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--revs", type=int, default=5)
+    ap.add_argument("--models", type=Path, default=None, help="the shared model corpus (default ../shared/models)")
     a = ap.parse_args()
+    global MODELS
+    MODELS = a.models or MODELS
     info = machine_info()
     print(f"machine: {info}")
     m = Machine.load("helix-ref")

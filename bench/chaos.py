@@ -39,16 +39,12 @@ import json
 import os
 import random
 import signal
-import socket
 import sqlite3
 import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -57,9 +53,8 @@ sys.path.insert(0, str(HERE))
 from _machine_info import machine_info  # noqa: E402
 from _chaos_faults import FAULTS, MOMENTS  # noqa: E402
 from _chaos_proxy import ChaosProxy  # noqa: E402
+from _rig import KEY, PY, Http, free_port, sim_control, small_part_stl  # noqa: E402,F401 (KEY: the daemons' key)
 
-KEY = "chaos-key-0123456789abcdef"
-PY = sys.executable
 TERMINAL = ("completed", "aborted")
 CLOCK_HOOK = '''import os, time
 _f = os.environ.get("HELIXCHAOS_CLOCK_FILE")
@@ -78,23 +73,6 @@ if _f:
 '''
 
 
-_PORTS_GIVEN: set = set()
-_PORTS_LOCK = threading.Lock()
-
-
-def free_port() -> int:
-    """A free loopback port, never one this run has handed out before (scenarios run in parallel threads)."""
-    with _PORTS_LOCK:
-        for _ in range(100):
-            with socket.socket() as s:
-                s.bind(("127.0.0.1", 0))
-                p = s.getsockname()[1]
-            if p not in _PORTS_GIVEN:
-                _PORTS_GIVEN.add(p)
-                return p
-    raise RuntimeError("chaos: no fresh loopback port in 100 tries")
-
-
 def schedule_mode(schedule: list) -> str:
     """The inkjet transport a schedule needs: "pty" when one of its faults works only there, else "tcp"."""
     return "pty" if any("tcp" not in FAULTS[it["fault"]].modes for it in schedule) else "tcp"
@@ -103,48 +81,13 @@ def schedule_mode(schedule: list) -> str:
 # ---------------------------------------------------------------------------------------------- the job
 def make_job_stl(path: Path, height_mm: float) -> Path:
     """The built-in propeller of helix-mini cut to its lowest ``height_mm`` (a few revolutions)."""
-    if path.exists():
-        return path
-    import trimesh
-    from helixhost.geometry.builtin import propeller
-    from helixhost.geometry.machine import Machine
-    m = propeller(Machine.load("helix-mini"))
-    box = trimesh.creation.box(bounds=[m.bounds[0] - 1, [m.bounds[1][0] + 1, m.bounds[1][1] + 1, height_mm]])
-    part = trimesh.boolean.intersection([m, box], engine="manifold")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    part.export(path)
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(small_part_stl("helix-mini", height_mm))
     return path
 
 
-class Api:
-    def __init__(self, port: int):
-        self.base = f"http://127.0.0.1:{port}"
-
-    def call(self, method, path, body=None, timeout=10.0):
-        """(status, json) or (None, error text) when nobody answers (the daemon is dead or starting)."""
-        data = None if body is None else json.dumps(body).encode()
-        req = urllib.request.Request(self.base + path, data=data, method=method,
-                                     headers={"X-Api-Key": KEY, "Content-Type": "application/json"})
-        try:
-            with urllib.request.urlopen(req, timeout=timeout) as r:
-                return r.status, json.loads(r.read() or b"{}")
-        except urllib.error.HTTPError as e:
-            try:
-                return e.code, json.loads(e.read() or b"{}")
-            except ValueError:
-                return e.code, {}
-        except (OSError, ValueError) as e:
-            return None, f"{type(e).__name__}: {e}"
-
-    def upload(self, name: str, data: bytes):
-        b = "chaosboundary0123"
-        body = (f"--{b}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"{name}\"\r\n"
-                f"Content-Type: application/octet-stream\r\n\r\n").encode() + data + f"\r\n--{b}--\r\n".encode()
-        req = urllib.request.Request(self.base + "/api/files", data=body, method="POST",
-                                     headers={"X-Api-Key": KEY, "Content-Type": f"multipart/form-data; boundary={b}"})
-        with urllib.request.urlopen(req, timeout=30) as r:
-            out = json.loads(r.read())
-        return out.get("file", {}).get("name") or out.get("name")
+Api = Http          # the daemon's HTTP API as the operator's client
 
 
 # ---------------------------------------------------------------------------------------------- one scenario
@@ -195,15 +138,7 @@ class Scenario:
         self.ready = json.loads(line)
 
     def control(self, **op) -> dict:
-        with socket.create_connection(("127.0.0.1", self.control_port), timeout=5) as s:
-            s.sendall((json.dumps(op) + "\n").encode())
-            buf = b""
-            while not buf.endswith(b"\n"):
-                chunk = s.recv(1 << 20)
-                if not chunk:
-                    break
-                buf += chunk
-        return json.loads(buf)
+        return sim_control(self.control_port, **op)
 
     def sim_op(self, op: str, **kw) -> dict:
         """A control op of the simulator (reboot, unplug), not an injected fault."""
