@@ -189,6 +189,18 @@ class Http:
             time.sleep(0.2)
 
 
+async def sim_control_async(port: int, **op) -> dict:
+    """:func:`sim_control` from a coroutine (asyncio streams)."""
+    import asyncio
+    r, w = await asyncio.open_connection("127.0.0.1", port)
+    try:
+        w.write(json.dumps(op).encode() + b"\n")
+        await w.drain()
+        return json.loads(await r.readline())
+    finally:
+        w.close()
+
+
 def sim_control(port: int, **op) -> dict:
     """One request on the simulator's control socket (a JSON line each way)."""
     with socket.create_connection(("127.0.0.1", port), timeout=5) as s:

@@ -23,17 +23,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine_info import machine_info  # noqa: E402
+from _rig import sim_control_async  # noqa: E402
 
 from helixhost.motion import DriveClient  # noqa: E402
-
-
-async def control(port, req):
-    r, w = await asyncio.open_connection("127.0.0.1", port)
-    w.write(json.dumps(req).encode() + b"\n")
-    await w.drain()
-    ans = json.loads(await r.readline())
-    w.close()
-    return ans
 
 
 def pct(xs, q):
@@ -66,8 +58,8 @@ async def latency(mport, cport, mapname, poll_hz, changes):
         for i in range(changes):
             before = c.state.position_counts
             sign = 1 if i % 2 == 0 else -1
-            ans = await control(cport, {"op": "inject", "target": "drive", "fault": "encoder_glitch",
-                                        "counts": sign * 1000})
+            ans = await sim_control_async(cport, op="inject", target="drive", fault="encoder_glitch",
+                                          counts=sign * 1000)
             t_change = ans["result"]["t_wall"]
             s = await c.wait_for(lambda s: s.t_host > t_change and abs(s.position_counts - before) >= 500, 2.0,
                                  "the position change")

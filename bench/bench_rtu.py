@@ -22,17 +22,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine_info import machine_info  # noqa: E402
+from _rig import sim_control_async  # noqa: E402
 
 from helixhost.motion import DriveClient  # noqa: E402
-
-
-async def control(port, req):
-    r, w = await asyncio.open_connection("127.0.0.1", port)
-    w.write(json.dumps(req).encode() + b"\n")
-    await w.drain()
-    ans = json.loads(await r.readline())
-    w.close()
-    return ans
 
 
 def flush_stale(url: str) -> None:
@@ -74,9 +66,9 @@ async def one_baud(baud: int, seconds: float, poll_hz: float, repeats: int) -> d
         url = ready["drive_url"]
         fast = []
         for _ in range(repeats):
-            st0 = (await control(cport, {"op": "status"}))["rtu"]
+            st0 = (await sim_control_async(cport, op="status"))["rtu"]
             r = await rate(url, 0, seconds)
-            st1 = (await control(cport, {"op": "status"}))["rtu"]
+            st1 = (await sim_control_async(cport, op="status"))["rtu"]
             fast.append(r)
         frames = (st1["frames"]["to_drive"] - st0["frames"]["to_drive"])
         nbytes = sum(st1["bytes"].values()) - sum(st0["bytes"].values())

@@ -24,12 +24,13 @@ import copy
 import difflib
 import re
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
 
 from .. import motion as M
+from .verdict import counts, exit_code as verdict_exit_code
 
 DATA_BITS = {"u16": 16, "i16": 16, "u32": 32, "i32": 32}
 
@@ -435,14 +436,10 @@ def table(findings: list[Finding]) -> str:
     w = max(len(f.name) for f in findings)
     out = [f"{'check':{w}}  result  detail", "-" * (w + 60)]
     out += [f"{f.name:{w}}  {f.status:6}  {f.detail}" for f in findings]
-    n = {k: sum(f.status == k for f in findings) for k in ("PASS", "FAIL", "WARN", "SKIP")}
+    n = counts((f.status for f in findings), ("PASS", "FAIL", "WARN", "SKIP"))
     out.append(f"{n['PASS']} passed, {n['FAIL']} failed, {n['WARN']} warnings, {n['SKIP']} skipped")
     return "\n".join(out)
 
 
 def exit_code(findings: list[Finding]) -> int:
-    if any(f.status == "FAIL" for f in findings):
-        return 1
-    if any(f.status == "SKIP" for f in findings):
-        return 2
-    return 0
+    return verdict_exit_code(f.status for f in findings)

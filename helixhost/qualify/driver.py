@@ -30,6 +30,7 @@ from .driver_link_checks import (c_bad_crc, c_bad_message, c_heartbeat, c_hello,
                                  c_oversize, c_sequence, c_status, c_version)
 from .driver_session import (BPP, JOB_BASE, NOZZLES, SEQ_MOD, VECTORS, CheckFailed,  # noqa: F401 (public here)
                              CheckIncomplete, CheckSkipped, DriverSession, ensure)
+from .verdict import counts, exit_code as verdict_exit_code
 
 __all__ = ["CHECKS", "CHECK_NAMES", "CheckDef", "Result", "DriverSuite", "DriverSession", "table", "exit_code",
            "CheckFailed", "CheckSkipped", "CheckIncomplete", "ensure", "VECTORS", "SEQ_MOD", "NOZZLES", "BPP", "JOB_BASE"]
@@ -181,15 +182,11 @@ def table(results: list[Result]) -> str:
     lines = [f"{'check':{w1}}  {'spec':{w2}}  result  detail", "-" * (w1 + w2 + 40)]
     for r in results:
         lines.append(f"{r.name:{w1}}  {r.section:{w2}}  {r.status:6}  {r.detail}")
-    n = {k: sum(r.status == k for r in results) for k in ("PASS", "FAIL", "SKIP", "N/A")}
+    n = counts((r.status for r in results), ("PASS", "FAIL", "SKIP", "N/A"))
     lines.append(f"{n['PASS']} passed, {n['FAIL']} failed, {n['SKIP']} skipped (incomplete), {n['N/A']} not applicable")
     return "\n".join(lines)
 
 
 def exit_code(results: list[Result]) -> int:
     """0 every check passed; 1 a check failed; 2 none failed but some were skipped (incomplete)."""
-    if any(r.status == "FAIL" for r in results):
-        return 1
-    if any(r.status == "SKIP" for r in results):
-        return 2
-    return 0
+    return verdict_exit_code(r.status for r in results)
