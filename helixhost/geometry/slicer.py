@@ -460,15 +460,10 @@ class HelixSlicer:
             return empty
         face = faces[face]
         self.last_stats["pairs"] += int(cnt.sum())
-        out_k, out_r, out_s = [], [], []
-        for i, j, kk in sweep.chunks(cnt, start, CHUNK_PAIRS):
-            kr, rr, sr = self._kernel(g, zl, np.repeat(face[i:j], cnt[i:j]), kk)
-            out_k.append(kr)
-            out_r.append(rr)
-            out_s.append(sr)
-        k = np.concatenate(out_k)
+        k, r, sg = sweep.joined(self._kernel(g, zl, np.repeat(face[i:j], cnt[i:j]), kk)
+                                for i, j, kk in sweep.chunks(cnt, start, CHUNK_PAIRS))
         self.last_stats["crossings"] += len(k)
-        return k, np.concatenate(out_r), np.concatenate(out_s)
+        return k, r, sg
 
     def _kernel(self, g: _Group, zl, tri, k):
         """(triangle, line) pairs (P,) -> crossings beyond the group's innermost nozzle."""

@@ -125,15 +125,10 @@ def crossings(sl, g, n: int):
         return empty
     zl, pa, pb, start, cnt = p
     cols = sl._edge_cols
-    out_k, out_r, out_s = [], [], []
-    for i, j, kk in chunks(cnt, start, SWEEP_CHUNK):
-        kr, rr, sr = _kernel(cols, g, zl, pa[i:j], pb[i:j], cnt[i:j], kk)
-        out_k.append(kr)
-        out_r.append(rr)
-        out_s.append(sr)
-    k = np.concatenate(out_k)
+    k, r, sg = joined(_kernel(cols, g, zl, pa[i:j], pb[i:j], cnt[i:j], kk)
+                      for i, j, kk in chunks(cnt, start, SWEEP_CHUNK))
     sl.last_stats["crossings"] += len(k)
-    return k, np.concatenate(out_r), np.concatenate(out_s)
+    return k, r, sg
 
 
 def _cut_rep(cols, e, c, zk):
@@ -198,6 +193,12 @@ def sector_lines(a0, aw, allf, s0, e0, m, g, pad: int):
     cnt = np.maximum(np.concatenate([e1 - s1, e2 - s2]), 0)
     sel = np.flatnonzero(cnt > 0)
     return sel % len(s0), start[sel], cnt[sel]
+
+
+def joined(parts):
+    """Crossings found chunk by chunk, (line, radius, sign) each -> one (line, radius, sign)."""
+    ks, rs, ss = zip(*parts)
+    return np.concatenate(ks), np.concatenate(rs), np.concatenate(ss)
 
 
 def chunks(cnt, start, size: int):
