@@ -1,6 +1,6 @@
 # Machine-readable message table of firmware_protocol/PROTOCOL.md (tests check the codec against it).
 protocol: helix inkjet driver link
-version: '1.1'
+version: '1.2'   # 1.2 changes no byte layout (PROTOCOL.md 3, idle STATUS period; HELLO version_minor asks for it)
 byte_order: little
 frame:
   sync:
@@ -21,8 +21,9 @@ frame:
   - name: flags
     type: u8
     offset: 3
-    doc: bit0 SEQUENCED (1 for Configure, LineBlock, StopAt, TileBegin, TileData, TileEnd); bits 1-7 zero (else a bad
-      message)
+    doc: bit0 SEQUENCED (1 for Configure, LineBlock, StopAt, TileBegin, TileData, TileEnd, else 0); bits 1-7 zero; any
+      other value is a bad message in both directions (not reserved-and-ignored); bit0 decides whether a bad message is
+      sequence-checked and acked
   - name: seq
     type: u16
     offset: 4
@@ -30,7 +31,8 @@ frame:
   - name: ack
     type: u16
     offset: 6
-    doc: driver->host next expected seq; host->driver 0 (ignored)
+    doc: 'driver->host: next expected seq (cumulative ack); host->driver: Heartbeat (1.1) = the host''s next seq (tail-loss
+      probe, 0 = no probe), every other host frame 0 (ignored)'
   - name: len
     type: u16
     offset: 8
@@ -43,8 +45,18 @@ frame:
   receiver: 'candidate at A5 5A: hcrc wrong -> header_errors; else len > max -> too_long; else crc wrong -> crc_errors;
     a rejected candidate drops its A5 (skipped += 1) and the search restarts at the next byte; bytes before a candidate
     count as skipped'
-  reserved: host->driver reserved fields and bits must be 0 (else Error BAD_MESSAGE, not executed); the host ignores
-    reserved fields of driver frames
+  counters:
+    frames: frames taken (hcrc, len and crc right), bad messages included
+    bytes: every byte fed, also those held waiting for the rest of a frame (fed, not consumed); bytes = taken frame
+      lengths + skipped + held
+    skipped: bytes thrown away (before a candidate, the A5 of each rejected candidate)
+    header_errors: candidates rejected by hcrc
+    too_long: candidates with a right hcrc and len > max_payload
+    crc_errors: candidates with a right header and a wrong crc
+    bad_messages: taken frames that are bad messages (unknown type, wrong flags, wrong length, non-zero reserved
+      host->driver field, 28-byte Configure with codec 1 and tile 0)
+  reserved: host->driver reserved payload fields must be 0 (else Error BAD_MESSAGE, not executed); the host ignores
+    reserved payload fields and bits of driver frames; header flags bits 1-7 are not reserved (a bad message both ways)
   trailer:
     name: crc
     type: u32
@@ -81,7 +93,7 @@ errors:
   BAD_TILE: 8
 status_flags:
   NAK: '0x01'
-  RESET: '0x02'   # reset notice: the board resets after this STATUS (its final last_fired); hosts before it ignore it
+  RESET: '0x02'   # 1.1 reset notice: the board resets after this STATUS (its final last_fired); optional, no negotiation; hosts that do not know it ignore it
 line_codes:
   REPEAT: '0x00-0x3F: previous line again (H&0x3F)+1 times'
   ZERO: '0x40-0x7F: (H&0x3F)+1 empty lines'
@@ -90,6 +102,9 @@ line_codes:
   reserved: 0x82-0xFF
   command: C = skip<<4 | copy; 15 = escape, value = 15 + ext bytes (each 255 continues); skip ext first, then copy ext, then
     copy literal bytes; C=0x00 ends the line
+  host_emits: 'ZERO and REPEAT of 1..64 lines, DELTA, LITERAL; DELTA only when shorter than LITERAL (a tie is LITERAL);
+    1-byte gaps copied, wider gaps skipped; blocks cut at the largest line count whose charge (Z/R lines 1 byte, first
+    line as LITERAL) fits max_payload - 12 = 4084 bytes, at most 2048 lines (PROTOCOL.md 6, Host encoder)'
 messages:
 - id: '0x01'
   name: Hello
@@ -144,7 +159,8 @@ messages:
     since: '1.1'
     size: 28
     doc: sent only when codec != 1 or tile_id != 0; bytes 21-23 zero; a 1.0 driver refuses the 28-byte form (BAD_MESSAGE);
-      absent = codec 1, no tile
+      absent = codec 1, no tile; codec 1 with tile_id 0 in 28 bytes = bad message; codec 1 with tile_id != 0 = a valid
+      codec-1 job (tile_id not checked); codec not 1 or 2 = BAD_CONFIG
     fields:
     - name: codec
       type: u8
@@ -177,7 +193,8 @@ messages:
     type: u16
     offset: 10
   doc: count consecutive absolute lines from first_line, self-contained; codec 1 = DRLE drop levels, codec 2 (1.1) = coverage
-    runs on the tile
+    runs on the tile; any other codec = Error BAD_BLOCK; credit cost = the whole payload (12-byte header + codes), not
+    the frame's 16 framing bytes
   tail:
     name: data
     type: bytes
@@ -219,8 +236,9 @@ messages:
   - name: host_ms
     type: u32
     offset: 0
-  doc: 'host alive; sent every 100 ms when nothing else was sent, 20 ms after the last frame while frames are unacked;
-    1.1: header ack = the host''s next seq (tail-loss probe: a driver whose expected is before it NAKs; 0 = no probe)'
+  doc: 'host alive; sent every 100 ms when nothing else was sent (1.2: every 500 ms while the 1.2 driver reports IDLE,
+    DONE or ABORTED and nothing is unacked or waiting), 20 ms after the last frame while frames are unacked; 1.1: header
+    ack = the host''s next seq (tail-loss probe: a driver whose expected is before it NAKs; 0 = no probe)'
 - id: '0x07'
   name: TileBegin
   direction: host->driver
@@ -318,8 +336,9 @@ messages:
   - name: next_seq
     type: u16
     offset: 20
-  doc: driver identity, limits and the sequence number it expects next; a 1.1 driver answering a 1.1 Hello sends TileStatus
-    right after it
+  doc: driver identity (its own version), limits and the sequence number it expects next; a 1.1 driver answering a Hello of
+    the same major and minor >= 1 sends TileStatus right after it; a Hello of another major gets HelloReply, then Error
+    VERSION, no TileStatus
   tail:
     name: firmware
     type: utf8
@@ -375,7 +394,9 @@ messages:
   - name: uptime_ms
     type: u32
     offset: 48
-  doc: every 50 ms and right after each batch of sequenced frames; header ack = next expected seq
+  doc: 'every 50 ms (1.2, last HELLO 1.2 or later: every 500 ms while IDLE, DONE or ABORTED), right after each poll that
+    took, re-acked or NAKed sequenced frames, after HELLO and ABORT, and at once on a state change; header ack = next
+    expected seq; flags bit0 NAK, bit1 RESET (1.1 reset notice)'
 - id: '0x83'
   name: Error
   direction: driver->host

@@ -259,10 +259,10 @@ def test_bad_blocks_are_refused_by_both_decoders(b):
 
 
 # ------------------------------------------------------------------ the driver's ERROR replies
-async def _driver_answers(frames: list[bytes], wait_s: float = 0.6):
+async def _driver_answers(frames: list[bytes], wait_s: float = 0.6, buffer_lines: int = 16384):
     from helixsim.clock import ConstantVelocityEncoder, SimClock
     from helixsim.inkjet import InkjetSim
-    sim = InkjetSim(SimClock(1.0), ConstantVelocityEncoder(0.0))
+    sim = InkjetSim(SimClock(1.0), ConstantVelocityEncoder(0.0), buffer_lines=buffer_lines)
     port = await sim.serve_tcp("127.0.0.1", 0)
     r, w = await asyncio.open_connection("127.0.0.1", port)
     got = []
@@ -287,7 +287,7 @@ async def _driver_answers(frames: list[bytes], wait_s: float = 0.6):
 
 @pytest.mark.parametrize("c", ERR, ids=lambda c: c["name"])
 async def test_driver_error_vectors(c):
-    got = await _driver_answers([bytes.fromhex(h) for h in c["frames"]])
+    got = await _driver_answers([bytes.fromhex(h) for h in c["frames"]], buffer_lines=c.get("buffer_lines", 16384))
     assert any(isinstance(m, P.HelloReply) for m in got) or c["name"] == "hello_tiny_max_payload"
     errs = [m for m in got if isinstance(m, P.Error)]
     assert [(e.code, e.ref_type, e.ref_seq) for e in errs] == [(c["error"], c["ref_type"], c["ref_seq"])], \
@@ -329,3 +329,393 @@ async def test_driver_error_text_fits_the_hosts_max_payload():
         ln = struct.unpack_from("<H", raw, i + 8)[0]
         assert ln <= 64
         i += 12 + ln + 4
+
+
+# ------------------------------------------------------------------ 1.2 errata: encoders written from the text alone
+def _ext(v: int) -> int:
+    return 0 if v < 15 else (v - 15) // 255 + 1
+
+
+def _spec_commands(mask: list[bool], line: bytes) -> bytes:
+    """PROTOCOL.md 6, Host encoder item 2: 1-byte gaps taken, runs -> skip/copy commands, then 0x00."""
+    W = len(line)
+    take = list(mask)
+    for k in range(1, W - 1):
+        if mask[k - 1] and mask[k + 1]:
+            take[k] = True
+    out, prev_end, k = bytearray(), 0, 0
+    while k < W:
+        if not take[k]:
+            k += 1
+            continue
+        a = k
+        while k < W and take[k]:
+            k += 1
+        skip, copy = a - prev_end, k - a
+        out.append(min(skip, 15) << 4 | min(copy, 15))
+        for v in (skip, copy):
+            if v >= 15:
+                out += bytes([255] * ((v - 15) // 255) + [(v - 15) % 255])
+        out += line[a:k]
+        prev_end = k
+    return bytes(out + b"\x00")
+
+
+def _spec_blocks(first, T, lit, code, N, bpp, codec, max_payload=4096, max_lines=2048) -> list[bytes]:
+    """Items 3 and 4 of PROTOCOL.md 6 (both codecs): the cut by charge, then runs of Z/R in pieces of 64."""
+    count, budget = len(T), max_payload - 12
+    charge = [1 if t in "ZR" else len(code[i]) for i, t in enumerate(T)]
+    out, s = [], 0
+    while s < count:
+        tot = len(lit[s]) if T[s] in "RD" else charge[s]
+        assert tot <= budget
+        e = s + 1
+        while e < count and e - s < max_lines and tot + charge[e] <= budget:
+            tot += charge[e]
+            e += 1
+        Tb = list(T[s:e])
+        if Tb[0] in "RD":
+            Tb[0] = "L"
+        data, i = bytearray(), 0
+        while i < len(Tb):
+            t = Tb[i]
+            if t in "ZR":
+                j = i
+                while j < len(Tb) and Tb[j] == t and j - i < 64:
+                    j += 1
+                data.append((0x40 if t == "Z" else 0x00) | (j - i - 1))
+                i = j
+                continue
+            data += lit[s + i] if t == "L" else code[s + i]
+            i += 1
+        out.append(struct.pack("<iHHBBH", first + s, e - s, N, bpp, codec, 0) + bytes(data))
+        s = e
+    return out
+
+
+def spec_encode_c1(first: int, lines: list[bytes], N: int, bpp: int) -> list[bytes]:
+    T, lit, code = [], [], []
+    for i, ln in enumerate(lines):
+        prev = lines[i - 1] if i > 0 else None
+        L = b"\x81" + _spec_commands([b != 0 for b in ln], ln)
+        c = L
+        if not any(ln):
+            t = "Z"
+        elif prev is not None and any(prev) and prev == ln:
+            t = "R"
+        elif prev is not None and any(prev):
+            D = b"\x80" + _spec_commands([a != b for a, b in zip(ln, prev)], ln)
+            t, c = ("D", D) if len(D) < len(L) else ("L", L)      # a tie is LITERAL
+        else:
+            t = "L"
+        T.append(t)
+        lit.append(L)
+        code.append(c)
+    return _spec_blocks(first, T, lit, code, N, bpp, 1)
+
+
+def _uv(v: int) -> bytes:
+    out = bytearray()
+    while True:
+        if v < 128:
+            return bytes(out + bytes([v]))
+        out.append(v & 0x7F | 0x80)
+        v >>= 7
+
+
+def spec_encode_c2(first: int, runs: list[list[tuple[int, int]]], N: int, bpp: int) -> list[bytes]:
+    norm = []
+    for line in runs:
+        cur = []
+        for s_, e_ in line:
+            if e_ <= s_:
+                continue
+            if cur and cur[-1][1] == s_:
+                cur[-1] = (cur[-1][0], e_)
+            else:
+                cur.append((s_, e_))
+        norm.append(cur)
+    T, lit, code = [], [], []
+    for i, cur in enumerate(norm):
+        prev = norm[i - 1] if i > 0 else None
+        L, x = bytearray([0x81]) + _uv(len(cur)), 0
+        for s_, e_ in cur:
+            L += _uv(s_ - x) + _uv(e_ - s_)
+            x = e_
+        c = bytes(L)
+        if not cur:
+            t = "Z"
+        elif prev == cur:
+            t = "R"
+        elif prev is not None and len(prev) == len(cur):
+            D = bytearray([0x80])
+            for (ps, pe), (s_, e_) in zip(prev, cur):
+                ds, de = s_ - ps, e_ - pe
+                if abs(ds) <= 7 and abs(de) <= 7:
+                    D.append((ds & 15) << 4 | (de & 15))
+                else:
+                    D += bytes([0x88]) + _uv(2 * ds if ds >= 0 else -2 * ds - 1) + _uv(2 * de if de >= 0 else -2 * de - 1)
+            t, c = ("D", bytes(D)) if len(D) < len(L) else ("L", bytes(L))
+        else:
+            t = "L"
+        T.append(t)
+        lit.append(bytes(L))
+        code.append(c)
+    return _spec_blocks(first, T, lit, code, N, bpp, 2)
+
+
+def _pack_spec(levels: list[list[int]], N: int, bpp: int) -> list[bytes]:
+    W = -(-N * bpp // 32) * 4
+    return [sum(v << (j * bpp) for j, v in enumerate(row)).to_bytes(W, "little") for row in levels]
+
+
+LINES_DOC = json.loads((VEC / "lines.json").read_text())
+C2_DOC = json.loads((VEC / "codec2.json").read_text())
+
+
+@pytest.mark.parametrize("c", [c for c in LINES if c.get("encoded_by_host", True)], ids=lambda c: c["name"])
+def test_codec1_spec_encoder_gives_every_host_vector(c):
+    got = spec_encode_c1(c["first_line"], _pack_spec(c["levels"], c["nozzles"], c["bits_per_pixel"]),
+                         c["nozzles"], c["bits_per_pixel"])
+    assert [g.hex() for g in got] == [c["payload_hex"]]
+
+
+@pytest.mark.parametrize("c", LINES_DOC["multi_block_cases"], ids=lambda c: c["name"])
+def test_codec1_multi_block_cases(c):
+    lines = [bytes.fromhex(h) for h in c["lines_hex"]]
+    N, bpp = c["nozzles"], c["bits_per_pixel"]
+    want = [b["payload_hex"] for b in c["blocks"]]
+    assert [g.hex() for g in spec_encode_c1(c["first_line"], lines, N, bpp)] == want     # the text's rule
+    lv = np.concatenate([P.unpack_lines(np.frombuffer(ln, np.uint8)[None], N, bpp) for ln in lines])
+    assert [b.payload.hex() for b in P.encode_line_blocks(c["first_line"], lv, bpp)] == want   # the host
+    dec = []
+    for b in c["blocks"]:
+        data = bytes.fromhex(b["payload_hex"])
+        assert len(data) == b["payload_bytes"] <= c["max_payload"] and b["count"] <= c["max_lines"]
+        dec += spec_decode_c1(data, N, bpp)
+    assert dec == lv.tolist()
+
+
+@pytest.mark.parametrize("c", [c for c in C2 if c.get("encoded_by_host", True)], ids=lambda c: c["name"])
+def test_codec2_spec_encoder_gives_every_host_vector(c):
+    runs = [[tuple(r) for r in line] for line in c["runs"]]
+    assert [g.hex() for g in spec_encode_c2(c["first_line"], runs, c["nozzles"], c["bits_per_pixel"])] == \
+        [c["payload_hex"]]
+
+
+@pytest.mark.parametrize("c", C2_DOC["multi_block_cases"], ids=lambda c: c["name"])
+def test_codec2_multi_block_cases(c):
+    runs = [[tuple(int(x) for x in r.split(":")) for r in t.split()] for t in c["runs_text"]]
+    N, bpp = c["nozzles"], c["bits_per_pixel"]
+    want = [b["payload_hex"] for b in c["blocks"]]
+    assert [g.hex() for g in spec_encode_c2(c["first_line"], runs, N, bpp)] == want
+    offs = np.cumsum([0] + [len(r) for r in runs])
+    S = np.array([s_ for r in runs for s_, _ in r], np.int64)
+    E = np.array([e_ for r in runs for _, e_ in r], np.int64)
+    assert [b.payload.hex() for b in P.encode_run_blocks(c["first_line"], (offs, S, E), N, bpp)] == want
+    dec = []
+    for b in c["blocks"]:
+        data = bytes.fromhex(b["payload_hex"])
+        assert len(data) == b["payload_bytes"] <= c["max_payload"] and b["count"] <= c["max_lines"]
+        dec += spec_decode_c2(data, N, bpp)
+    assert dec == runs
+
+
+def test_errata_vectors_exist():
+    """Each erratum of issue 25 that needs a vector has one (by the property, not only by the name)."""
+    gap = [c for c in LINES if c["name"] == "literal_gap_merge"][0]["payload_hex"]
+    assert "8103050007" in gap                   # 05 00 07: a 1-byte gap copied inside one command
+    assert "81010300" in gap[-8:]                # the tie line coded LITERAL
+    cut = LINES_DOC["multi_block_cases"]
+    assert any(len(c["blocks"]) > 1 and max(b["count"] for b in c["blocks"]) < 2048 for c in cut)   # budget cut
+    assert any(c["blocks"][0]["count"] == 2048 for c in cut)                                     # line cap
+    assert {b["name"] for b in BAD} >= {"codec3_unknown"}
+    by = {c["name"]: c for c in ERR}
+    assert {"lines_codec3", "configure_codec1_with_tile", "heartbeat_flags_bit1", "abort_discards_through_seq",
+            "overrun_buffer_1000", "overrun_buffer_100000"} <= set(by)
+    table = yaml_table()
+    assert table["version"] == f"{P.VERSION[0]}.{P.VERSION[1]}"
+
+
+def yaml_table():
+    import yaml
+    return yaml.safe_load((FP / "messages.yaml").read_text())
+
+
+# ------------------------------------------------------------------ section 2 receiver, from the text
+def spec_receive(data: bytes, max_payload: int = 16384):
+    """PROTOCOL.md 2 Receiver, written from the text: -> (counters, taken frames, bytes held)."""
+    import zlib
+    table = {int(m["id"], 16): m for m in yaml_table()["messages"]}
+    st = dict(frames=0, bytes=len(data), skipped=0, header_errors=0, crc_errors=0, too_long=0, bad_messages=0)
+    taken, pos, held = [], 0, 0
+    while True:
+        i = data.find(b"\xa5\x5a", pos)
+        if i < 0:
+            keep = 1 if len(data) > pos and data[-1] == 0xA5 else 0
+            st["skipped"] += len(data) - pos - keep
+            held = keep
+            break
+        st["skipped"] += i - pos
+        pos = i
+        if len(data) - i < 12:
+            held = len(data) - i
+            break
+        typ, flags, _seq, _ack, ln, hcrc = struct.unpack_from("<BBHHHH", data, i + 2)
+        if zlib.crc32(data[i + 2:i + 10]) & 0xFFFF != hcrc:
+            st["header_errors"] += 1
+        elif ln > max_payload:
+            st["too_long"] += 1
+        elif len(data) < i + 16 + ln:
+            held = len(data) - i
+            break
+        elif zlib.crc32(data[i + 2:i + 12 + ln]) != struct.unpack_from("<I", data, i + 12 + ln)[0]:
+            st["crc_errors"] += 1
+        else:
+            st["frames"] += 1
+            taken.append(data[i:i + 16 + ln])
+            pay = data[i + 12:i + 12 + ln]
+            m = table.get(typ)
+            bad = m is None or flags != (1 if m["sequenced"] else 0)
+            if not bad:
+                sizes = [m["size"]] + ([m["extension"]["size"]] if "extension" in m else [])
+                bad = (ln < m["size"]) if "tail" in m else ln not in sizes
+            if not bad and m["direction"] == "host->driver":
+                bad = any(f["name"] == "reserved" and int.from_bytes(pay[f["offset"]:f["offset"] + {"u8": 1, "u16": 2}[f["type"]]], "little")
+                          for f in m["fields"])
+            st["bad_messages"] += bad
+            pos = i + 16 + ln
+            continue
+        st["skipped"] += 1
+        pos = i + 1
+    return st, taken, held
+
+
+BADF = json.loads((VEC / "bad_frames.json").read_text())["streams"]
+
+
+@pytest.mark.parametrize("s", BADF, ids=lambda s: s["name"])
+def test_bad_frame_counters_by_the_text(s):
+    data = bytes.fromhex(s["hex"])
+    st, taken, held = spec_receive(data)
+    assert st == s["stats"]
+    assert st["bytes"] == sum(map(len, taken)) + st["skipped"] + held      # bytes are fed, not consumed
+    assert st["bad_messages"] <= st["frames"]
+    dec = P.FrameDecoder()
+    dec.feed(data)
+    assert dec.pending() == held
+
+
+def test_partial_tail_counts_bytes_fed():
+    s = [s for s in BADF if s["name"] == "partial_tail"][0]
+    assert s["stats"]["bytes"] == len(bytes.fromhex(s["hex"])) == 16 + 4 + 7
+    assert s["stats"]["skipped"] == 0 and s["stats"]["frames"] == 1
+    d = [s for s in BADF if s["name"] == "driver_flags_bit1"][0]
+    assert d["expect"][0] == {"type": "BadMessage", "fields": {"type_id": 0x82}}
+
+
+# ------------------------------------------------------------------ the driver, shifted by next_seq, any buffer
+def _shift(frame: bytes, k: int) -> bytes:
+    """driver_errors.json's rule: seq and ABORT's through_seq + next_seq (mod 2^16), re-encoded."""
+    import zlib
+    typ, flags, seq, ack, ln = struct.unpack_from("<BBHHH", frame, 2)
+    pay = bytearray(frame[12:12 + ln])
+    if flags & 1:
+        seq = (seq + k) % 65536
+    if typ == 0x05 and ln == 8:
+        struct.pack_into("<H", pay, 4, (struct.unpack_from("<H", pay, 4)[0] + k) % 65536)
+    head = struct.pack("<BBHHH", typ, flags, seq, ack, ln)
+    body = head + struct.pack("<H", zlib.crc32(head) & 0xFFFF) + bytes(pay)
+    return b"\xa5\x5a" + body + struct.pack("<I", zlib.crc32(body))
+
+
+async def _run_driver(frames: list[bytes], prelude: int = 0, buffer_lines: int = 16384, hello: bool = True,
+                      wait_s: float = 0.6):
+    """Frames to a fresh simulated driver off a raw socket; ``prelude`` valid CONFIGUREs (and an ABORT) first,
+    so that its next_seq is ``prelude``. Returns what it sent after the prelude."""
+    from helixsim.clock import ConstantVelocityEncoder, SimClock
+    from helixsim.inkjet import InkjetSim
+    sim = InkjetSim(SimClock(1.0), ConstantVelocityEncoder(0.0), buffer_lines=buffer_lines)
+    port = await sim.serve_tcp("127.0.0.1", 0)
+    r, w = await asyncio.open_connection("127.0.0.1", port)
+    dec = P.FrameDecoder()
+    loop = asyncio.get_running_loop()
+    got = []
+    try:
+        if hello:
+            w.write(P.encode(P.Hello(nonce=77)))
+        if prelude:
+            for j in range(prelude):
+                w.write(P.encode(P.Configure(job_id=100 + j, first_line=0, last_line=9, lines_per_rev=10,
+                                             nozzles=16), seq=j))
+            w.write(P.encode(P.Abort(through_seq=prelude)))
+            t_end = loop.time() + 5
+            while not any(isinstance(m, P.Status) and m.ack == prelude and m.state == P.State.ABORTED for m in got):
+                got += dec.feed(await asyncio.wait_for(r.read(65536), t_end - loop.time()))
+            assert not [m for m in got if isinstance(m, P.Error)]
+            got = []
+        for f in frames:
+            w.write(_shift(f, prelude))
+        await w.drain()
+        t_end = loop.time() + wait_s
+        while loop.time() < t_end:
+            try:
+                got += dec.feed(await asyncio.wait_for(r.read(65536), max(0.01, t_end - loop.time())))
+            except asyncio.TimeoutError:
+                break
+    finally:
+        w.close()
+        await sim.close()
+    return got
+
+
+@pytest.mark.parametrize("c", ERR, ids=lambda c: c["name"])
+async def test_driver_error_vectors_after_next_seq_shift(c):
+    """The same ERROR from a driver whose next_seq is 5, with the frames shifted by the file's rule."""
+    got = await _run_driver([bytes.fromhex(h) for h in c["frames"]], prelude=5,
+                            buffer_lines=c.get("buffer_lines", 16384))
+    errs = [(m.code, m.ref_type, m.ref_seq) for m in got if isinstance(m, P.Error)]
+    shift = 5 if c["ref_type"] in (0x02, 0x03, 0x04, 0x07, 0x08, 0x09) else 0     # a sequenced frame's seq
+    assert errs == [(c["error"], c["ref_type"], (c["ref_seq"] + shift) % 65536)], errs
+
+
+@pytest.mark.parametrize("c", [c for c in ERR if "buffer_lines" in c], ids=lambda c: c["name"])
+async def test_overrun_vectors_follow_their_rule(c):
+    """overrun_rule regenerated from its text for the case's B, and the case's B is what it takes."""
+    B = c["buffer_lines"]
+    frames = [bytes.fromhex(h) for h in c["frames"]]
+    cfg = P.FrameDecoder().feed(frames[0])[0]
+    assert (cfg.first_line, cfg.last_line, cfg.nozzles, cfg.bits_per_pixel) == (0, 9999999, 16, 2)
+    sent = 0
+    for seq, f in enumerate(frames[1:], 1):
+        b = P.FrameDecoder().feed(f)[0]
+        n = min(65535, B + 1 - sent)
+        assert (b.seq, b.first_line, b.count) == (seq, sent, n)
+        assert b.data == bytes([0x7F] * (n // 64) + ([0x40 + n % 64 - 1] if n % 64 else []))
+        sent += n
+    assert sent == B + 1
+    # a driver with one line more takes every block: the overrun is the buffer's, not the block's
+    got = await _run_driver(frames, buffer_lines=B + 1)
+    assert not [m for m in got if isinstance(m, P.Error)]
+
+
+REPLIES = json.loads((VEC / "driver_replies.json").read_text())["cases"]
+
+
+@pytest.mark.parametrize("c", REPLIES, ids=lambda c: c["name"])
+async def test_driver_replies(c):
+    got = await _run_driver([bytes.fromhex(h) for h in c["frames"]], hello=False)
+    other = [m for m in got if not isinstance(m, P.Status)]
+    assert [type(m).__name__ for m in other] == [r["type"] for r in c["replies"]]
+    for m, r in zip(other, c["replies"]):
+        for k, v in r.items():
+            if k != "type":
+                assert getattr(m, k) == v, k
+    if "status" in c:
+        rep = [m for m in got if isinstance(m, P.HelloReply)][0]
+        st = [m for m in got if isinstance(m, P.Status)][-1]
+        want = c["status"]
+        assert (st.state_name, st.job_id, st.ack, st.faults) == (want["state"], want["job_id"], want["ack"],
+                                                                  want["faults"])
+        assert rep.buffer_lines - st.free_lines == want["used_lines"]
+        assert rep.buffer_bytes - st.free_bytes == want["used_bytes"]

@@ -189,9 +189,65 @@ def lines() -> dict:
     case("skip_ends_at_w", -2, lv, 2,
          "not what the host sends, still valid: line 2 is DELTA with skip 4 = W (C = 0x40) then the end code; "
          "a skip may end exactly at W", host=False)
+    # added with the 1.2 errata: the 1-byte-gap merge and the tie rule (PROTOCOL.md 6, Host encoder)
+    case("literal_gap_merge", 90, levels_of_bytes([[5, 0, 7, 0, 0, 9, 0, 0], [6, 0, 8, 0, 0, 9, 0, 0],
+                                                   [6, 0, 8, 0, 0, 9, 0, 1], [5, 0, 0, 0, 0, 0, 0, 0],
+                                                   [3, 0, 0, 0, 0, 0, 0, 0]], 32, 2), 2,
+         "packed lines (8 bytes) 05 00 07 00 00 09 00 00 / 06 00 08 00 00 09 00 00 / 06 00 08 00 00 09 00 01 / "
+         "05 00.. / 03 00..: line 0 LITERAL C=0x03 (the 1-byte gap at byte 1 is copied: 05 00 07), C=0x21 (the "
+         "2-byte gap is skipped); line 1 DELTA C=0x03 over its 1-byte gap (6 bytes, LITERAL 8); line 2 DELTA skip 7 "
+         "copy 1 (4 bytes, LITERAL 10); line 3 LITERAL (4 bytes, DELTA 7); line 4: DELTA 80 01 03 00 and LITERAL "
+         "81 01 03 00 cost 4 bytes each: a tie is coded LITERAL")
     return {"doc": "line blocks (codec 1): encode_line_blocks(first_line, levels, bpp) must give payload_hex (one "
-                   "block) unless encoded_by_host is false; decode_line_block(payload) must give levels",
-            "cases": cases}
+                   "block) unless encoded_by_host is false; decode_line_block(payload) must give levels. "
+                   "multi_block_cases: one encoder call (max_payload 4096, max_lines 2048) over lines given packed "
+                   "(section 6 packing, one hex string per line) must give exactly these blocks (PROTOCOL.md 6, "
+                   "Host encoder: where blocks are cut)",
+            "cases": cases, "multi_block_cases": lines_multi()}
+
+
+def levels_of_bytes(rows, nozzles: int, bpp: int) -> np.ndarray:
+    """Drop levels whose packed lines (section 6) are ``rows`` (bytes, zero-padded to W)."""
+    packed = np.zeros((len(rows), P.line_bytes(nozzles, bpp)), np.uint8)
+    for i, r in enumerate(rows):
+        packed[i, :len(r)] = r
+    return P.unpack_lines(packed, nozzles, bpp)
+
+
+def lines_multi() -> list:
+    """Codec-1 cases of several blocks: the budget cut, the 2,048-line cap and the 1-byte charge of empty lines."""
+    rng = np.random.default_rng(25)
+    N, bpp = 64, 2
+    out = []
+
+    def case(name, first, lv, note):
+        lv = np.asarray(lv, np.uint8)
+        blocks = P.encode_line_blocks(first, lv, bpp)
+        assert len(blocks) > 1, name
+        got = np.concatenate([P.decode_line_block(b.payload, N, bpp) for b in blocks])
+        assert np.array_equal(got, lv), name
+        out.append({"name": name, "first_line": first, "nozzles": N, "bits_per_pixel": bpp, "max_payload": 4096,
+                    "max_lines": 2048, "lines_hex": [r.tobytes().hex() for r in P.pack_lines(lv, bpp)],
+                    "blocks": [{"first_line": b.first_line, "count": b.count, "payload_bytes": b.nbytes,
+                                "payload_hex": b.payload.hex()} for b in blocks], "note": note})
+
+    case("budget_cut", 1000, rng.integers(1, 4, (400, N)),
+         "400 dense random lines of 16 bytes, each LITERAL (C = 0x0F, ext 01, 16 bytes: 20 bytes with code and end) "
+         "or DELTA where that is shorter: the first block takes lines while their coded bytes stay <= 4096 - 12 = "
+         "4,084: 204 lines, 4,077 + 12 bytes; the rest (196 lines) is the second block")
+    lv = np.zeros((2100, N), np.uint8)
+    lv[:, 10:20] = 2
+    case("line_cap", -100, lv,
+         "2,100 equal lines: LITERAL then REPEAT; the block is cut at 2,048 lines (max_lines); the next block's first "
+         "line, a REPEAT in the stream, is coded LITERAL (a block is self-contained)")
+    lv = np.zeros((2160, N), np.uint8)
+    lv[:150] = rng.integers(1, 4, (150, N))
+    lv[2150:] = rng.integers(1, 4, (10, N))
+    case("empty_lines_charged", 0, lv,
+         "150 dense lines (~3,000 bytes), 2,000 empty lines, 10 dense lines: the cut charges every ZERO line 1 byte "
+         "(an upper bound: 64 of them share one code byte), so the first block ends inside the empty run, at line "
+         "1,236, where its charge reaches 4,084 bytes while it sends 3,015 + 12")
+    return out
 
 
 # skip_ends_at_w: header, LITERAL C=0x01 byte 0x05, end; DELTA C=0x40 (skip 4 = W), end
@@ -257,7 +313,40 @@ def codec2() -> dict:
                              data=bytes([0x81, 0x81, 0x00, 0x81, 0x80, 0x00, 0x03])).payload)
     return {"doc": "line blocks (codec 2) with the tile they decode against: decode(payload) must give runs; the "
                    "driver fires levels (line i = tile[rows[i]] on its runs, 0 elsewhere); encode_run_blocks("
-                   "first_line, runs) must give payload_hex unless encoded_by_host is false", "cases": cases}
+                   "first_line, runs) must give payload_hex unless encoded_by_host is false. multi_block_cases: one "
+                   "encoder call (max_payload 4096, max_lines 2048) over the runs given as text ('s:e s:e' per line, "
+                   "'' = no coverage) must give exactly these blocks (PROTOCOL.md 6b, where blocks are cut)",
+            "cases": cases, "multi_block_cases": codec2_multi()}
+
+
+def codec2_multi() -> list:
+    rng = np.random.default_rng(26)
+    N, bpp = 256, 2
+    K = 5000
+    lines_runs = []
+    a, b, c, d = 20, 60, 120, 180
+    for k in range(K):
+        if 2500 <= k < 2600 or k >= 3000:
+            lines_runs.append([])
+            continue
+        a, b, c, d = (int(np.clip(v + rng.integers(-3, 4), lo, hi))
+                      for v, lo, hi in ((a, 1, 40), (b, 45, 100), (c, 105, 150), (d, 155, 255)))
+        lines_runs.append([(a, b), (c, d)])
+    blocks = P.encode_run_blocks(0, csr(lines_runs), N, bpp)
+    assert len(blocks) > 1
+    got = []
+    for bl in blocks:
+        f, o, S, E = P.decode_run_block(bl.payload, N, bpp)
+        got += [[(int(S[k]), int(E[k])) for k in range(o[i], o[i + 1])] for i in range(len(o) - 1)]
+    assert got == lines_runs
+    return [{"name": "budget_and_line_cap", "first_line": 0, "nozzles": N, "bits_per_pixel": bpp, "max_payload": 4096,
+             "max_lines": 2048, "runs_text": [" ".join(f"{s_}:{e_}" for s_, e_ in r) for r in lines_runs],
+             "blocks": [{"first_line": bl.first_line, "count": bl.count, "payload_bytes": bl.nbytes,
+                         "payload_hex": bl.payload.hex()} for bl in blocks],
+             "note": "3,000 lines of 2 runs whose edges move by -3..3 (DELTA, 3 bytes a line; a line where nothing "
+                     "moved is REPEAT), lines 2500..2599 and 3000..4999 without coverage (ZERO, charged 1 byte each): "
+                     "the first two blocks are cut where the charged bytes would pass 4,084, the third at 2,048 "
+                     "lines"}]
 
 
 HAND_MADE = {"touching_runs", "non_canonical_uvarint"}
@@ -307,14 +396,19 @@ def bad_blocks() -> dict:
         ("c2_short_stream", C2, 16, blk(C2, [0x81, 0x02, 0x00, 0x03], 1), "2 runs announced, the stream ends in the first"),
         ("c2_bytes_left", C2, 16, blk(C2, [0x40, 0x00], 1), "a byte left after count lines"),
         ("c2_wrong_nozzles", C2, 16, blk(C2, [0x40], 1, hdr_nozzles=17), "block coded for 17 nozzles, the job has 16"),
+        # added with the 1.2 errata: a codec neither 1 nor 2 (PROTOCOL.md 5, LINES)
+        ("codec3_unknown", 3, 16, blk(3, [0x40], 1), "LINES byte 9 codec = 3 (only 1 and 2 exist): refused whatever "
+                                                     "follows, in a codec-1 or a codec-2 job"),
     ]
     out = []
     for name, codec, N, payload, why in B:
         try:
             if codec == C1:
                 P.decode_line_block(payload, N, 2)
-            else:
+            elif codec == C2:
                 P.decode_run_block(payload, N, 2)
+            else:
+                P.decode_block(payload, N, 2, np.ones((3, N), np.uint8))
         except P.ProtocolError:
             pass
         else:
@@ -353,6 +447,13 @@ def bad_frames() -> dict:
          "intact StopAt frame with a 2-byte payload (its fixed part is 4): BadMessage, not a link error"),
         ("reserved_nonzero", raw_frame(0x05, 0, 0, 0, struct.pack("<IHH", 0, 0, 1)) + hb,
          "intact Abort with reserved bytes 6-7 = 1: BadMessage (the driver refuses non-zero reserved fields)"),
+        # added with the 1.2 errata: what `bytes` counts, header flags in driver frames
+        ("partial_tail", hb + bytes(stop[:7]),
+         "a frame, then 7 bytes of the next one: bytes counts every byte fed (23), also the 7 still held waiting for "
+         "the rest; frames + skipped count only what was decided"),
+        ("driver_flags_bit1", raw_frame(0x82, 0x02, 0, 3, bytes(52)) + hb,
+         "an intact STATUS frame (driver->host) with header flags 0x02: a bad message in either direction (header "
+         "flags are never reserved-and-ignored, section 2); the host drops it"),
     ]
     out = []
     for name, data, note in S:
@@ -423,16 +524,124 @@ def driver_errors() -> dict:
                                P.encode(P.TileEnd(tile_id=6), seq=2)], E.BAD_TILE, 0x09, 2, "5 TILE_END"),
         ("abort_other_job", [P.encode(P.Configure(**cfg), seq=0), P.encode(P.Abort(job_id=8, through_seq=1))],
          E.NO_JOB, 0x05, 0, "4 ABORT"),
+        # added with the 1.2 errata
+        ("lines_codec3", [P.encode(P.Configure(**cfg), seq=0),
+                          P.encode(P.LineBlock(first_line=0, count=1, nozzles=16, bits_per_pixel=2, codec=3,
+                                               data=b"\x40"), seq=1)], E.BAD_BLOCK, 0x03, 1,
+         "5 LINES (a codec other than 1 or 2: BAD_BLOCK, fault BAD_DATA)"),
+        ("configure_codec1_with_tile", [P.encode(P.Configure(**cfg, codec=1, tile_id=0x1234ABCD), seq=0),
+                                        P.encode(P.encode_run_blocks(0, csr([[(0, 4)]]), 16, 2)[0], seq=1)],
+         E.BAD_BLOCK, 0x03, 1,
+         "4 CONFIGURE (28 bytes, codec 1, tile_id != 0: a codec-1 job, tile_id not checked, no tile needed; its "
+         "codec-2 block is BAD_BLOCK)"),
+        ("heartbeat_flags_bit1", [raw_frame(0x06, 0x02, 0, 0, struct.pack("<I", 5))], E.BAD_MESSAGE, 0x06, 0,
+         "2 header flags (bits 1-7 set: a bad message)"),
+        ("abort_discards_through_seq", [P.encode(P.Configure(**cfg), seq=0), P.encode(P.Abort(through_seq=2)),
+                                        P.encode(ok_block, seq=1), P.encode(P.StopAt(line=5), seq=2)],
+         E.NO_JOB, 0x04, 2,
+         "4 ABORT (LINES seq 1, sent before the abort, is acked and not executed: no NO_JOB for it; STOP_AT seq 2 = "
+         "through_seq is executed: NO_JOB)"),
     ]
     out = []
     for name, frames, code, ref_type, ref_seq, section in cases:
         out.append({"name": name, "frames": [f.hex() for f in frames], "error": code,
                     "error_name": E.NAMES[code], "ref_type": ref_type, "ref_seq": ref_seq,
                     "section": section})
+    for B in (1000, 100000):
+        out.append(overrun_case(B))
     return {"doc": "after HELLO (1.1, nonce any), a driver that receives these frames in order answers exactly one "
-                   "ERROR with this code, ref_type and ref_seq (sequenced frames numbered from 0: add the driver's "
-                   "HelloReply.next_seq mod 2^16 and re-encode the frame for a driver that has run before)",
+                   "ERROR with this code, ref_type and ref_seq. Sequenced frames are numbered from 0: for a driver "
+                   "that has run before, add its HelloReply.next_seq (mod 2^16) to the seq of every sequenced frame, "
+                   "to ABORT's through_seq and to ref_seq where the ERROR names a sequenced frame, then re-encode the frames (header check and CRC). The arm "
+                   "stands still (no line fires). A case with buffer_lines holds for a driver announcing that many "
+                   "lines in HelloReply; case overrun is the one for 16,384 lines (the simulated board), "
+                   "overrun_rule says how to make it for any other",
+            "overrun_rule": "for a driver announcing B = HelloReply.buffer_lines: CONFIGURE job 7, lines 0..9999999, "
+                            "1000 lines/rev, 16 nozzles, 2 bpp (seq 0), then LINES blocks of empty lines from line 0 "
+                            "in order (seq 1, 2, ...), each of min(65535, lines still to send) lines, B + 1 lines in "
+                            "all; a block of c lines is coded as c // 64 bytes 0x7F then, if c % 64 > 0, one byte "
+                            "0x40 + c % 64 - 1. Every block fits except the last, which is answered ERROR OVERRUN "
+                            "(ref_seq = its seq); cases overrun_buffer_1000 and overrun_buffer_100000 are made so",
             "cases": out}
+
+
+def overrun_case(B: int) -> dict:
+    """driver_errors.json's overrun for a driver of B buffer lines (the overrun_rule of that file)."""
+    frames = [P.encode(P.Configure(job_id=7, first_line=0, last_line=9999999, lines_per_rev=1000, nozzles=16,
+                                   bits_per_pixel=2), seq=0)]
+    sent, seq = 0, 1
+    while sent < B + 1:
+        c = min(65535, B + 1 - sent)
+        data = bytes([0x7F] * (c // 64) + ([0x40 + c % 64 - 1] if c % 64 else []))
+        frames.append(P.encode(P.LineBlock(first_line=sent, count=c, nozzles=16, bits_per_pixel=2, data=data),
+                               seq=seq))
+        sent, seq = sent + c, seq + 1
+    return {"name": f"overrun_buffer_{B}", "frames": [f.hex() for f in frames], "error": P.ErrorCode.OVERRUN,
+            "error_name": "OVERRUN", "ref_type": 0x03, "ref_seq": seq - 1, "buffer_lines": B,
+            "section": "3 credits (overrun_rule)"}
+
+
+# ------------------------------------------------------------------------------------------ driver_replies.json
+def driver_replies() -> dict:
+    """Decisions of the text that answer with no ERROR (1.2 errata): which frames follow a HELLO of each version,
+    a 28-byte codec-1 CONFIGURE with a tile id, and what the credits charge (PROTOCOL.md 3 Credits, 4, 5)."""
+    cfg = dict(job_id=7, first_line=0, last_line=9999, lines_per_rev=1000, nozzles=16, bits_per_pixel=2)
+    h12 = P.encode(P.Hello(version_major=1, version_minor=2, nonce=5))
+    b10 = P.encode_line_blocks(0, np.zeros((10, 16), np.uint8), 2)[0]
+    lv = np.zeros((10, 16), np.uint8)
+    lv[:, 3:9] = 2
+    b5 = P.encode_line_blocks(5, lv, 2)[0]
+    big = P.encode_line_blocks(100, lines_vector_levels(), 2)[0]
+    C = [
+        ("hello_1_0", [P.encode(P.Hello(version_major=1, version_minor=0, nonce=1))], [{"type": "HelloReply"}], None,
+         "a 1.0 host gets HELLO_REPLY only (no TILE_STATUS: a 1.0 host does not know it)"),
+        ("hello_1_1", [P.encode(P.Hello(version_major=1, version_minor=1, nonce=1))],
+         [{"type": "HelloReply"}, {"type": "TileStatus"}], None,
+         "a 1.1 driver answers a 1.1 (or later 1.x) HELLO with HELLO_REPLY then TILE_STATUS"),
+        ("hello_1_9", [P.encode(P.Hello(version_major=1, version_minor=9, nonce=1))],
+         [{"type": "HelloReply"}, {"type": "TileStatus"}], None,
+         "a later minor of the same major is served as the driver's own minor (it answers with its own version)"),
+        ("hello_2_0", [P.encode(P.Hello(version_major=2, version_minor=0, nonce=1))],
+         [{"type": "HelloReply"}, {"type": "Error", "code": P.ErrorCode.VERSION, "ref_type": 0x01, "ref_seq": 0}],
+         None, "another major: HELLO_REPLY (the driver's own version), then ERROR VERSION; no TILE_STATUS (the host "
+               "may not know it); state, job and expected unchanged; the idle STATUS period is off (50 ms)"),
+        ("configure_codec1_with_tile", [h12, P.encode(P.Configure(**cfg, codec=1, tile_id=0x1234ABCD), seq=0)],
+         [{"type": "HelloReply"}, {"type": "TileStatus"}],
+         {"state": "ACTIVE", "job_id": 7, "ack": 1, "faults": 0, "used_lines": 0, "used_bytes": 0},
+         "a 28-byte CONFIGURE with codec 1 and tile_id != 0 is a valid codec-1 job: no tile is needed, tile_id is "
+         "not checked (the host never sends it: it sends the 20-byte form for codec 1)"),
+        ("credits_whole_payload", [h12, P.encode(P.Configure(**{**cfg, "first_line": 100}), seq=0),
+                                   P.encode(big, seq=1)],
+         [{"type": "HelloReply"}, {"type": "TileStatus"}],
+         {"state": "ACTIVE", "job_id": 7, "ack": 2, "faults": 0, "used_lines": big.count, "used_bytes": big.nbytes},
+         f"a LINES frame is charged len(payload) = 12-byte block header + code stream ({big.nbytes} bytes here), not "
+         f"the 16 framing bytes; used_lines = HelloReply.buffer_lines - free_lines, used_bytes = "
+         f"HelloReply.buffer_bytes - free_bytes"),
+        ("credits_dropped_leading_lines", [h12, P.encode(P.Configure(**cfg), seq=0), P.encode(b10, seq=1),
+                                           P.encode(b5, seq=2)],
+         [{"type": "HelloReply"}, {"type": "TileStatus"}],
+         {"state": "ACTIVE", "job_id": 7, "ack": 3, "faults": 0, "used_lines": 15,
+          "used_bytes": b10.nbytes + b5.nbytes},
+         f"lines 0..9, then a block of lines 5..14: its 5 leading lines are dropped, it is charged its 5 kept lines "
+         f"and its whole payload ({b5.nbytes} bytes)"),
+        ("credits_all_dropped", [h12, P.encode(P.Configure(**cfg), seq=0), P.encode(b10, seq=1),
+                                 P.encode(b10, seq=2)],
+         [{"type": "HelloReply"}, {"type": "TileStatus"}],
+         {"state": "ACTIVE", "job_id": 7, "ack": 3, "faults": 0, "used_lines": 10, "used_bytes": b10.nbytes},
+         "the same block twice (with a new seq): all its lines are dropped and it is charged nothing"),
+    ]
+    out = []
+    for name, frames, replies, status, note in C:
+        c = {"name": name, "frames": [f.hex() for f in frames], "replies": replies}
+        if status is not None:
+            c["status"] = status
+        c["note"] = note
+        out.append(c)
+    return {"doc": "a driver just powered up (no HELLO yet, expected 0, the arm standing still) that receives these "
+                   "frames in order sends exactly these frames other than STATUS, in this order (fields given are "
+                   "exact; others are the driver's own), and its STATUS after the last frame is taken reports "
+                   "status (state by name, faults as a number; used_lines = HelloReply.buffer_lines - free_lines, "
+                   "used_bytes = HelloReply.buffer_bytes - free_bytes)", "cases": out}
 
 
 # ------------------------------------------------------------------------------------------ idle_status.json
@@ -459,7 +668,8 @@ def idle_status() -> dict:
 
 
 FILES = {"messages.json": messages, "lines.json": lines, "codec2.json": codec2, "bad_blocks.json": bad_blocks,
-         "bad_frames.json": bad_frames, "driver_errors.json": driver_errors, "idle_status.json": idle_status}
+         "bad_frames.json": bad_frames, "driver_errors.json": driver_errors, "idle_status.json": idle_status,
+         "driver_replies.json": driver_replies}
 
 
 def render() -> dict[str, str]:
