@@ -8,7 +8,6 @@ Exit status: 0 all checks passed; 1 a check failed (see the diff); 2 motion chec
 """
 from __future__ import annotations
 
-import asyncio
 import json
 import sys
 from pathlib import Path
@@ -61,6 +60,7 @@ def run(args) -> int:
                   f"machine clear? [y/N] ")
         return a.strip().lower() in ("y", "yes")
 
+    import asyncio      # here, not at the top: every `helixhost --help` imports this module
     findings = asyncio.run(comm.run(confirm))
     print(table(findings))
     d = comm.diff()

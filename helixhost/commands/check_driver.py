@@ -7,7 +7,6 @@ that fire lines need ``--drive``: the suite turns the lead screw slowly forward,
 """
 from __future__ import annotations
 
-import asyncio
 import json
 import sys
 from pathlib import Path
@@ -16,7 +15,7 @@ PROG = "helixhost check-driver"
 
 
 def register(subparsers) -> None:
-    from ..qualify.driver import CHECK_NAMES
+    # no import of the suite here: it pulls numpy and the codecs, and every `helixhost --help` builds this parser
     p = subparsers.add_parser("check-driver", help="conformance suite for an inkjet driver board",
                               description=__doc__)
     p.add_argument("url", metavar="URL", help="the driver: socket://HOST:PORT or a serial device (/dev/ttyACM0, "
@@ -31,7 +30,8 @@ def register(subparsers) -> None:
                                                                  "helixhost-sim drive (1 for hardware)")
     p.add_argument("--lines-per-rev", type=int, default=10_000, help="lines_per_rev of the test jobs")
     p.add_argument("--yes", action="store_true", help="do not ask before turning the lead screw")
-    p.add_argument("--only", metavar="CHECK[,CHECK]", help=f"run only these checks: {', '.join(CHECK_NAMES)}")
+    p.add_argument("--only", metavar="CHECK[,CHECK]", help="run only these checks (the names of the result table's first column, "
+                                                          "e.g. hello,status; an unknown name lists them all)")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     p.set_defaults(func=run)
 
@@ -74,6 +74,7 @@ def run(args) -> int:
                         lines_per_rev=args.lines_per_rev, jog_rps=args.jog_rps, time_scale=args.time_scale,
                         log=lambda s: print(s, file=sys.stderr, flush=True))
     try:
+        import asyncio      # here, not at the top: every `helixhost --help` imports this module
         results = asyncio.run(suite.run(only, confirm))
     except RawLinkError as e:
         return _err(str(e))

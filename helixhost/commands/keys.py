@@ -28,8 +28,12 @@ def _when(t) -> str:
     return time.strftime("%Y-%m-%d %H:%M", time.localtime(t)) if t else "-"
 
 
+#: the access layer's roles (``helixhost.host.access.ROLES``, tests/test_cli_startup.py keeps them equal): named here
+#: so that building the parser, which every ``helixhost --help`` does, does not import the daemon's HTTP stack
+ROLES = ("viewer", "operator", "admin")
+
+
 def register(sub) -> None:
-    from ..host.access import ROLES
     p = sub.add_parser("keys", help="manage the daemon's API keys (roles viewer, operator, admin)",
                        description="Add, list and revoke API keys. Roles: viewer (watch), operator (also "
                                    "upload, queue, start, pause, resume, abort), admin (also audit, keys). "
