@@ -155,9 +155,22 @@ def _active_id(c: Client, states=("printing", "paused")) -> int:
     return int(jobs[0]["id"])
 
 
+def _note(j: dict) -> str:
+    """The job's message, with who aborted it and when (the store's ``aborted_by`` / ``aborted_at``, from the
+    audit trail) in place of the bare "aborted by the operator"."""
+    msg = str(j.get("message") or "")
+    if not j.get("aborted_by"):
+        return msg
+    when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(float(j.get("aborted_at") or 0)))
+    how = f" ({j['aborted_how']})" if j.get("aborted_how") else ""
+    rest = msg.removeprefix("aborted by the operator").lstrip(" ;,:")
+    return f"aborted by {j['aborted_by']} at {when}{how}" + (f"; {rest}" if rest else "")
+
+
 def _fmt_job(j: dict) -> str:
     prog = f"{100 * float(j.get('progress') or 0):5.1f}%"
-    msg = f"  {j['message']}" if j.get("message") else ""
+    note = _note(j)
+    msg = f"  {note}" if note else ""
     return f"{j['id']:>5}  {j['state']:<11} {prog}  {j['name']} ({j['file']}){msg}"
 
 

@@ -405,7 +405,7 @@ class JobStore(KeyAuditRecords):
         row = self._db.execute("SELECT * FROM jobs WHERE id=?", (self._id(job_id),)).fetchone()
         if row is None:
             raise NotFound(f"no job {job_id}; GET /api/jobs lists the jobs")
-        return self._job(row)
+        return self.abort_records([self._job(row)])[0]
 
     def list_jobs(self, states: Iterable[str] | str | None = None) -> list[dict]:
         """Jobs, newest first; ``states`` filters (one state or several)."""
@@ -418,7 +418,7 @@ class JobStore(KeyAuditRecords):
                 raise StoreError(f"unknown job state(s) {bad}; states are: {', '.join(STATES)}")
             q = ",".join("?" * len(st))
             rows = self._db.execute(f"SELECT * FROM jobs WHERE state IN ({q}) ORDER BY id DESC", st)
-        return [self._job(r) for r in rows]
+        return self.abort_records([self._job(r) for r in rows])
 
     def active_job(self) -> dict | None:
         """The job printing or paused (or claimed for starting), if any."""
@@ -564,7 +564,7 @@ class JobStore(KeyAuditRecords):
         limit = max(1, min(int(limit), 10_000))
         rows = self._db.execute("SELECT * FROM jobs WHERE state IN ('completed','aborted','failed') "
                                 "ORDER BY finished DESC, id DESC LIMIT ?", (limit,))
-        return [self._job(r) for r in rows]
+        return self.abort_records([self._job(r) for r in rows])     # who aborted, when: the audit trail
 
     # -- journal ---------------------------------------------------------------------------------
     def journal_write(self, job_id, abs_line: int) -> None:

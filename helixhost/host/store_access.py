@@ -67,3 +67,30 @@ class KeyAuditRecords:
                                     (float(since), limit))
         return [dict(r) for r in rows]
 
+
+    def abort_records(self, jobs: list[dict]) -> list[dict]:
+        """Aborted jobs of ``jobs`` get ``aborted_by`` (the API key's name) and ``aborted_at`` (epoch s) from the
+        audit trail: the job's last successful ``POST /api/jobs/{id}/abort``, else, for a job the emergency stop
+        ended, the last successful emergency stop before it finished. Jobs are changed in place and returned."""
+        ab = [j for j in jobs if j.get("state") == "aborted" and j.get("id") is not None]
+        if not ab:
+            return jobs
+        paths = {f"/api/jobs/{j['id']}/abort": j for j in ab}
+        if len(paths) <= 200:
+            rows = self._db.execute(f"SELECT path, who, time FROM audit WHERE method='POST' AND status < 300 AND "
+                                    f"path IN ({','.join('?' * len(paths))}) ORDER BY id", list(paths))
+        else:                 # one pass over the trail, not a parameter per job
+            rows = self._db.execute("SELECT path, who, time FROM audit WHERE method='POST' AND status < 300 AND "
+                                    "path LIKE '/api/jobs/%/abort' ORDER BY id")
+        for r in rows:
+            if r["path"] in paths:
+                paths[r["path"]].update(aborted_by=r["who"], aborted_at=r["time"])
+        for j in ab:
+            if "aborted_by" not in j and "emergency stop" in str(j.get("message") or "") and j.get("finished"):
+                r = self._db.execute("SELECT who, time FROM audit WHERE method='POST' AND status < 300 AND "
+                                     "path='/api/printer/emergency_stop' AND time >= ? AND time <= ? "
+                                     "ORDER BY id DESC LIMIT 1",
+                                     (float(j.get("started") or 0), float(j["finished"]) + 1.0)).fetchone()
+                if r is not None:
+                    j.update(aborted_by=r["who"], aborted_at=r["time"], aborted_how="emergency stop")
+        return jobs

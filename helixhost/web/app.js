@@ -811,6 +811,19 @@
   });
 
   // -------------------------------------------------------------- history
+  // "aborted by KEY at TIME (how)" from the audit trail (the store's aborted_by/aborted_at); a message that only
+  // repeats the state ("completed: ...", "aborted by the operator") is not shown twice
+  function resultText(result, h) {
+    let msg = String(h.message || '');
+    if (msg.toLowerCase().startsWith(result.toLowerCase())) msg = msg.slice(result.length).replace(/^[\s:—-]+/, '');
+    if (h.aborted_by) {
+      if (/^by the operator\b/.test(msg)) msg = msg.replace(/^by the operator[\s;,:]*/, '');
+      const how = h.aborted_how ? ` (${h.aborted_how})` : '';
+      return `${result} by ${h.aborted_by} at ${fmtTime(h.aborted_at)}${how}` + (msg ? ' — ' + msg : '');
+    }
+    return result + (msg ? ' — ' + msg : '');
+  }
+
   async function refreshHistory() {
     let rows;
     try {
@@ -833,7 +846,7 @@
       const name = h.name || h.job_name || h.file || (h.job_id !== undefined ? `job ${h.job_id}` : '');
       return el('tr', { title: h.message || '' },
         el('td', { text: (h.job_id !== undefined ? `#${h.job_id} ` : (h.id !== undefined ? `#${h.id} ` : '')) + name }),
-        el('td', { class: 'r-' + result.toLowerCase(), text: result + (h.message ? ' — ' + h.message : '') }),
+        el('td', { class: 'r-' + result.toLowerCase(), text: resultText(result, h) }),
         el('td', { text: fmtTime(end) }),
         el('td', { text: fmtDuration(dur) }));
     }));
