@@ -370,3 +370,34 @@ def test_a_running_job_keeps_the_profile_it_started_with(profile):
         finally:
             await pipe.aclose()
     asyncio.run(go())
+
+
+# ------------------------------------------------------------------------------- the sheets' pictures (issue 25)
+def test_ladder_sheet_labels_every_block_on_it_and_draws_the_pin(tmp_path):
+    from helixhost.calibration.jobs import _ladder_labels
+    m = Machine.load("helix-mini")
+    job = generate("density-ladder", m, tmp_path)
+    pat = GridPattern.load(job.job_file)
+    lab = _ladder_labels(pat, m)
+    fills, mk = pat.info["fills"], pat.marks
+    assert [t.split("\n") for _x, _y, t, *_ in lab["labels"]] == [[str(i + 1), f"fill {f:g}"] for i, f in enumerate(fills)]
+    for i, (x, y, *_r) in enumerate(lab["labels"]):                  # each label lies on its own block
+        a = (np.degrees(np.arctan2(y, x) - m.phi0_rad)) % 360
+        assert mk["a0_deg"][i] <= a <= mk["a1_deg"][i]
+    (poly, name), = lab["shapes"]
+    a = [(np.degrees(np.arctan2(y, x) - m.phi0_rad)) % 360 for x, y in poly]
+    assert name == "pin" and mk["a0_deg"][0] <= min(a) and max(a) <= mk["a1_deg"][0]    # on block 1
+    from PIL import Image
+    assert Image.open(job.sheet_png).size[0] > 600
+
+
+def test_coupon_pins_stand_free():
+    """pin_3 stood inside step_4 (12 mm tall, the pin 10): the sheet asked for a feature the print did not have."""
+    from helixhost.calibration.jobs import coupon_mesh
+    mesh = coupon_mesh()
+    rot = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], float)       # coupon_mesh turns it 90 degrees about z
+    for dia, x in ((3.0, 8.0), (5.0, 16.0), (8.0, 25.0)):
+        inside = rot @ np.array([x, 11.0, 8.0])
+        beside = rot @ np.array([x + dia / 2 + 0.5, 11.0, 8.0])
+        above = rot @ np.array([x, 11.0, 10.5])
+        assert mesh.contains([inside, beside, above]).tolist() == [True, False, False], dia

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from PIL import Image, ImageDraw
+from PIL import Image, ImageDraw, ImageFont
 
 from ..geometry.pattern import MARK_KEYS, GridPattern
 
@@ -252,6 +252,9 @@ def coupon_features() -> dict:
     }
 
 
+STEP_W = 8.0          # width of a coupon step (mm): 4 steps from x = -30 to 2, clear of the pins at x = 8, 16, 25
+
+
 def coupon_mesh():
     """The coupon, watertight (manifold3d booleans), bottom at z = 0, centred on the origin, its long side
     (plate_x) along y: placed on +x (the default for a bare file) it lies along the arm's path, so it fits
@@ -260,10 +263,10 @@ def coupon_mesh():
     plate = trimesh.creation.box(extents=[60, 40, 4])
     plate.apply_translation([0, 0, 2])
     steps = []
-    for i in range(4):                                            # steps along -x, 10 mm each, 12 mm deep
+    for i in range(4):            # steps along -x, 8 mm each (x -30..2: pin_3 at x 8 stands free), 12 mm deep
         top = 6.0 + 2 * i
-        b = trimesh.creation.box(extents=[10, 12, top])
-        b.apply_translation([-25 + 10 * i, 11.5, top / 2])
+        b = trimesh.creation.box(extents=[STEP_W, 12, top])
+        b.apply_translation([-30 + STEP_W * (i + 0.5), 11.5, top / 2])
         steps.append(b)
     pins = []
     for d, x in ((3.0, 8.0), (5.0, 16.0), (8.0, 25.0)):
@@ -299,9 +302,24 @@ def coupon(machine, out_dir: Path) -> tuple[Path, Path]:
 
 
 # ------------------------------------------------------------------------------------ sheets
+def _font(size: int):
+    return ImageFont.load_default(size=size)
+
+
+def _polar(machine, r_mm: float, a_deg: float) -> tuple[float, float]:
+    """Bed (x, y) in mm of radius r at pattern angle a (the angle the marks are placed at, phi0 included)."""
+    a = machine.phi0_rad + math.radians(a_deg)
+    return r_mm * math.cos(a), r_mm * math.sin(a)
+
+
 def _pattern_png(pat: GridPattern, machine, path: Path, title: str, notes: list[str], px_mm: float = 0.05,
-                 max_px: int = 1600) -> None:
-    """Top view of one revolution of the pattern, as the operator will see (and photograph) it."""
+                 max_px: int = 1600, labels=(), shapes=()) -> None:
+    """Top view of one revolution of the pattern, as the operator will see (and photograph) it.
+
+    ``labels``: (x_mm, y_mm, text[, size]) drawn centred on that bed position, on a white box, so every block
+    carries its number on the picture itself; ``shapes``: (polygon [(x_mm, y_mm), ...], text) drawn grey and
+    outlined (what the first revolution does not show: the ladder's pin). An arrow says which way the arm
+    turns and one points to the axis (the picture is cropped to the pattern)."""
     n = pat.revolutions.start
     o, a, b = pat.runs(machine, n)
     L = machine.lines_per_rev
@@ -312,21 +330,67 @@ def _pattern_png(pat: GridPattern, machine, path: Path, title: str, notes: list[
     ang = machine.phi0_rad + 2 * math.pi * k / L + machine.nozzle_phase_rad[j]
     r = machine.nozzle_radius_mm[j]
     x, y = r * np.cos(ang), r * np.sin(ang)
-    lo = np.array([x.min(), y.min()]) - 2
-    hi = np.array([x.max(), y.max()]) + 2
+    pts = [(float(lx), float(ly)) for lx, ly, *_ in labels] + [q for poly, _t in shapes for q in poly]
+    allx = np.concatenate([x, [q[0] for q in pts]]) if pts else x
+    ally = np.concatenate([y, [q[1] for q in pts]]) if pts else y
+    margin = 6.0
+    lo = np.array([allx.min(), ally.min()]) - margin
+    hi = np.array([allx.max(), ally.max()]) + margin
     scale = min(1 / px_mm, max_px / float(max(hi - lo)))
     W, H = (np.ceil((hi - lo) * scale).astype(int) + 1)
-    img = Image.new("L", (int(W), int(H) + 20 + 14 * len(notes)), 255)
-    px = ((x - lo[0]) * scale).astype(int)
-    py = ((hi[1] - y) * scale).astype(int) + 20 + 14 * len(notes)
+    pad = 150 if labels else 0                   # room for a label's text beyond its anchor
+    top = 24 + 18 * len(notes) + 10
+    W = max(int(W) + 2 * pad, max((int(_font(14).getlength(t)) for t in notes), default=0) + 200)
+    img = Image.new("L", (int(W), int(H) + top), 255)
+    px = ((x - lo[0]) * scale).astype(int) + pad
+    py = ((hi[1] - y) * scale).astype(int) + top
     arr = np.asarray(img).copy()
     arr[py, px] = 0
     img = Image.fromarray(arr)
     d = ImageDraw.Draw(img)
-    d.text((4, 2), title, fill=0)
+
+    def P(xm, ym):
+        return ((xm - lo[0]) * scale + pad, (hi[1] - ym) * scale + top)
+    for poly, text in shapes:
+        q = [P(*v) for v in poly]
+        d.polygon(q, fill=150, outline=0)
+        cx, cy = sum(v[0] for v in q) / len(q), sum(v[1] for v in q) / len(q)
+        if text:
+            d.text((cx, cy - 14), text, fill=0, font=_font(15), anchor="md",
+                   stroke_width=3, stroke_fill=255)
+    drawn = []
+    for lab in labels:                           # in priority order: one that would cover another is left out
+        lx, ly, text = lab[:3]
+        size = lab[3] if len(lab) > 3 else 15
+        f = _font(size)
+        cx, cy = P(lx, ly)
+        box = d.multiline_textbbox((cx, cy), text, font=f, anchor="mm", align="center")
+        box = (box[0] - 3, box[1] - 2, box[2] + 3, box[3] + 2)
+        if any(box[0] < o[2] and o[0] < box[2] and box[1] < o[3] and o[1] < box[3] for o in drawn):
+            continue
+        drawn.append(box)
+        d.rectangle(box, fill=255, outline=0)
+        d.multiline_text((cx, cy), text, fill=0, font=f, anchor="mm", align="center")
+    # where the axis is (the picture is cropped to the pattern), as a compass in the header's right corner
+    cxm, cym = 0.5 * (x.min() + x.max()), 0.5 * (y.min() + y.max())
+    rc = math.hypot(cxm, cym)
+    if rc > 1e-6:
+        ux, uy = -cxm / rc, cym / rc                       # towards the axis, in image axes (y down)
+        c0x, c0y = W - 70, top * 0.5
+        x0, y0, x1, y1 = c0x - 14 * ux, c0y - 14 * uy, c0x + 14 * ux, c0y + 14 * uy
+        d.line([x0, y0, x1, y1], fill=0, width=2)
+        _arrow_head(d, x0, y0, x1, y1)
+        d.text((c0x - 24, c0y), "to the axis", fill=0, font=_font(13), anchor="rm")
+    d.text((4, 2), title, fill=0, font=_font(18))
     for i, t in enumerate(notes):
-        d.text((4, 18 + 14 * i), t, fill=0)
+        d.text((4, 26 + 18 * i), t, fill=0, font=_font(14))
     img.save(path)
+
+
+def _arrow_head(d, x0, y0, x1, y1, size: float = 9.0) -> None:
+    a = math.atan2(y1 - y0, x1 - x0)
+    for s in (-1, 1):
+        d.line([x1, y1, x1 - size * math.cos(a + s * 0.45), y1 - size * math.sin(a + s * 0.45)], fill=0, width=2)
 
 
 def _write_sheet(out_dir: Path, kind: str, text: str) -> Path:
@@ -362,8 +426,10 @@ def generate(kind: str, machine, out_dir) -> CalibrationJob:
                   f"  helixhost calibrate apply nozzle-check --machine {prof} --missing 17,403",
                   "Nozzles back in service after cleaning: --restored 17. Add --write to store it (shows the diff first)."]
         _pattern_png(pat, machine, out / "nozzle-check-sheet.png", f"nozzle check, {machine.name}",
-                     ["staircase of 10 nozzles per group; comb: 1 tooth per 2 groups, long every 100",
-                      "missing dash at step S of group G = first + 10*G + S"])
+                     [f"staircase of {st} nozzles per group G (G = 0 at the head's inner edge); comb: 1 tooth per 2 "
+                      f"groups, long every 100 nozzles",
+                      f"a missing dash at step S of group G is nozzle  first + {st}*G + S  (first: the head's label)"],
+                     labels=_nozzle_check_labels(pat, machine))
     elif kind == "head-align":
         pat = head_align(machine)
         job = pat.save(out / "head-align.yaml")
@@ -384,8 +450,10 @@ def generate(kind: str, machine, out_dir) -> CalibrationJob:
                   f"  helixhost calibrate apply head-align --machine {prof} --seam 1:-2:1",
                   "It corrects the outer head's phase_deg and radius_mm (and moves every head beyond with it)."]
         _pattern_png(pat, machine, out / "head-align-sheet.png", f"head alignment, {machine.name}",
-                     ["vernier: pair i offset by i lines; blocks: outer head i nozzles out",
-                      "read the best-aligned index of each"], max_px=2400)
+                     ["vernier: tick pair i offset by i lines (labels: i); step blocks: the outer head starts i "
+                      "nozzles further out (labels: i)",
+                      "read the i of the best-aligned tick pair (ANGLE) and of the block with no seam line (RADIUS)"],
+                     max_px=2400, labels=_head_align_labels(pat, machine))
     elif kind == "density-ladder":
         pat = density_ladder(machine)
         job = pat.save(out / "density-ladder.yaml")
@@ -399,8 +467,8 @@ def generate(kind: str, machine, out_dir) -> CalibrationJob:
                   "(or --fill 0.6). If even the last block crumbles, raise binder_fill first (--fill 1.0) and print",
                   "the ladder again: it spans up to the profile's binder_fill."]
         _pattern_png(pat, machine, out / "density-ladder-sheet.png", f"density ladder, {machine.name}",
-                     ["blocks 1.." + str(len(fills)) + " counter-clockwise from the pin: fills " +
-                      ", ".join(map(str, fills))], px_mm=0.1)
+                     [f"block N: binder_fill printed; block 1 (the leanest) carries the pin; N grows "
+                      f"counter-clockwise, the way the arm turns"], px_mm=0.1, **_ladder_labels(pat, machine))
     elif kind == "coupon":
         job, stl = coupon(machine, out)
         feats = coupon_features()
@@ -416,6 +484,65 @@ def generate(kind: str, machine, out_dir) -> CalibrationJob:
         raise ValueError(f"unknown calibration {kind!r}; one of: {', '.join(KINDS)}")
     txt = _write_sheet(out, kind, "\n".join(lines) + "\n")
     return CalibrationJob(kind, job, txt, out / f"{kind}-sheet.png", [job, txt, out / f"{kind}-sheet.png"])
+
+
+def _ladder_labels(pat: GridPattern, machine) -> dict:
+    """Every ladder block's number and fill inside it (toward the axis of its centre), and the pin on block 1."""
+    m, fills, rc = pat.marks, pat.info["fills"], pat.info["radius_mm"]
+    r_in = float(machine.nozzle_radius_mm[m["j0"][0]])
+    labels = []
+    for i, f in enumerate(fills):            # on the block, between its inner edge and the pin's place
+        mid = 0.5 * (m["a0_deg"][i] + m["a1_deg"][i])
+        labels.append((*_polar(machine, 0.5 * (r_in + rc) - 0.5, mid), f"{i + 1}\nfill {f:g}", 16))
+    shapes = []
+    if len(m["a0_deg"]) > len(fills):                 # the pin (printed on top of block 1, revolutions later)
+        a0, a1 = m["a0_deg"][len(fills)], m["a1_deg"][len(fills)]
+        r0 = float(machine.nozzle_radius_mm[m["j0"][len(fills)]])
+        r1 = float(machine.nozzle_radius_mm[m["j1"][len(fills)] - 1])
+        poly = [_polar(machine, r, a) for r, a in ((r0, a0), (r1, a0), (r1, a1), (r0, a1))]
+        shapes.append((poly, "pin"))
+    return {"labels": labels, "shapes": shapes}
+
+
+def _nozzle_check_labels(pat: GridPattern, machine) -> list:
+    """Each head's block named with its first nozzle, the steps 0..9 along its first staircase, and the group
+    number at every long comb tooth (every 100 nozzles)."""
+    info, st = pat.info, pat.info["steps"]
+    mark, gap, x_start = info["mark_mm"], info["gap_mm"], info["start_mm"]
+    out = []
+    for b in info["heads"]:
+        r_in = b["radius_mm"]
+        r_out = r_in + (b["nozzles"] - 1) * b["pitch_mm"]
+        out.append((*_polar(machine, r_out + 3.5, b["angle_deg"] + _deg(x_start + 0.5 * st * (mark + gap), r_out)),
+                    f"head {b['head']}: first = {b['first']}, nozzles {b['first']}..{b['first'] + b['nozzles'] - 1}", 15))
+        for s_ in range(st):
+            xm = x_start + s_ * (mark + gap) + 0.5 * mark
+            out.append((*_polar(machine, r_in - 1.4, b["angle_deg"] + _deg(xm, r_in)), f"S{s_}", 11))
+        for g in range(0, (b["nozzles"] + st - 1) // st, 10):
+            r = r_in + g * st * b["pitch_mm"]
+            if r <= r_out:
+                out.append((*_polar(machine, r, b["angle_deg"] - _deg(2.2, r)), f"G{g}", 11))
+    return out
+
+
+def _head_align_labels(pat: GridPattern, machine) -> list:
+    """Per seam: its name, the index of every fifth vernier tick pair and of every step block."""
+    out = []
+    for s in pat.info["seams"]:
+        R, p = s["radius_mm"], s["pitch_mm"]
+        T = _deg(1.0, R)                                  # head_align's tick pitch (1 mm)
+        ticks = s["angle_index"][1]
+        out.append((*_polar(machine, R + 9.0, s["vernier_deg"]),
+                    f"seam {s['seam']}: head {s['inner']} | head {s['outer']}\nvernier (ANGLE index)", 14))
+        for i in range(-ticks, ticks + 1, 5):
+            out.append((*_polar(machine, R - 3.0, s["vernier_deg"] + i * T + 0.5 * _deg(0.3, R)), f"{i:+d}" if i else "0", 12))
+        i0, i1 = s["radius_index"]
+        for bi, i in enumerate(range(i0, i1 + 1)):
+            mid = s["blocks_deg"] + bi * _deg(3.0, R) + 0.5 * _deg(2.0, R)
+            out.append((*_polar(machine, R - 1.5 - 2 * max(3, round(1.5 / p)) * p, mid), f"{i:+d}" if i else "0", 12))
+        out.append((*_polar(machine, R + 10.0, s["blocks_deg"] + 0.5 * (i1 - i0 + 1) * _deg(3.0, R)),
+                    f"seam {s['seam']}: step blocks (RADIUS index)", 14))
+    return out
 
 
 def _silent_nozzles(machine) -> np.ndarray:
@@ -437,25 +564,38 @@ def _ranges(ix) -> str:
 
 
 def _coupon_png(path: Path, machine_name: str) -> None:
+    """Top view of the coupon as it lies on the bed (its +y edge towards the axis, +x the way the arm turns:
+    the job rotates it 90 degrees and places it on +x), every feature named as in the sheet, with its size."""
     s = 12
-    img = Image.new("L", (60 * s + 40, 40 * s + 80), 255)
+    img = Image.new("L", (60 * s + 40, 40 * s + 120), 255)
     d = ImageDraw.Draw(img)
-    ox, oy = 20, 60
+    ox, oy = 20, 90
+    f, fs = _font(14), _font(12)
 
     def P(x, y):
         return (ox + (x + 30) * s, oy + (20 - y) * s)
-    d.text((4, 4), f"coupon, {machine_name}: top view (mm); names as in the sheet", fill=0)
+    d.text((4, 4), f"coupon, {machine_name}: top view as it lies on the bed (mm); names as in the sheet",
+           fill=0, font=_font(16))
+    x0, y0 = P(0, 20)
+    d.line([x0, y0 - 6, x0, y0 - 40], fill=0, width=2)
+    _arrow_head(d, x0, y0 - 6, x0, y0 - 40)
+    d.text((x0 + 8, y0 - 30), "this edge faces the axis", fill=0, font=f, anchor="lm")
+    xa, ya = P(30, -20)
+    d.text((xa, ya + 22), "the arm turns this way (counter-clockwise) ->", fill=0, font=f, anchor="rm")
     d.rectangle([P(-30, 20), P(30, -20)], outline=0, width=2)
-    d.text(P(-2, -20.2), "plate_x = 60", fill=0)
-    d.text((ox + 2, oy + 20 * s), "plate_y = 40", fill=0)
+    d.text(P(0, -19), "plate_x = 60", fill=0, font=f, anchor="md")
+    d.text(P(-29.5, 0), "plate_y = 40", fill=0, font=f, anchor="lm")
+    d.text(P(20, 0), "plate_z = 4 (thickness)", fill=0, font=fs, anchor="mm")
     for i in range(4):
-        x0 = -30 + 10 * i
-        d.rectangle([P(x0, 17.5), P(x0 + 10, 5.5)], outline=0, fill=200 - 40 * i)
-        d.text(P(x0 + 1, 16.5), f"step_{i + 1}", fill=255 if i > 1 else 0)
+        x0 = -30 + STEP_W * i
+        d.rectangle([P(x0, 17.5), P(x0 + STEP_W, 5.5)], outline=0, fill=200 - 40 * i)
+        d.text(P(x0 + 0.5 * STEP_W, 11.5), f"step_{i + 1}\n{6 + 2 * i} mm", fill=255 if i > 1 else 0, font=f,
+               anchor="mm", align="center")
     for dia, x, name in ((3.0, 8.0, "pin_3"), (5.0, 16.0, "pin_5"), (8.0, 25.0, "pin_8")):
         d.ellipse([P(x - dia / 2, 11 + dia / 2), P(x + dia / 2, 11 - dia / 2)], fill=60)
-        d.text(P(x - 2, 7.0), name, fill=0)
+        d.text(P(x, 6.0), f"{name}\n{dia:g} across", fill=0, font=fs, anchor="ma", align="center")
+    d.text(P(16, 18.8), "pins 10 mm tall (pin_z)", fill=0, font=fs, anchor="mm")
     for dia, x, name in ((4.0, -20.0, "hole_4"), (6.0, -8.0, "hole_6"), (10.0, 8.0, "hole_10")):
         d.ellipse([P(x - dia / 2, -9 + dia / 2), P(x + dia / 2, -9 - dia / 2)], outline=0, width=2)
-        d.text(P(x - 2.5, -15.5), name, fill=0)
+        d.text(P(x, -9 - dia / 2 - 0.7), f"{name}\n{dia:g} across", fill=0, font=fs, anchor="ma", align="center")
     img.save(path)
