@@ -24,7 +24,18 @@ def build_parser() -> argparse.ArgumentParser:
                 continue   # command not built yet
             raise
         mod.register(sub)
+    for sp in sub.choices.values():      # module docstrings serve as descriptions: no ``markup`` for the operator
+        _plain(sp)
     return p
+
+
+def _plain(parser: argparse.ArgumentParser) -> None:
+    if parser.description:
+        parser.description = parser.description.replace("``", "")
+    for a in parser._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for sp in a.choices.values():
+                _plain(sp)
 
 
 def main(argv=None) -> int:

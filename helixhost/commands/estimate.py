@@ -16,7 +16,7 @@ PROG = "helixhost estimate"
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("estimate", help="print time, binder and sand of a job, after a whole-job preflight",
+    p = subparsers.add_parser("estimate", help="a job's printing time, binder and sand, after a whole-job preflight",
                               description=__doc__.split("\n\n")[1] if __doc__ else None)
     add_model_args(p)
     p.add_argument("--no-preflight", action="store_true", help="time and sand only (no slicing, no binder)")

@@ -151,7 +151,8 @@ def _client(args) -> Client:
 def _active_id(c: Client, states=("printing", "paused")) -> int:
     jobs = c.get("/api/jobs?state=" + ",".join(states))["jobs"]
     if not jobs:
-        raise ApiFailure(0, "no_job", f"no job is {' or '.join(states)}; give the job id (helixhost job list)")
+        said = states[0] if len(states) == 1 else ", ".join(states[:-1]) + " or " + states[-1]
+        raise ApiFailure(0, "no_job", f"no job is {said}; give the job id (helixhost job list)")
     return int(jobs[0]["id"])
 
 
@@ -165,6 +166,33 @@ def _note(j: dict) -> str:
     how = f" ({j['aborted_how']})" if j.get("aborted_how") else ""
     rest = msg.removeprefix("aborted by the operator").lstrip(" ;,:")
     return f"aborted by {j['aborted_by']} at {when}{how}" + (f"; {rest}" if rest else "")
+
+
+def _started(r: dict, jid) -> str:
+    """The start answer for a terminal: the API's message names HTTP routes; an operator follows with the CLI."""
+    state = (r.get("job") or {}).get("state")
+    return (f"job {jid} is starting: follow it with 'helixhost job status --watch'" if state in (None, "queued", "starting")
+            else f"job {jid} {state}")
+
+
+def _progress_line(st: dict) -> str:
+    """The printer's figures in words: '  revolution 12 of 30, z 4.66 mm, 1.40 turns/s, buffer 44 %, ~21 s left'."""
+    bits = []
+    rev, tot = st.get("revolution"), st.get("revolutions_total")
+    if rev is not None and 0 <= rev < (tot or rev + 1):
+        bits.append(f"revolution {rev + 1} of {tot}" if tot else f"revolution {rev + 1}")
+        if st.get("z_mm") is not None:
+            bits.append(f"z {st['z_mm']:.2f} mm")
+    elif rev is not None and rev < 0:
+        bits.append("the arm is moving to the first line")
+    if st.get("speed_rps") is not None:
+        bits.append(f"{st['speed_rps']:.2f} turns/s")
+    if st.get("buffer_fill") is not None:
+        bits.append(f"driver buffer {100 * st['buffer_fill']:.0f} %")
+    if st.get("time_left_s") is not None:
+        t = float(st["time_left_s"])
+        bits.append(f"about {t:.0f} s left" if t < 120 else f"about {t / 60:.0f} min left")
+    return ("  " + ", ".join(bits)) if bits else ""
 
 
 def _fmt_job(j: dict) -> str:
@@ -256,13 +284,13 @@ def run(args) -> int:
             print(f"job {job['id']} queued: {job['name']}")
             if args.start:
                 r = c.post(f"/api/jobs/{job['id']}/start")
-                print(r.get("message", f"job {job['id']} started"))
+                print(_started(r, job["id"]) if not args.wait else f"job {job['id']} is starting")
                 if args.wait:
                     return _watch(c, job["id"])
             return 0
         if cmd == "start":
             r = c.post(f"/api/jobs/{args.id}/start")
-            print(r.get("message", "started"))
+            print(_started(r, args.id))
             return 0
         if cmd in ("pause", "resume", "abort"):
             jid = args.id
@@ -301,11 +329,13 @@ def run(args) -> int:
                 print(f"print engine: {eng.get('state')}: {eng.get('error')}")
             job = st.get("job")
             if job:
+                live = st.get("state") in ("printing", "paused") and str(st.get("job_id")) == str(job.get("id"))
+                if live and st.get("progress") is not None:   # the printer's own figure; the job record's lags
+                    job = {**job, "progress": st["progress"]}
                 print("job " + _fmt_job(job).strip())
-                for k in ("revolution", "revolutions_total", "z_mm", "angle_deg", "speed_rps", "buffer_fill",
-                          "time_left_s"):
-                    if st.get(k) is not None:
-                        print(f"  {k}: {st[k]}")
+                line = _progress_line(st) if live else ""   # otherwise the figures are the last job's, or none
+                if line:
+                    print(line)
             else:
                 print("no job printing")
             return 0

@@ -20,7 +20,8 @@ def _store(args):
     try:
         import_legacy_key(store, settings.read_api_key())     # the key of earlier versions, as the daemon does
     except Exception as e:
-        print(f"helixhost: note: the key of earlier versions was not imported: {e}", file=sys.stderr)
+        print(f"helixhost: note: the settings key (server.api_key or data_dir/api_key) was not imported: {e}",
+              file=sys.stderr)
     return store
 
 
@@ -74,7 +75,7 @@ def run(args) -> int:
             for k in rows:
                 state = f"revoked {_when(k['revoked'])}" if k["revoked"] else "active"
                 print(f"{k['name']:<24} {k['role']:<9} {_when(k['created']):<16} {_when(k['last_used']):<16} "
-                      f"{state}{' (key of earlier versions)' if k['legacy'] else ''}")
+                      f"{state}{' (the settings key: server.api_key or data_dir/api_key)' if k['legacy'] else ''}")
             return 0
         if args.keys_cmd == "revoke":
             row = store.key_revoke(args.name)

@@ -123,7 +123,7 @@ def _slice(args) -> int:
     revs = parse_revs(args.revs, slicer.revolutions)
     out.mkdir(parents=True, exist_ok=True)
     t1 = time.perf_counter()
-    t_slice = 0.0
+    t_slice = t_write = 0.0
     covered = 0
     bar = tqdm(revs, desc="slicing", unit="rev", file=sys.stderr, disable=len(revs) < 5, leave=False)
     for n in bar:
@@ -131,7 +131,9 @@ def _slice(args) -> int:
         cov = slicer.coverage(n)
         t_slice += time.perf_counter() - ts
         covered += int(cov.sum())
+        tw = time.perf_counter()
         write_revolution(out, n, cov, machine, disk_size=args.disk_size)
+        t_write += time.perf_counter() - tw
     bar.close()
     total = time.perf_counter() - t0
     zlo, zhi = pm.z_range_mm
@@ -142,8 +144,9 @@ def _slice(args) -> int:
           f"{slicer.revolutions.stop - 1} ({len(slicer.revolutions)}); wrote {revs.start}..{revs.stop - 1} "
           f"({len(revs)}) to {out}")
     per = t_slice / max(len(revs), 1)
-    print(f"  time {total:.2f} s (load+repair {t_load:.2f} s, slicing {t_slice:.2f} s = {per * 1000:.1f} ms/rev "
-          f"vs {machine.rev_period_s * 1000:.0f} ms/rev real time); {covered} samples covered")
+    print(f"  time {total:.2f} s: load+repair {t_load:.2f} s, slicing {t_slice:.2f} s ({per * 1000:.1f} ms/rev vs "
+          f"{machine.rev_period_s * 1000:.0f} ms/rev of printing), writing images {t_write:.2f} s; "
+          f"{covered:,} (line, nozzle) samples covered")
     return 0
 
 

@@ -114,11 +114,12 @@ class Estimate:
                 "parts": [p.to_dict() for p in self.parts], "warnings": list(self.warnings)}
 
     def lines_text(self) -> list[str]:
-        h, rem = divmod(self.time_s, 3600)
+        t = self.time_s          # "27.4 s", "12 min 05 s", "3 h 07 min": never "0 h 0.5 min = 27.4 s"
+        when = (f"{t:.1f} s" if t < 60 else f"{int(t // 60)} min {int(t % 60):02d} s" if t < 3600 else
+                f"{int(t // 3600)} h {int(t % 3600 // 60):02d} min")
         out = [f"{self.name} on {self.machine}: revolutions {self.revolutions.start}..{self.revolutions.stop - 1} "
                f"({len(self.revolutions)}), {self.lines:,} lines",
-               f"  time {int(h)} h {rem / 60:.1f} min = {self.time_s:.1f} s (printing {self.print_s:.1f} s + ramps "
-               f"{self.ramps_s:.2f} s)",
+               f"  time {when} (printing {self.print_s:.1f} s + ramps {self.ramps_s:.2f} s)",
                f"  sand {self.sand_total_mm3 * 1e-6:.3f} l: bound in parts {self.sand_bound_mm3 * 1e-6:.3f} l, loose "
                f"{self.sand_loose_mm3 * 1e-6:.3f} l"]
         if self.preflight:

@@ -819,7 +819,9 @@
     if (h.aborted_by) {
       if (/^by the operator\b/.test(msg)) msg = msg.replace(/^by the operator[\s;,:]*/, '');
       const how = h.aborted_how ? ` (${h.aborted_how})` : '';
-      return `${result} by ${h.aborted_by} at ${fmtTime(h.aborted_at)}${how}` + (msg ? ' — ' + msg : '');
+      const at = new Date(Number(h.aborted_at) * 1000);      // the date is in the Finished column beside it
+      const when = isNaN(at.getTime()) ? fmtTime(h.aborted_at) : at.toLocaleTimeString();
+      return `${result} by ${h.aborted_by} at ${when}${how}` + (msg ? ' — ' + msg : '');
     }
     return result + (msg ? ' — ' + msg : '');
   }

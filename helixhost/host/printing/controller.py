@@ -286,14 +286,15 @@ class PrintController:
         self.healer.on_link_event(kind)      # keeps the driver's last report of the job (a reboot loses it)
         if self.state not in ("printing", "pausing", "starting"):
             return
+        said = msg if msg.startswith("inkjet driver") else f"inkjet driver: {msg}"    # the link's say it once
         if kind in self.LINK_PAUSE_EVENTS:
             self._fault("inkjet", msg)
-            self._request_stop(_Stop(f"inkjet driver: {msg}", state="paused", cause=kind))
+            self._request_stop(_Stop(said, state="paused", cause=kind))
         elif kind in self.LINK_FAIL_EVENTS and kind == "driver_error" and self.healer.reboot_seen:
             self._publish("warning", source="inkjet", message=f"after the driver's reboot: {msg}")   # a consequence
         elif kind in self.LINK_FAIL_EVENTS:
             self._fault("inkjet", msg)
-            self._request_stop(_Stop(f"inkjet driver: {msg}"))
+            self._request_stop(_Stop(said))
 
     def _on_drive_event(self, ev: dict) -> None:
         kind = ev.get("type", "")

@@ -140,7 +140,7 @@ class TileManager:
             tid, dt = await self.ensure(link, None, background=True)
             if dt is not None:
                 self.status["preloads"] += 1
-                log.info("drop tile %#010x uploaded at connect in %.1f s: the next job starts without it", tid, dt)
+                log.info("drop tile %#010x uploaded at connect in %.1f s: the next job need not wait for it", tid, dt)
         except asyncio.CancelledError:
             raise
         except Exception as e:            # the job's ensure() tries again and says what went wrong
