@@ -260,29 +260,8 @@ def test_bad_blocks_are_refused_by_both_decoders(b):
 
 # ------------------------------------------------------------------ the driver's ERROR replies
 async def _driver_answers(frames: list[bytes], wait_s: float = 0.6, buffer_lines: int = 16384):
-    from helixsim.clock import ConstantVelocityEncoder, SimClock
-    from helixsim.inkjet import InkjetSim
-    sim = InkjetSim(SimClock(1.0), ConstantVelocityEncoder(0.0), buffer_lines=buffer_lines)
-    port = await sim.serve_tcp("127.0.0.1", 0)
-    r, w = await asyncio.open_connection("127.0.0.1", port)
-    got = []
-    try:
-        w.write(P.encode(P.Hello(nonce=77)))
-        for f in frames:
-            w.write(f)
-        await w.drain()
-        dec = P.FrameDecoder()
-        loop = asyncio.get_running_loop()
-        t_end = loop.time() + wait_s
-        while loop.time() < t_end:
-            try:
-                got += dec.feed(await asyncio.wait_for(r.read(65536), max(0.01, t_end - loop.time())))
-            except asyncio.TimeoutError:
-                break
-    finally:
-        w.close()
-        await sim.close()
-    return got
+    """What a fresh simulated driver sends after HELLO and ``frames`` (``_run_driver`` below, no prelude)."""
+    return await _run_driver(frames, buffer_lines=buffer_lines, wait_s=wait_s)
 
 
 @pytest.mark.parametrize("c", ERR, ids=lambda c: c["name"])

@@ -27,8 +27,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 DEFAULT_TIME_SCALE = 3.0
@@ -77,6 +75,8 @@ class _Api:
         self.base, self.key = f"http://127.0.0.1:{port}", key
 
     def call(self, method: str, path: str, body=None, timeout: float = 60.0) -> dict:
+        import urllib.error       # here: every `helixhost --help` imports this module
+        import urllib.request
         data = None if body is None else json.dumps(body).encode()
         req = urllib.request.Request(self.base + path, data=data, method=method,
                                      headers={"X-Api-Key": self.key, "Content-Type": "application/json"})
@@ -87,6 +87,8 @@ class _Api:
             raise DemoError(f"{method} {path}: HTTP {e.code}: {e.read().decode(errors='replace')}") from None
 
     def upload(self, name: str, data: bytes) -> str:
+        import urllib.error       # here: every `helixhost --help` imports this module
+        import urllib.request
         boundary = "helixhost" + secrets.token_hex(8)
         body = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"{name}\"\r\n"
                 f"Content-Type: application/octet-stream\r\n\r\n").encode() + data + \

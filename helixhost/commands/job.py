@@ -17,8 +17,6 @@ import json
 import os
 import sys
 import time
-import urllib.error
-import urllib.request
 import uuid
 from pathlib import Path
 
@@ -45,6 +43,8 @@ class Client:
         self.ssl = ssl.create_default_context(cafile=cafile) if cafile else None
 
     def request(self, method: str, path: str, body: bytes | None = None, content_type: str | None = None):
+        import urllib.error       # here: every `helixhost --help` imports this module
+        import urllib.request
         req = urllib.request.Request(self.url + path, data=body, method=method)
         if self.api_key:
             req.add_header("X-Api-Key", self.api_key)
