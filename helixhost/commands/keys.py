@@ -20,7 +20,8 @@ def _store(args):
     try:
         import_legacy_key(store, settings.read_api_key())     # the key of earlier versions, as the daemon does
     except Exception as e:
-        print(f"helixhost: note: the key of earlier versions was not imported: {e}", file=sys.stderr)
+        print(f"helixhost: note: the settings key (server.api_key or data_dir/api_key) was not imported: {e}",
+              file=sys.stderr)
     return store
 
 
@@ -28,8 +29,12 @@ def _when(t) -> str:
     return time.strftime("%Y-%m-%d %H:%M", time.localtime(t)) if t else "-"
 
 
+#: the access layer's roles (``helixhost.host.access.ROLES``, tests/test_cli_startup.py keeps them equal): named here
+#: so that building the parser, which every ``helixhost --help`` does, does not import the daemon's HTTP stack
+ROLES = ("viewer", "operator", "admin")
+
+
 def register(sub) -> None:
-    from ..host.access import ROLES
     p = sub.add_parser("keys", help="manage the daemon's API keys (roles viewer, operator, admin)",
                        description="Add, list and revoke API keys. Roles: viewer (watch), operator (also "
                                    "upload, queue, start, pause, resume, abort), admin (also audit, keys). "
@@ -70,7 +75,7 @@ def run(args) -> int:
             for k in rows:
                 state = f"revoked {_when(k['revoked'])}" if k["revoked"] else "active"
                 print(f"{k['name']:<24} {k['role']:<9} {_when(k['created']):<16} {_when(k['last_used']):<16} "
-                      f"{state}{' (key of earlier versions)' if k['legacy'] else ''}")
+                      f"{state}{' (the settings key: server.api_key or data_dir/api_key)' if k['legacy'] else ''}")
             return 0
         if args.keys_cmd == "revoke":
             row = store.key_revoke(args.name)

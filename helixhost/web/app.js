@@ -811,6 +811,21 @@
   });
 
   // -------------------------------------------------------------- history
+  // "aborted by KEY at TIME (how)" from the audit trail (the store's aborted_by/aborted_at); a message that only
+  // repeats the state ("completed: ...", "aborted by the operator") is not shown twice
+  function resultText(result, h) {
+    let msg = String(h.message || '');
+    if (msg.toLowerCase().startsWith(result.toLowerCase())) msg = msg.slice(result.length).replace(/^[\s:—-]+/, '');
+    if (h.aborted_by) {
+      if (/^by the operator\b/.test(msg)) msg = msg.replace(/^by the operator[\s;,:]*/, '');
+      const how = h.aborted_how ? ` (${h.aborted_how})` : '';
+      const at = new Date(Number(h.aborted_at) * 1000);      // the date is in the Finished column beside it
+      const when = isNaN(at.getTime()) ? fmtTime(h.aborted_at) : at.toLocaleTimeString();
+      return `${result} by ${h.aborted_by} at ${when}${how}` + (msg ? ' — ' + msg : '');
+    }
+    return result + (msg ? ' — ' + msg : '');
+  }
+
   async function refreshHistory() {
     let rows;
     try {
@@ -833,7 +848,7 @@
       const name = h.name || h.job_name || h.file || (h.job_id !== undefined ? `job ${h.job_id}` : '');
       return el('tr', { title: h.message || '' },
         el('td', { text: (h.job_id !== undefined ? `#${h.job_id} ` : (h.id !== undefined ? `#${h.id} ` : '')) + name }),
-        el('td', { class: 'r-' + result.toLowerCase(), text: result + (h.message ? ' — ' + h.message : '') }),
+        el('td', { class: 'r-' + result.toLowerCase(), text: resultText(result, h) }),
         el('td', { text: fmtTime(end) }),
         el('td', { text: fmtDuration(dur) }));
     }));
