@@ -120,8 +120,29 @@ _W: dict = {}
 
 def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_s: float,
                  units: str | None = None, codec: int = 1) -> None:
-    """Runs once in each worker process: build the slicer and the firing planner for the job."""
+    """Runs once in each worker process of a per-job pool: build the slicer and the firing planner."""
     _watch_parent()
+    _setup_job(model, machine_dict, record_dir, chunk_lines, delay_s, units, codec)
+
+
+#: firing planners by machine (name, dict repr), kept across jobs in a warm worker (0.2-0.5 s to build)
+_PLANNERS: dict = {}
+
+
+def _planner_for(machine: Machine, machine_dict: dict):
+    from ..datapath import FiringPlanner
+    key = repr(sorted(machine_dict.items()))
+    pl = _PLANNERS.get(key)
+    if pl is None:
+        _PLANNERS.clear()
+        pl = _PLANNERS[key] = FiringPlanner(machine)
+    return pl
+
+
+def _setup_job(model, machine_dict: dict, record_dir, chunk_lines: int, delay_s: float,
+               units: str | None = None, codec: int = 1) -> None:
+    """Set this worker up for a job: the model (a file path, ``builtin:NAME`` or a mesh), its slicer and
+    the machine's firing planner (kept from the last job of the same machine)."""
     from ..geometry.slicer import HelixSlicer
     machine = Machine.from_dict(machine_dict, source=machine_dict.get("name", "<machine>"))
     _W.clear()
@@ -133,6 +154,8 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
     env = os.environ.get("HELIXHOST_TEST_WORKER_DELAY_S")
     _W["delay_s"] = float(env) if env else float(delay_s)
     try:
+        if isinstance(model, str) and model.startswith("builtin:"):
+            model = builtin_model(model, machine)
         if isinstance(model, str):
             from ..geometry.model import prepare
             pm = prepare(model, machine, **({"units": units} if units else {}))
@@ -144,8 +167,7 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
             model = apply_scale(model.copy(), machine)
         _W["mesh"] = model
         _W["slicer"] = HelixSlicer(model, machine)
-        from ..datapath import FiringPlanner
-        _W["planner"] = FiringPlanner(machine)          # warm before the clock starts
+        _W["planner"] = _planner_for(machine, machine_dict)     # warm before the clock starts
         rd = _W["record_dir"]
         if rd is not None and not (rd / "model.stl").exists():
             tmp = rd / f"model.{os.getpid()}.stl"
@@ -153,6 +175,43 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
             os.replace(tmp, rd / "model.stl")
     except Exception as e:      # reported by the first call instead of a broken pool
         _W["error"] = f"{type(e).__name__}: {e}"
+
+
+def builtin_model(spec: str, machine: Machine):
+    """The mesh of a built-in model ``builtin:NAME`` (:mod:`helixhost.geometry.builtin`) for ``machine``;
+    ValueError naming the known ones when there is none."""
+    from ..geometry import builtin
+    fn = getattr(builtin, spec.split(":", 1)[1], None)
+    if fn is None or not callable(fn) or spec.split(":", 1)[1].startswith("_"):
+        raise ValueError(f"no built-in model {spec!r} (there is builtin:propeller)")
+    return fn(machine)
+
+
+def _worker_warm(machine_dict: dict) -> None:
+    """Initializer of a warm pool (:class:`WorkerPool`): the imports, the machine's firing planner and one
+    revolution of the built-in propeller (numba JIT), before any job needs them."""
+    _watch_parent()
+    try:
+        machine = Machine.from_dict(machine_dict, source=machine_dict.get("name", "<machine>"))
+        _setup_job("builtin:propeller", machine_dict, None, 2048, 0.0, None, 2)
+        s = _W.get("slicer")
+        if s is not None and len(s.revolutions):
+            n = s.revolutions.start
+            from ..wire import encode_run_blocks
+            runs = _W["planner"].check_runs(s.runs(n), n)
+            encode_run_blocks(n * machine.lines_per_rev, runs, machine.num_nozzles, machine.bits_per_pixel)
+    except Exception as e:                        # a job's own set-up reports what is wrong with it
+        log.warning("warming a slicing worker failed: %s: %s", type(e).__name__, e)
+    _W.clear()
+
+
+def _job_call(key, args: tuple, what: str, *a):
+    """In a warm worker: set up for job ``key`` (``args`` of :func:`_setup_job`) unless this worker already is,
+    then run ``what`` (``info`` or ``produce``)."""
+    if _W.get("job_key") != key:
+        _setup_job(*args)
+        _W["job_key"] = key
+    return _worker_info() if what == "info" else _worker_produce(*a)
 
 
 def _watch_parent() -> None:
@@ -398,6 +457,67 @@ def _came_back(fut) -> bool:
 
 
 
+class WorkerPool:
+    """Slicing worker processes kept from the daemon's start, warm (imports, the machine's firing planner,
+    numba JIT) before the first job, so a job does not wait for processes to spawn and import: each worker
+    sets itself up for a job on its first call of it (the model and its slicer: a cheap call; see
+    :func:`_job_call`). A pipeline given ``pool=`` uses it instead of spawning its own; a worker that dies
+    breaks the pool, and :meth:`replace` starts a fresh one (the pipeline's restart, as with its own pool).
+    Spawned from the event loop's thread (submit), which lives as long as the daemon: the workers die
+    with it (PR_SET_PDEATHSIG, :func:`_watch_parent`)."""
+
+    def __init__(self, machine: Machine, workers: int = 2, mp_context: str = "spawn"):
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.machine, self.workers = machine, int(workers)
+        self._ctx = multiprocessing.get_context(mp_context)
+        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self.spawned = 0                 # pools started (1 + restarts after a worker died)
+        self._warming: list = []         # the warm-up calls of the current pool
+
+    def start(self) -> None:
+        """Spawn the workers now (they warm up by themselves; nothing waits for them)."""
+        self.executor()
+
+    def executor(self) -> concurrent.futures.ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = concurrent.futures.ProcessPoolExecutor(
+                max_workers=self.workers, mp_context=self._ctx, initializer=_worker_warm,
+                initargs=(self.machine.to_dict(),))
+            self.spawned += 1
+            # every worker spawned and warming now (the initializer), not at the first job
+            self._warming = [self._pool.submit(_worker_cpu) for _ in range(self.workers)]
+        return self._pool
+
+    def status(self) -> dict:
+        """``{"workers", "warm", "pools"}``: processes, how many are warm (their warm-up call came back), pools
+        started."""
+        warm = sum(1 for f in self._warming if f.done() and not f.cancelled() and f.exception() is None)
+        return {"workers": self.workers, "warm": warm, "pools": self.spawned}
+
+    def replace(self, broken=None) -> concurrent.futures.ProcessPoolExecutor:
+        """A fresh pool for ``broken`` (a worker died); the current one if it was replaced already."""
+        if broken is None or self._pool is broken:
+            old, self._pool = self._pool, None
+            if old is not None:
+                old.shutdown(wait=False, cancel_futures=True)
+        return self.executor()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+    async def aclose(self) -> None:
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+            await asyncio.get_running_loop().run_in_executor(None, pool.shutdown, True)
+
+
+_JOB_KEYS = iter(range(1, 1 << 62))
+
+
 class RevolutionPipeline:
     """Worker processes that slice, fire and encode revolutions ahead of the arm.
 
@@ -419,7 +539,7 @@ class RevolutionPipeline:
     def __init__(self, model, machine: Machine, *, workers: int = 2, lookahead_revs: int = 4,
                  record_dir: str | os.PathLike | None = None, chunk_lines: int = 2048,
                  worker_delay_s: float = 0.0, mp_context: str = "spawn", units: str | None = None,
-                 codec: int = 1):
+                 codec: int = 1, pool: WorkerPool | None = None):
         if codec not in (1, 2):
             raise ValueError(f"codec must be 1 (drop levels) or 2 (coverage runs on the tile), got {codec!r}")
         if workers < 1:
@@ -447,12 +567,25 @@ class RevolutionPipeline:
         self.exclusions: list = []      # [(part, from_line)] applied to every revolution submitted
         self.pool_restarts = 0          # worker pools restarted after a worker died (BrokenProcessPool)
         self._broken_in_row = 0         # breaks since the last revolution that came back
+        self._warm = pool               # a WorkerPool kept by the daemon (None: this pipeline spawns its own)
+        self._key = (os.getpid(), next(_JOB_KEYS))
 
     # a worker killed (OOM killer, an operator's kill) breaks the whole pool; slicing is deterministic,
     # so a fresh pool re-does the revolutions in flight; only this many breaks in a row give up
     MAX_BROKEN_IN_ROW = 3
 
-    def _new_pool(self) -> concurrent.futures.ProcessPoolExecutor:
+    def _args(self) -> tuple:
+        return (self.model, self.machine.to_dict(), self.record_dir, self.chunk_lines, self.worker_delay_s,
+                self.units, self.codec)
+
+    def _submit(self, n: int, fl):
+        if self._warm is not None:
+            return self._pool.submit(_job_call, self._key, self._jargs, "produce", n, fl, tuple(self.exclusions))
+        return self._pool.submit(_worker_produce, n, fl, tuple(self.exclusions))
+
+    def _new_pool(self, broken=None) -> concurrent.futures.ProcessPoolExecutor:
+        if self._warm is not None:
+            return self._warm.replace(broken) if broken is not None else self._warm.executor()
         return concurrent.futures.ProcessPoolExecutor(
             max_workers=self.workers, mp_context=self._ctx, initializer=_worker_init,
             initargs=(self.model, self.machine.to_dict(), self.record_dir, self.chunk_lines,
@@ -461,13 +594,12 @@ class RevolutionPipeline:
     def _restart_pool(self, n: int, err) -> None:
         """The pool broke preparing revolution ``n``: start a fresh one and submit again every revolution
         in flight (same lines, same exclusions).  Raises PipelineBroken after MAX_BROKEN_IN_ROW in a row."""
-        old, self._pool = self._pool, self._new_pool()
-        if old is not None:
+        old, self._pool = self._pool, self._new_pool(broken=self._pool)
+        if old is not None and self._warm is None:
             old.shutdown(wait=False, cancel_futures=True)
         self.pool_restarts += 1
         self._broken_in_row += 1
-        self._queue = collections.deque((m, fl, self._pool.submit(_worker_produce, m, fl, tuple(self.exclusions)))
-                                        for m, fl, _ in self._queue)
+        self._queue = collections.deque((m, fl, self._submit(m, fl)) for m, fl, _ in self._queue)
         log.warning("a slicing worker died preparing revolution %d (%s): worker pool restarted (%d so far, "
                     "%d in a row), %d revolutions submitted again", n, err or "BrokenProcessPool",
                     self.pool_restarts, self._broken_in_row, len(self._queue))
@@ -482,11 +614,15 @@ class RevolutionPipeline:
         if self.record_dir:
             Path(self.record_dir, "sliced").mkdir(parents=True, exist_ok=True)
         loop = asyncio.get_running_loop()
+        self._jargs = self._args()
         for attempt in range(1, self.MAX_BROKEN_IN_ROW + 1):
-            old, self._pool = self._pool, self._new_pool()
-            if old is not None:
+            old, self._pool = self._pool, self._new_pool(broken=self._pool if attempt > 1 else None)
+            if old is not None and self._warm is None:
                 old.shutdown(wait=False, cancel_futures=True)
             try:
+                if self._warm is not None:       # warm workers: set up for this job by its first call
+                    self.info = await loop.run_in_executor(self._pool, _job_call, self._key, self._jargs, "info")
+                    return self.info
                 self.info = await loop.run_in_executor(self._pool, _worker_info)
                 # warm the other workers (imports, slicer set-up) before the clock starts
                 await asyncio.gather(*(loop.run_in_executor(self._pool, _worker_cpu) for _ in range(self.workers)))
@@ -523,10 +659,10 @@ class RevolutionPipeline:
         while len(self._queue) < self.lookahead_revs and self._next_rev < info.revolutions.stop:
             n, fl = self._next_rev, self._from_line
             try:
-                fut = self._pool.submit(_worker_produce, n, fl, tuple(self.exclusions))
+                fut = self._submit(n, fl)
             except concurrent.futures.process.BrokenProcessPool as e:
                 self._restart_pool(n, e)           # a worker died: fresh pool, the queue submitted again
-                fut = self._pool.submit(_worker_produce, n, fl, tuple(self.exclusions))
+                fut = self._submit(n, fl)
             self._queue.append((n, fl, fut))
             self._next_rev += 1
             self._from_line = None
@@ -610,7 +746,7 @@ class RevolutionPipeline:
         for n, fl, fut in self._queue:
             if (n + 1) * L > from_line:
                 fut.cancel()
-                fut = self._pool.submit(_worker_produce, n, fl, tuple(self.exclusions))
+                fut = self._submit(n, fl)
             redo.append((n, fl, fut))
         self._queue = collections.deque(redo)
 
@@ -635,12 +771,13 @@ class RevolutionPipeline:
             fut.cancel()
         self._queue.clear()
         if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+            if self._warm is None:               # a daemon's warm pool stays for the next job
+                self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
 
     async def aclose(self) -> None:
         """Stop the workers and wait for them to exit (off the event loop)."""
-        pool = self._pool
+        pool = self._pool if self._warm is None else None
         self.close()
         if pool is not None:
             await asyncio.get_running_loop().run_in_executor(None, pool.shutdown, True)

@@ -19,6 +19,32 @@ import asyncio
 CONFIGURE_S = 10.0
 #: the tile upload beyond its own link time estimate (the link's own confirmation wait is 2x + 5 s)
 TILE_EXTRA_S = 15.0
+#: a pause, an abort and a stop have deadlines too (issue 20: a chaos run left the printer "pausing" for good,
+#: the STOP_AT frame retransmitted with no acknowledgement while the monitor sat on it): the driver's
+#: acknowledgement of STOP_AT (a round trip, as CONFIGURE)
+STOP_AT_S = 10.0
+#: a whole pause, from its request to the arm standing still (the deceleration at the slowest ramp is seconds)
+PAUSE_S = 45.0
+#: the print task winding down after an abort or an emergency stop (then it is cancelled: the job is aborted
+#: with the await it hung on in the message)
+WIND_DOWN_S = 15.0
+
+
+def standstill_s(velocity_rps: float, decel_rps2: float) -> float:
+    """Deadline of a controlled stop from ``velocity_rps`` at ``decel_rps2`` (the drive's own wait is 1.2x + 1 s)."""
+    return 2.0 * abs(velocity_rps) / max(decel_rps2, 1e-6) + 10.0
+
+
+def where(task) -> str:
+    """The innermost await a task sits on (``file:line in function``), for a message naming the step that hung."""
+    try:
+        frames = task.get_stack()
+    except Exception:
+        return "an unknown step"
+    if not frames:
+        return "an unknown step"
+    f = frames[-1]
+    return f"{f.f_code.co_name} ({f.f_code.co_filename.rsplit('/', 1)[-1]}:{f.f_lineno})"
 
 
 class StepTimeout(Exception):

@@ -43,7 +43,7 @@ import time
 import numpy as np
 
 from ...geometry.machine import Machine
-from ..pipeline import PipelineBroken, PipelineError, RevolutionPipeline
+from ..pipeline import PipelineBroken, PipelineError, RevolutionPipeline, WorkerPool
 from . import recovery
 from .. import exclusion
 from .keeper import ConnectionKeeper
@@ -104,6 +104,7 @@ class PrintController:
         self.message = ""
         self.info = None                 # pipeline.JobInfo of the job in hand
         self._pipe: RevolutionPipeline | None = None
+        self.workers: WorkerPool | None = None       # kept from start() to close(): warm for every job
         self._task: asyncio.Task | None = None
         self._subs: list[asyncio.Queue] = []
         self._lag = LoopLag()
@@ -202,6 +203,9 @@ class PrintController:
     async def start(self) -> None:
         """Connect to the driver and the drive; recover a print the daemon left behind."""
         self._lag.start()
+        if self.workers is None:         # warm slicing workers from now on: a job does not wait for them to spawn
+            self.workers = WorkerPool(self.machine, self.cfg.workers, self.mp_context)
+            self.workers.start()
         from .idleguard import IdleGuard          # the arm must not turn while idle (slow idle poll, issue 12)
         self.idleguard = IdleGuard(self)
         self.idleguard.start()
@@ -254,6 +258,9 @@ class PrintController:
             except (asyncio.CancelledError, Exception):
                 pass
         await self._close_pipe()
+        if self.workers is not None:
+            w, self.workers = self.workers, None
+            await w.aclose()
         for dev in (self.link, self.drive):
             if dev is not None:
                 try:
@@ -417,16 +424,28 @@ class PrintController:
             self._resume_fut.set_result(started)
             await started
 
-    async def _wait_print_task(self, timeout_s: float = 15.0) -> None:
-        """Let the print task wind down after a stop (its own errors are reported by the task)."""
-        if self._task is not None:
-            try:
-                await asyncio.wait_for(asyncio.shield(self._task), timeout_s)
-            except asyncio.TimeoutError:
-                log.warning("the print task did not wind down within %.0f s after the stop; the machine was "
-                            "stopped, check the log above for what it was waiting on", timeout_s)
-            except Exception:
-                pass   # the task reports its own failure (state, event, log)
+    async def _wait_print_task(self, timeout_s: float = bounded.WIND_DOWN_S) -> None:
+        """Let the print task wind down after a stop (its own errors are reported by the task). A deadline: a task
+        still running after ``timeout_s`` is cancelled and the job lands ``aborted``, the step it hung on named."""
+        task = self._task
+        if task is None:
+            return
+        try:
+            await asyncio.wait_for(asyncio.shield(task), timeout_s)
+            return
+        except asyncio.TimeoutError:
+            pass
+        except Exception:
+            return   # the task reports its own failure (state, event, log)
+        hung = bounded.where(task)
+        why = str(self._stop_reason or "stopped")
+        msg = f"{why}; the print task hung in {hung} for {timeout_s:g} s after the stop and was cancelled"
+        log.error("job %s: %s", self.job_id, msg)
+        task.cancel()
+        await asyncio.wait({task}, timeout=5.0)
+        self._job_state("aborted", msg, report=self._report())
+        await self.storeguard.settle(self.storeguard.REPORT_WAIT_S)
+        self._set_state("idle", f"job {self.job_id} aborted: {msg}")
 
     async def abort(self) -> None:
         """Stop now: driver abort + drive quick stop; the job is aborted."""
@@ -485,14 +504,15 @@ class PrintController:
 
     # ------------------------------------------------------------------ the job task
     def _model_of(self, job: dict):
-        """The model of a job: a stored file's path, or a built-in model (``builtin:propeller``)."""
+        """The model of a job: a stored file's path, or a built-in model's name (``builtin:propeller``; the
+        workers build it, off the event loop)."""
         f = job.get("file") or ""
         if f.startswith("builtin:"):
             from ...geometry import builtin
             fn = getattr(builtin, f.split(":", 1)[1], None)
             if fn is None or not callable(fn):
                 raise PrintError(f"job {job.get('id')}: no built-in model {f!r} (there is builtin:propeller)")
-            return fn(self.machine)
+            return f
         try:
             return os.fspath(self.store.file_path(f))
         except Exception as e:
@@ -535,7 +555,8 @@ class PrintController:
                 self._pipe = RevolutionPipeline(model, self.machine, workers=self.cfg.workers, units=units,
                                                 lookahead_revs=self.cfg.lookahead_revs,
                                                 record_dir=self.cfg.record_dir, codec=self.codec,
-                                                worker_delay_s=self.worker_delay_s, mp_context=self.mp_context)
+                                                worker_delay_s=self.worker_delay_s, mp_context=self.mp_context,
+                                                pool=self.workers)
                 self.info = await self._pipe.start()
                 # parts excluded earlier (before a pause, a crash or a restart): they stay out
                 self._pipe.exclusions = exclusion.exclusions_of(self.store.get_job(job["id"]))
@@ -608,8 +629,8 @@ class PrintController:
             self._totals["duration_s"] = time.monotonic() - t_job
             report = self._report()
             self.last_report = report
-            self._job_state("completed", f"completed: {report['lines_fired']} lines fired, "
-                                         f"{report['underruns']} underruns", report=report,
+            self._job_state("completed", f"{report['lines_fired']} lines fired, {report['underruns']} underruns",
+                            report=report,
                             last_line=report["last_fired"], progress=1.0)
             await self.storeguard.settle(self.storeguard.REPORT_WAIT_S)
             self._publish("report", report=report)
@@ -694,9 +715,19 @@ class PrintController:
     def _print_rps(self) -> float:
         return self.machine.line_rate_hz / self.machine.lines_per_rev
 
-    def _ramp_turns(self, rps: float) -> float:
+    #: the arm starts this many seconds of its acceleration before the first line: the driver fires by the
+    #: encoder, so lines fired while the arm still speeds up land where they belong (a full ramp before the
+    #: first line, 2-3 s at 0.5 turns/s^2, plus moving the arm back over it, was most of a job's start)
+    START_LEAD_S = 0.3
+    #: the pre-fill holds the driver's ``prefill_lines`` plus this many seconds of printing at full speed
+    #: ready (buffered, in hand or encoded), not the pipeline's whole lookahead: the arm's acceleration and
+    #: the speed governor cover the rest
+    START_MARGIN_S = 1.0
+
+    def _lead_turns(self) -> float:
+        """How far before the first line the arm starts (:attr:`START_LEAD_S` of its acceleration)."""
         a = self.cfg.accel_rps2
-        return 1.25 * rps * rps / (2 * a) + 0.01
+        return 0.5 * a * self.START_LEAD_S ** 2 + 1.0 / self.machine.lines_per_rev
 
     async def _segment(self, start_line: int, new_job: bool, ready: asyncio.Future | None):
         """Print from ``start_line`` until the job's end ("done", report) or a pause ("paused", last fired)."""
@@ -704,6 +735,7 @@ class PrintController:
         self._totals["segments"] += 1
         rps = self._print_rps()
         self.speed_factor = 1.0
+        self._pipe.seek(start_line)      # the workers slice while the drive and the driver get ready
         # 0. codec 2: the driver must hold the machine's drop tile (skipped when it does)
         tile_id = None
         if self.codec == 2:
@@ -727,7 +759,7 @@ class PrintController:
             if new_job:
                 await drive.zero(0.0)
             # 2. arm a ramp distance before the first line
-            target = start_line / L - self._ramp_turns(rps)
+            target = start_line / L - self._lead_turns()
             await self._move_before(target)
             # 3. configure the driver (flushes it) and pre-fill
             if not new_job and await bounded.drop_stale_frames(link):      # the old segment's queued blocks
@@ -747,7 +779,6 @@ class PrintController:
                 raise _Stop(f"cannot start printing at line {start_line}: {who}: {type(e).__name__}: {e}",
                             state="paused", cause="drive_link" if isinstance(e, DriveError) else "quiet") from e
             raise _Stop(f"cannot start printing at line {start_line}: {type(e).__name__}: {e}") from e
-        self._pipe.seek(start_line)
         ls = self._link_status()
         if self._totals["underruns_at_start"] is None:
             self._totals["underruns_at_start"] = int(ls.get("underruns", 0) or 0)
@@ -757,16 +788,19 @@ class PrintController:
         sender = asyncio.get_running_loop().create_task(self._sender(seg), name="print-sender")
         try:
             # pre-fill: until prefill_lines are sent (or the driver refuses more, or everything is
-            # sent) and the pipeline's lookahead is full, so the arm starts with the most cushion
-            prefill = min(self.cfg.prefill_lines, info.last_line + 1 - start_line)
+            # sent) and START_MARGIN_S of printing is ready ahead of the arm (or the whole lookahead is)
+            left = info.last_line + 1 - start_line
+            prefill = min(self.cfg.prefill_lines, left)
+            need = min(left, prefill + int(self.machine.line_rate_hz * self.START_MARGIN_S))
             t_end = time.monotonic() + 60
-            while seg.sent_to - start_line < prefill or not self._pipe.full_and_ready():
+            while True:
                 if sender.done():
                     sender.result()
                     break
-                if seg.sender_blocked_since and time.monotonic() - seg.sender_blocked_since > 0.2 \
-                        and self._pipe.full_and_ready():
-                    break     # the driver's buffer is full
+                blocked = seg.sender_blocked_since and time.monotonic() - seg.sender_blocked_since > 0.2
+                if (seg.sent_to - start_line >= prefill or blocked) and \
+                        (self._lookahead(seg, start_line - 1) >= need or self._pipe.full_and_ready()):
+                    break     # the driver holds its pre-fill (or its buffer is full) and the margin is ready
                 if time.monotonic() > t_end:
                     raise _Stop(f"the host could not pre-fill {prefill} lines in 60 s",      # a resume: stays paused
                                 state="failed" if new_job else "paused", cause="prefill")
@@ -826,7 +860,9 @@ class PrintController:
         st = drive.state or await drive.next_sample()
         if st.turns <= target_turns:
             return
-        speed = max(0.05, min(self._print_rps(), drive.map.max_speed_rps * 0.5))
+        dist = st.turns - target_turns           # brake within half of it (a short back-up is short)
+        speed = max(0.01, min(self._print_rps(), drive.map.max_speed_rps * 0.5,
+                              math.sqrt(self.cfg.accel_rps2 * dist)))
         await drive.set_velocity(-speed, self.cfg.accel_rps2)
         t_end = time.monotonic() + 120
         while True:
@@ -913,7 +949,13 @@ class PrintController:
                 self._journal(last)
             # finished?
             if last >= info.last_line:
-                await drive.stop(self.cfg.accel_rps2)
+                try:
+                    await bounded.step(drive.stop(self.cfg.accel_rps2),
+                                       bounded.standstill_s(abs(st.velocity_rps) if st else 0.0, self.cfg.accel_rps2),
+                                       "the drive's standstill after the last line")
+                except (bounded.StepTimeout, DriveError) as e:      # the print is done; the arm must still stop
+                    log.warning("job %s: %s: quick stop", self.job_id, e)
+                    self.stopguard.start(f"after the last line: {e}")
                 self._journal(last, force=True)
                 fut, self._pause_req = self._pause_req, None
                 if fut is not None and not fut.done():       # a pause that reached the end: finished
@@ -935,6 +977,9 @@ class PrintController:
                 if st is not None and abs(st.velocity_rps) <= drive.map.standstill_rps and \
                         seg.stopping_done:
                     return await self._finish_pause(seg)
+                if seg.t_pause is not None and now - seg.t_pause > bounded.PAUSE_S:
+                    raise _Stop(f"pausing: the arm's standstill ({drive.map.standstill_rps} turns/s) did not show "
+                                f"within {bounded.PAUSE_S:g} s", state="paused", cause="pause_step")
                 continue
             # speed: slow BEFORE the lookahead runs out, raise again when recovered
             if now - t_speed >= 0.1 and seg.ramped:
@@ -987,9 +1032,15 @@ class PrintController:
         here = max(last, math.floor(st.turns * L) if st is not None else last)
         stop = int(min(self.info.last_line, here + decel_lines * 1.05 + react + 16))
         seg.stop_line = stop
+        seg.t_pause = time.monotonic()
         self._set_state("pausing", f"pausing at line {stop}")
-        await self.link.stop_at(stop)
-        await self.drive.stop(self.cfg.accel_rps2)
+        try:      # every step has a deadline (.bounded): a passed one pauses at the last fired line, naming it
+            await bounded.step(self.link.stop_at(stop), bounded.STOP_AT_S,
+                               f"the inkjet driver's acknowledgement of STOP_AT line {stop}")
+            await bounded.step(self.drive.stop(self.cfg.accel_rps2), bounded.standstill_s(v, self.cfg.accel_rps2),
+                               "the drive's standstill after the pause's stop")
+        except bounded.StepTimeout as e:
+            raise _Stop(f"pausing: {e}", state="paused", cause="pause_step") from None
         seg.stopping_done = True
 
     async def _interrupted(self, seg: Segment, stop: _Stop):

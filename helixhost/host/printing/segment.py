@@ -38,6 +38,7 @@ class Segment:
     ts_est: float | None = None
     # pause
     stopping_done: bool = False              # stop_at sent and the drive told to stop
+    t_pause: float | None = None             # when the pause began (its deadline: bounded.PAUSE_S)
     pause_cause: str | None = None           # what interrupted it (StopPrint.cause; heal.py decides on it)
     pause_reason: str | None = None          # a recoverable interruption: why
 

@@ -48,6 +48,7 @@ def status_of(self) -> dict:
                   "turns": round(turns, 6),
                   "poll_fit": getattr(self.drive, "poll_fit", None)},     # rtu: does poll_hz fit the line
         "progress": round(progress, 5), "time_left_s": time_left,
+        "workers": self.workers.status() if getattr(self, "workers", None) is not None else None,
         "loop_lag_ms": self._lag.snapshot(), "message": self.message,
         "codec": self.codec, "tile": dict(self.tile_status),
         "parts": parts_of(self),
