@@ -159,7 +159,13 @@ def run_tree(src: str | None, profile: str, repeats: int, tmp: Path) -> dict:
         # the drop tile uploaded at connect (codec 2 on a protocol 1.1 driver), so no start waits for it
         ctl = Control(control)
         wait_for(lambda: (ctl.status().get("inkjet") or {}).get("tiles_loaded", 0) >= 1, 90, "tile at connect")
-        time.sleep(1.0)                       # the daemon past its connect (pool warm-up included, if any)
+        # the warm slicing workers (a tree that reports them: "workers" in the status), as a daemon started a
+        # while before its first job has them; the first start after this is reported apart as well
+        t_w = time.monotonic()
+        wait_for(lambda: (lambda w: w is None or w.get("warm", 0) >= w.get("workers", 1))(
+            api.call("GET", "/api/printer", timeout=5)[1].get("workers")), 120, "workers warm")
+        out["warm_wait_s"] = time.monotonic() - t_w
+        time.sleep(1.0)                       # the daemon past its connect
         log0 = log_file.stat().st_size if log_file.exists() else 0
         for i in range(repeats):
             code, body = api.call("POST", "/api/jobs", {"file": "builtin:propeller", "name": f"start-{i}"})

@@ -1034,13 +1034,19 @@ class PrintController:
         seg.stop_line = stop
         seg.t_pause = time.monotonic()
         self._set_state("pausing", f"pausing at line {stop}")
-        try:      # every step has a deadline (.bounded): a passed one pauses at the last fired line, naming it
-            await bounded.step(self.link.stop_at(stop), bounded.STOP_AT_S,
-                               f"the inkjet driver's acknowledgement of STOP_AT line {stop}")
-            await bounded.step(self.drive.stop(self.cfg.accel_rps2), bounded.standstill_s(v, self.cfg.accel_rps2),
-                               "the drive's standstill after the pause's stop")
-        except bounded.StepTimeout as e:
-            raise _Stop(f"pausing: {e}", state="paused", cause="pause_step") from None
+        # both at once, each with a deadline (.bounded): a STOP_AT never acknowledged must not keep the arm
+        # printing, and a passed deadline pauses at the driver's last fired line, naming the step that hung
+        res = await asyncio.gather(
+            bounded.step(self.link.stop_at(stop), bounded.STOP_AT_S,
+                         f"the inkjet driver's acknowledgement of STOP_AT line {stop}"),
+            bounded.step(self.drive.stop(self.cfg.accel_rps2), bounded.standstill_s(v, self.cfg.accel_rps2),
+                         "the drive's standstill after the pause's stop"), return_exceptions=True)
+        for e in res:
+            if isinstance(e, bounded.StepTimeout):
+                raise _Stop(f"pausing: {e}", state="paused", cause="pause_step")
+        for e in res:
+            if isinstance(e, BaseException):
+                raise e
         seg.stopping_done = True
 
     async def _interrupted(self, seg: Segment, stop: _Stop):

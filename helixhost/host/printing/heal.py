@@ -38,6 +38,7 @@ import asyncio
 import logging
 import math
 import time
+from .tasks import stop_tasks
 
 from ... import wire as P
 from .base import PrintError, StopPrint, as_dict, wire_job_id
@@ -150,17 +151,7 @@ class AutoResumer:
         t = self._task
         self.cancel()
         h, self._heal_task = self._heal_task, None
-        if h is not None and not h.done():
-            h.cancel()
-            try:
-                await h
-            except (asyncio.CancelledError, Exception):
-                pass
-        if t is not None:
-            try:
-                await t
-            except (asyncio.CancelledError, Exception):
-                pass
+        await stop_tasks(h, t)
 
     def status(self) -> dict:
         now = time.monotonic()

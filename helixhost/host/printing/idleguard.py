@@ -15,6 +15,8 @@ import asyncio
 import logging
 import time
 
+from .tasks import stop_task
+
 log = logging.getLogger("helixhost.printer")
 
 
@@ -34,12 +36,7 @@ class IdleGuard:
 
     async def stop(self) -> None:
         t, self._task = self._task, None
-        if t is not None and not t.done():
-            t.cancel()
-            try:
-                await t
-            except (asyncio.CancelledError, Exception):
-                pass
+        await stop_task(t)
 
     def turning(self):
         """The drive's last sample when it shows the arm turning with no job in hand, else None."""

@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from .tasks import stop_tasks
 
 log = logging.getLogger("helixhost.printer")
 
@@ -80,13 +81,7 @@ class ConnectionKeeper:
 
     async def stop(self) -> None:
         t, self._task = self._task, None
-        for t in (t, self._stop_task):
-            if t is not None and not t.done():
-                t.cancel()
-                try:
-                    await t
-                except (asyncio.CancelledError, Exception):
-                    pass
+        await stop_tasks(t, self._stop_task)
 
     def status(self) -> dict:
         ctl = self.ctl
