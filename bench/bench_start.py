@@ -19,7 +19,7 @@ this tree per (profile, load): a temp dir holding ``helixhost -> DIR/helixhost``
 goes first on the daemon's and the simulator's ``PYTHONPATH``.
 
     python bench/bench_start.py [--repeats 3] [--profiles helix-mini,helix-ref] [--loads idle,busy]
-                                [--baseline /work/wt/baseline | --baseline ''] [--busy 4]
+                                [--baseline /work/wt/baseline | --baseline ''] [--busy 4] [--links tcp,rtu]
 
 Goals (issue 20): first line <= 2 s on helix-mini, <= 3 s on helix-ref idle, <= 5 s with 4 busy processes;
 0 devices lost. Figures are medians (and maxima) over the repeats. Last line: one JSON object of named figures.
@@ -129,28 +129,32 @@ def stop(p):
             p.wait(5)
 
 
-def run_tree(src: str | None, profile: str, repeats: int, tmp: Path) -> dict:
-    """One simulator and one daemon of a tree; ``repeats`` starts. Returns lists of seconds."""
+def run_tree(src: str | None, profile: str, repeats: int, tmp: Path, link: str = "tcp") -> dict:
+    """One simulator and one daemon of a tree; ``repeats`` starts. Returns lists of seconds. ``link`` ``rtu``:
+    the drive on Modbus RTU over a pty and the inkjet driver on a pty, time scale 3 (issue 20)."""
     modbus, inkjet, control, http = free_port(), free_port(), free_port(), free_port()
     data = tmp / f"data-{http}"
     data.mkdir()
     log_file = data / "daemon.log"
     cfg = data / "helixhost.yaml"
+    env = tree_path(src, tmp)
+    links = (["--modbus-rtu-pty", "--inkjet-pty", "--time-scale", "3"] if link == "rtu" else
+             ["--modbus-port", str(modbus), "--inkjet-port", str(inkjet)])
+    sim = subprocess.Popen([sys.executable, "-m", "helixsim", *links, "--control-port", str(control)],
+                           stdout=subprocess.PIPE, text=True, env=env, cwd=data, start_new_session=True)
+    ready = json.loads(sim.stdout.readline() or "{}")
     cfg.write_text(json.dumps({
         "server": {"host": "127.0.0.1", "port": http, "data_dir": str(data), "api_key": KEY,
                    "log_file": str(log_file)},
         "machine": {"profile": profile},
-        "inkjet": {"url": f"socket://127.0.0.1:{inkjet}"},
-        "drive": {"url": f"tcp://127.0.0.1:{modbus}", "map": "generic-cia402"}}))
-    env = tree_path(src, tmp)
-    sim = subprocess.Popen([sys.executable, "-m", "helixsim", "--modbus-port", str(modbus), "--inkjet-port",
-                            str(inkjet), "--control-port", str(control)], stdout=subprocess.PIPE, text=True,
-                           env=env, cwd=data, start_new_session=True)
+        "inkjet": {"url": ready.get("inkjet_url") or f"socket://127.0.0.1:{inkjet}"},
+        "drive": {"url": ready.get("drive_url") or f"tcp://127.0.0.1:{modbus}", "map": "generic-cia402"}}))
     daemon = None
     ctl = None
     out = {"post": [], "first": [], "lost": 0, "errors": []}
     try:
-        sim.stdout.readline()
+        if not ready.get("ready"):
+            raise SystemExit(f"bench_start: the simulator did not start ({sim.poll()})")
         daemon = subprocess.Popen([sys.executable, "-c", "import sys; from helixhost.cli import main; "
                                    "sys.exit(main())", "serve", "--config", str(cfg)], env=env, cwd=data,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -225,6 +229,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--profiles", default="helix-mini,helix-ref")
     ap.add_argument("--loads", default="idle,busy")
+    ap.add_argument("--links", default="tcp", help="tcp, rtu (Modbus RTU + inkjet pty, time scale 3) or both")
     ap.add_argument("--busy", type=int, default=4, help="busy processes of the busy load")
     ap.add_argument("--baseline", default="/work/wt/baseline", help="baseline tree ('' for none)")
     args = ap.parse_args(argv)
@@ -234,26 +239,26 @@ def main(argv=None) -> int:
         if os.environ.get("BENCH_START_KEEP"):
             td = tempfile.mkdtemp(prefix="bench-start-keep-")
         tmp = Path(td)
-        for profile in args.profiles.split(","):
-            for load in args.loads.split(","):
-                hogs = busy(args.busy) if load == "busy" else []
-                try:
-                    for name, src in (trees if len(figures) % 2 else trees[::-1]):     # alternate the order
-                        print(f"  {profile} {load} {name}:", flush=True)
-                        r = run_tree(src, profile, args.repeats, tmp)
-                        key = f"{name}_{profile.replace('-', '_')}_{load}"
-                        for what in ("first", "post"):
-                            v = r[what]
-                            figures[f"{key}_{what}_median_s"] = round(statistics.median(v), 3) if v else None
-                            figures[f"{key}_{what}_max_s"] = round(max(v), 3) if v else None
-                        figures[f"{key}_lost"] = r["lost"]
-                        figures[f"{key}_failed_starts"] = len(r["errors"])
-                        for e in r["errors"] + r.get("lost_lines", []):
-                            print(f"    {e}", flush=True)
-                finally:
-                    for h in hogs:
-                        h.kill()
-                        h.wait()
+        for link, profile, load in [(k, p, ld) for k in args.links.split(",") for p in args.profiles.split(",")
+                                    for ld in args.loads.split(",")]:
+            hogs = busy(args.busy) if load == "busy" else []
+            try:
+                for name, src in (trees if len(figures) % 2 else trees[::-1]):     # alternate the order
+                    print(f"  {profile} {load} {link} {name}:", flush=True)
+                    r = run_tree(src, profile, args.repeats, tmp, link)
+                    key = f"{name}_{profile.replace('-', '_')}_{load}" + ("" if link == "tcp" else f"_{link}")
+                    for what in ("first", "post"):
+                        v = r[what]
+                        figures[f"{key}_{what}_median_s"] = round(statistics.median(v), 3) if v else None
+                        figures[f"{key}_{what}_max_s"] = round(max(v), 3) if v else None
+                    figures[f"{key}_lost"] = r["lost"]
+                    figures[f"{key}_failed_starts"] = len(r["errors"])
+                    for e in r["errors"] + r.get("lost_lines", []):
+                        print(f"    {e}", flush=True)
+            finally:
+                for h in hogs:
+                    h.kill()
+                    h.wait()
     print(json.dumps(figures, sort_keys=True))
     return 0
 
