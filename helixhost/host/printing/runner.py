@@ -8,7 +8,7 @@ resumes, aborts, exclusions and recovery, is :class:`.controller.PrintController
    acceleration before the first line (backing up over lines already fired never fires them again);
 3. the driver is configured for ``start_line .. last_line`` (flushing it), while the workers slice: the
    pipeline is seeked first;
-4. pre-fill: the driver's ``prefill_lines`` sent and a margin ready (:attr:`SegmentRunner.START_MARGIN_S`);
+4. pre-fill: the driver's ``prefill_lines`` sent and the pipeline's lookahead ready;
 5. ramp: the arm to print speed; a sender task streams the blocks as credit allows, the monitor checks sync,
    adapts the speed, journals and publishes progress, and takes a pause (STOP_AT and the arm's stop, each
    with a deadline, :mod:`.bounded`) or an interruption (the driver's last fired line, paused);
@@ -46,11 +46,6 @@ class SegmentRunner:
     #: first line, 2-3 s at 0.5 turns/s^2, plus moving the arm back over it, was most of a job's start)
     START_LEAD_S = 0.3
 
-    #: the pre-fill holds the driver's ``prefill_lines`` plus this many seconds of printing at full speed
-    #: ready (buffered, in hand or encoded), and at least the revolutions the workers make at once (one each,
-    #: up to the lookahead: they come in together), not the pipeline's whole lookahead: the arm's
-    #: acceleration and the speed governor cover the rest
-    START_MARGIN_S = 1.0
 
     def _resolve_codec(self) -> int:
         """The line codec for a job (:func:`.tiles.choose_codec`); PrintError saying what to do if refused."""
@@ -132,21 +127,19 @@ class SegmentRunner:
         self._stop_reason = None
         sender = asyncio.get_running_loop().create_task(self._sender(seg), name="print-sender")
         try:
-            # pre-fill: until prefill_lines are sent (or the driver refuses more, or everything is
-            # sent) and START_MARGIN_S of printing is ready ahead of the arm (or the whole lookahead is)
-            left = info.last_line + 1 - start_line
-            prefill = min(self.cfg.prefill_lines, left)
-            need = min(left, max(prefill + int(self.machine.line_rate_hz * self.START_MARGIN_S),     # ... and as
-                                 min(self.cfg.workers, self.cfg.lookahead_revs) * L))   # many revs as workers make
+            # pre-fill: until prefill_lines are sent (or the driver refuses more, or everything is sent) and the
+            # pipeline's lookahead is full: the workers slice it while the drive and the driver get ready, and
+            # the arm starts with the most cushion (at a time scale the host does not know yet: a starved host
+            # must have time to slow the arm; test_printer_hil's starved test underran at 2 of 3 revolutions)
+            prefill = min(self.cfg.prefill_lines, info.last_line + 1 - start_line)
             t_end = time.monotonic() + 60
             while True:
                 if sender.done():
                     sender.result()
                     break
                 blocked = seg.sender_blocked_since and time.monotonic() - seg.sender_blocked_since > 0.2
-                if (seg.sent_to - start_line >= prefill or blocked) and \
-                        (self._lookahead(seg, start_line - 1) >= need or self._pipe.full_and_ready()):
-                    break     # the driver holds its pre-fill (or its buffer is full) and the margin is ready
+                if (seg.sent_to - start_line >= prefill or blocked) and self._pipe.full_and_ready():
+                    break     # the driver holds its pre-fill (or its buffer is full) and the lookahead is ready
                 if time.monotonic() > t_end:
                     raise _Stop(f"the host could not pre-fill {prefill} lines in 60 s",      # a resume: stays paused
                                 state="failed" if new_job else "paused", cause="prefill")
