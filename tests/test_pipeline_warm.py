@@ -1,0 +1,88 @@
+"""The warm worker pool (issue 20: a job starts at once): the controller keeps one ``WorkerPool`` from its start,
+and each job's pipeline uses it instead of spawning workers that import numpy/trimesh/numba first.
+
+Judged against a pipeline with its own per-job pool (the path every other pipeline test takes): the same
+revolutions, byte for byte; jobs in a row on the same processes (the worker pids do not change); a built-in
+model named ``builtin:propeller`` is built in the workers; a killed worker gives a fresh pool and the job goes on.
+"""
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from helixhost.host.pipeline import RevolutionPipeline, WorkerPool
+from test_pipeline import mini, model  # noqa: F401 (the module's fixtures)
+from test_pipeline_restart import blocks_bytes, kill_workers
+
+pytestmark = pytest.mark.timeout(240)
+
+
+async def one_rev(pipe, n: int):
+    await pipe.start()
+    pipe.seek(n * pipe.machine.lines_per_rev)
+    try:
+        return await pipe.next()
+    finally:
+        await pipe.aclose()
+
+
+async def test_jobs_on_the_warm_pool_equal_a_per_job_pool_and_keep_their_processes(mini, model):
+    ref = RevolutionPipeline(model, mini, workers=1, lookahead_revs=1, codec=2)
+    await ref.start()
+    n = ref.info.revolutions.start + 1
+    await ref.aclose()
+    want = await one_rev(RevolutionPipeline(model, mini, workers=1, lookahead_revs=1, codec=2), n)
+    pool = WorkerPool(mini, workers=2)
+    pool.start()
+    try:
+        while pool.status()["warm"] < 2:          # warm: both workers came back from their warm-up
+            await asyncio.sleep(0.05)
+        pids = sorted(pool.executor()._processes)
+        assert len(pids) == 2
+        got = []
+        for spec in ("builtin:propeller", "builtin:propeller"):     # two jobs in a row, the model by name
+            pipe = RevolutionPipeline(spec, mini, workers=2, lookahead_revs=2, codec=2, pool=pool)
+            got.append(await one_rev(pipe, n))
+            assert pipe.info.revolutions == ref.info.revolutions
+        assert sorted(pool.executor()._processes) == pids, "a job spawned workers of its own"
+        assert pool.status() == {"workers": 2, "warm": 2, "pools": 1}
+        for g in got:
+            assert (g.n, g.first_line, g.end_line, g.encoded_bytes) == (want.n, want.first_line, want.end_line,
+                                                                         want.encoded_bytes)
+            assert blocks_bytes(g) == blocks_bytes(want)
+    finally:
+        await pool.aclose()
+
+
+async def test_a_worker_killed_on_the_warm_pool_gives_a_fresh_pool_and_the_same_revolution(mini, model):
+    want = await one_rev(RevolutionPipeline("builtin:propeller", mini, workers=1, lookahead_revs=1, codec=2), 3)
+    pool = WorkerPool(mini, workers=1)
+    pool.start()
+    try:
+        pipe = RevolutionPipeline("builtin:propeller", mini, workers=1, lookahead_revs=1, codec=2, pool=pool,
+                                  worker_delay_s=1.5)
+        await pipe.start()
+        pipe.seek(3 * mini.lines_per_rev)
+        killer = asyncio.get_running_loop().create_task(kill_workers(pipe, 1, set()))
+        try:
+            got = await pipe.next()
+        finally:
+            killer.cancel()
+            await pipe.aclose()
+        assert pipe.pool_restarts == 1 and pool.status()["pools"] == 2
+        assert blocks_bytes(got) == blocks_bytes(want)
+    finally:
+        await pool.aclose()
+
+
+async def test_an_unknown_builtin_model_is_refused_by_name(mini):
+    pool = WorkerPool(mini, workers=1)
+    try:
+        pipe = RevolutionPipeline("builtin:teapot", mini, workers=1, pool=pool)
+        with pytest.raises(Exception) as ei:
+            await pipe.start()
+        assert "builtin:teapot" in str(ei.value) and "builtin:propeller" in str(ei.value)
+        await pipe.aclose()
+    finally:
+        await pool.aclose()
