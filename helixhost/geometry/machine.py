@@ -98,6 +98,7 @@ class Machine:
     seam_policy: str = "feather"  # head overlaps: "feather" (linear cross-fade) or "hard" (split at the middle)
     source: str = ""
     compensation: Compensation = Compensation()   # bleed and shrink (profile section ``compensation:``)
+    service: dict = field(repr=False, default=None)   # recoating, head_health, maintenance (geometry.service, issue 23)
     nozzle_radius_mm: np.ndarray = field(repr=False, default=None)
     nozzle_phase_rad: np.ndarray = field(repr=False, default=None)
     nozzle_dz_mm: np.ndarray = field(repr=False, default=None)
@@ -163,6 +164,8 @@ class Machine:
         fill = sec.getfloat("binder_fill", 0.75, above=0.0, maxval=1.0)
         seam = sec.getstr("seam_policy", "feather", choices=["feather", "hard"])
         comp = Compensation.from_section(sec.getsection("compensation", {}))
+        from .service import parse as service_sections
+        svc = service_sections(sec, len(heads))
         sec.check_unused()
 
         radius = np.concatenate([h.radius_mm + h.pitch_mm * np.arange(h.nozzles) for h in heads])
@@ -172,7 +175,7 @@ class Machine:
         m = cls(name=name, description=description, layer_mm=layer, z0_mm=z0, phi0_rad=phi0,
                 lines_per_rev=L, line_rate_hz=rate, bits_per_pixel=bpp, build_height_mm=height,
                 drop_volumes_pl=tuple(vols), heads=tuple(heads), nozzles_out=tuple(sorted(set(outs))),
-                binder_fill=fill, seam_policy=seam, compensation=comp,
+                binder_fill=fill, seam_policy=seam, compensation=comp, service=svc,
                 source=sec.source, nozzle_radius_mm=radius, nozzle_phase_rad=phase, nozzle_dz_mm=dz,
                 nozzle_head=head_of, _raw=dict(sec.data))
         for a in (radius, phase, dz, head_of):

@@ -108,6 +108,7 @@ class RevolutionData:
     covered: int = 0
     cpu_s: float = 0.0
     wall_s: float = 0.0
+    counts: object = None      # ledger_tally.RevCounts: the whole revolution's drops (issue 23, host.ledger)
 
     @property
     def lines(self) -> int:
@@ -290,6 +291,7 @@ def _coverage_preview(runs, L: int, N: int, rows: np.ndarray, cols_n: int, top: 
 def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float, s=None, exclusions=()) -> RevolutionData:
     """Codec 2: the revolution's coverage runs as codec-2 blocks; no levels unless recording."""
     from ..wire import encode_run_blocks
+    from .ledger_tally import tally_runs
     s = _slicer() if s is None else s
     m: Machine = _W["machine"]
     L, N, bpp = m.lines_per_rev, m.num_nozzles, m.bits_per_pixel
@@ -315,12 +317,14 @@ def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float, s=None, excl
         nz = np.count_nonzero(full[k_from:], axis=1)
         drops, lines_with = int(nz.sum()), int(np.count_nonzero(nz))
         _write_record(n, full, bpp, exclusions)
+        counts = tally_runs(_W, s, n, runs, full)
         del full
+    counts = counts if _W["record_dir"] is not None else tally_runs(_W, s, n, runs)
     delay = _W["delay_s"]
     if delay > 0:
         time.sleep(delay)
     return RevolutionData(n=n, first_line=base + k_from, end_line=base + L, blocks=blocks, preview=preview,
-                          drops=drops, lines_with_drops=lines_with, covered=covered, codec=2,
+                          drops=drops, lines_with_drops=lines_with, covered=covered, codec=2, counts=counts,
                           encoded_bytes=sum(_block_size(b) for b in blocks),
                           cpu_s=time.process_time() - t_cpu, wall_s=time.perf_counter() - t_wall)
 
@@ -351,8 +355,11 @@ def _worker_produce(n: int, from_line: int | None, exclusions=()) -> RevolutionD
     blocks: list = []
     drops = 0
     lines_with = 0
+    from .ledger_tally import worker_tally
+    tally = worker_tally(_W, s, n)
     for k0, lv in planner.revolution(s, n, chunk_lines=_W["chunk_lines"]):
         lv = np.asarray(lv, dtype=np.uint8)
+        tally.add(k0, lv)
         cnt = lv.shape[0]
         if full is not None:
             full[k0:k0 + cnt] = lv
@@ -380,7 +387,7 @@ def _worker_produce(n: int, from_line: int | None, exclusions=()) -> RevolutionD
     if delay > 0:
         time.sleep(delay)
     return RevolutionData(n=n, first_line=base + k_from, end_line=base + L, blocks=blocks, preview=preview,
-                          drops=drops, lines_with_drops=lines_with,
+                          drops=drops, lines_with_drops=lines_with, counts=tally.done(),
                           encoded_bytes=sum(_block_size(b) for b in blocks),
                           cpu_s=time.process_time() - t_cpu, wall_s=time.perf_counter() - t_wall)
 

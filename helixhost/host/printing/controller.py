@@ -45,7 +45,7 @@ import numpy as np
 from ...geometry.machine import Machine
 from ..pipeline import PipelineBroken, PipelineError, RevolutionPipeline
 from . import recovery
-from .. import exclusion
+from .. import exclusion, ledger
 from .keeper import ConnectionKeeper
 from ...motion.errors import DriveError
 from ...wire.link import DriverLostError, LinkClosedError, LinkError, LinkTimeout
@@ -539,6 +539,7 @@ class PrintController:
                 self.info = await self._pipe.start()
                 # parts excluded earlier (before a pause, a crash or a restart): they stay out
                 self._pipe.exclusions = exclusion.exclusions_of(self.store.get_job(job["id"]))
+                ledger.feed_for(self.store).job(self.job_id, self._pipe)   # fired counts from here (issue 23)
                 if len(self.info.revolutions) == 0:
                     raise PrintError(f"job {self.job_id}: the model holds no material inside the printable "
                                      f"annulus ({self.machine.r_min_mm:.1f}..{self.machine.r_max_mm:.1f} mm)")
@@ -850,6 +851,7 @@ class PrintController:
                 return
             self.pictures.keep(rev.n, rev.preview)
             seg.rev = rev
+            ledger.feed_for(self.store).add(self.job_id, rev)        # its drops, for the journal's ledger
             firsts = np.array([block_range(b)[0] for b in rev.blocks], dtype=np.int64)
             cum = np.cumsum([getattr(b, "nbytes", 0) + 16 for b in rev.blocks], dtype=np.int64)
             seg.firsts, seg.cum = firsts, cum

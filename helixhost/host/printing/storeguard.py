@@ -21,6 +21,7 @@ import logging
 import sqlite3
 import time
 
+from .. import ledger
 from ..store import TRANSITIONS, StoreError
 
 log = logging.getLogger("helixhost.printer")
@@ -125,7 +126,7 @@ class StoreGuard:
             self._state = None
         if self._journal is not None:
             jid, line = self._journal
-            if not self._write(lambda: self.store.journal_write(jid, line)):
+            if not self._write(lambda: ledger.journal_write(self.store, jid, line)):   # + fired counts (issue 23)
                 return False
             self._journal = None
         while self._events:

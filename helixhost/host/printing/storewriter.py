@@ -25,6 +25,7 @@ import logging
 import threading
 import time
 
+from .. import ledger
 from .storeguard import StoreGuard
 
 log = logging.getLogger("helixhost.printer")
@@ -176,7 +177,7 @@ class StoreWriter(StoreGuard):
                 if self._state is state:
                     self._state = None
         if journal is not None:
-            if not self._timed(lambda: self.store.journal_write(*journal)):
+            if not self._timed(lambda: ledger.journal_write(self.store, *journal)):   # + fired counts (issue 23)
                 return False
             with self._cv:
                 self.written = journal
