@@ -16,7 +16,7 @@ import yaml
 from conftest import wait_until
 from driver_record import assert_fired_exactly, wait_record_written
 from test_printer_hil import Sim, small_job, wait_state
-from test_recovery_hil import KEY, Api, _killpg, start_daemon, wait_job, wait_machine_at_rest
+from test_recovery_hil import KEY, Api as _Api, _killpg, start_daemon, wait_job, wait_machine_at_rest
 from helixhost.geometry.machine import Machine
 from helixhost.host import ledger, materials
 from helixhost.host.pipeline import image_to_levels
@@ -24,6 +24,22 @@ from helixhost.host.printing import PrintController
 from helixhost.host.store import JobStore
 
 pytestmark = pytest.mark.timeout(240)
+
+
+class Api(_Api):
+    def call_raw(self, method: str, path: str, body=None, timeout=60):
+        """(status, JSON body) without raising on an HTTP error."""
+        import json
+        import urllib.error
+        import urllib.request
+        data = None if body is None else json.dumps(body).encode()
+        req = urllib.request.Request(self.base + path, data=data, method=method,
+                                     headers={"X-Api-Key": KEY, "Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(req, timeout=timeout) as r:
+                return r.status, json.loads(r.read() or b"{}")
+        except urllib.error.HTTPError as e:
+            return e.code, json.loads(e.read() or b"{}")
 
 
 def fired_by_driver(rec: Path, machine: Machine, revs) -> dict:
@@ -96,7 +112,6 @@ def test_kill9_mid_print_counts_nothing_twice(procs, tmp_path, request):
     mini = Machine.load("helix-mini")
     rec = tmp_path / "rec"
     sim = Sim(procs, rec, time_scale=4.0)
-    port = free = None
     from conftest import free_port
     port = free_port()
     d = sim.settings_dict(tmp_path / "data", record_dir=str(rec))
@@ -112,7 +127,8 @@ def test_kill9_mid_print_counts_nothing_twice(procs, tmp_path, request):
     scratch.close()
     name = api.upload("small.stl", (tmp_path / "small.stl").read_bytes())
     jid = api.call("POST", "/api/jobs", {"file": name})["job"]["id"]
-    api.call("POST", f"/api/jobs/{jid}/start")
+    code, body = api.call_raw("POST", f"/api/jobs/{jid}/start", timeout=120)   # the estimate first: materials
+    assert code in (200, 202), body
     L = mini.lines_per_rev
     wait_until(lambda: (api.call("GET", "/api/printer").get("last_fired") or -1) > 2 * L, 60, "printing did not go")
     os.kill(daemon.pid, signal.SIGKILL)
@@ -138,17 +154,20 @@ def test_kill9_mid_print_counts_nothing_twice(procs, tmp_path, request):
             return t if t and t["counted_to"] == rep["last_line"] else None
         wait_until(counted, 30, lambda: f"the ledger did not reach the last line: {ledger.job_totals(store, jid)}")
         assert_ledger_matches(store, jid, fired)
+        # the lines fired after the last journal write before the kill were counted by the restarted daemon
+        log2 = (tmp_path / "daemon2.log").read_text() + (tmp_path / "daemon2.err").read_text()
+        assert "fired before the restart" in log2, log2[-2000:]
         m = api.call("GET", "/api/materials")
         binder = next(x for x in m["materials"] if x["kind"] == "binder")
         assert binder["used"] == pytest.approx(fired["binder_pl"] * 1e-9, rel=1e-9), binder
         # a job that needs more binder than is on hand is refused, with the figures
         api.call("POST", "/api/materials/binder/set", {"amount": 0.0001})
         jid2 = api.call("POST", "/api/jobs", {"file": name})["job"]["id"]
-        code, body = api.call_raw("POST", f"/api/jobs/{jid2}/start")
+        code, body = api.call_raw("POST", f"/api/jobs/{jid2}/start", timeout=120)
         assert code == 409 and body["error"]["code"] == "materials_short", body
         msg = body["error"]["message"]
         assert "binder" in msg and "0.00 ml on hand" in msg and "needs" in msg, msg
-        short = body["error"]["short"]
+        short = body["short"]
         assert short[0]["kind"] == "binder" and short[0]["need"] > 0.0001
         assert api.call("GET", f"/api/jobs/{jid2}")["job"]["state"] == "queued"
     finally:

@@ -22,3 +22,17 @@ heads:
   - {nozzles: 1024, pitch_mm: 0.0705556, radius_mm: 275.9000, phase_deg: 2.0, dz_mm: 0.0}
   - {nozzles: 1024, pitch_mm: 0.0705556, radius_mm: 347.8667, phase_deg: 0.0, dz_mm: 0.0}
   - {nozzles: 1024, pitch_mm: 0.0705556, radius_mm: 419.8333, phase_deg: 2.0, dz_mm: 0.0}
+# consumables and service (issue 23; helixhost/geometry/service.py documents every key)
+recoating:                  # sand spread per revolution = annulus area x layer_mm x overfill
+  overfill: 1.15
+  bulk_density_g_cm3: 1.45  # sand counted in kg
+  activator_ml_per_kg: 2.0  # activator premixed into the sand
+head_health:
+  warn_below: 7             # head health 0-10 (10 - one point per 0.5 % of its nozzles out)
+  redistribute_limit: 0.03  # density compensation cannot carry more than 3 % of a head's nozzles out
+maintenance:
+  - {item: head-wipe, every: {drops: 2.0e+9, days: 1}, description: wipe the nozzle plates}
+  - {item: head-replace, every: {drops: 5.0e+12}, blocking: true, description: replace a worn printhead}
+  - {item: screw-lube, every: {revolutions: 100000, days: 90}, description: lubricate the lead screw}
+  - {item: hopper-clean, every: {jobs: 20, days: 14}, description: empty and clean the sand hopper}
+  - {item: filter, every: {hours: 500}, description: replace the binder filter}

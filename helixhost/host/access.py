@@ -97,6 +97,13 @@ ROUTE_ROLES: dict[tuple[str, str], str] = {
     ("GET", "/api/access/keys"): "admin",
     ("GET", "/api/audit"): "admin",
     ("GET", "/metrics"): "viewer",                          # or the scrape token
+    ("GET", "/api/consumables"): "viewer",                  # issue 23: materials, counters, heads, plan
+    ("GET", "/api/materials"): "viewer",
+    ("POST", "/api/materials/{kind}/load"): "operator",     # a new lot into the machine
+    ("POST", "/api/materials/{kind}/set"): "admin",         # a correction of what is on hand
+    ("GET", "/api/maintenance"): "viewer",
+    ("POST", "/api/maintenance/{name}/done"): "operator",
+    ("GET", "/api/heads"): "viewer",
 }
 #: the routes every authenticated role may use whatever the table's rank says (documented as such)
 ANY_ROLE = frozenset({("POST", "/api/printer/emergency_stop")})

@@ -643,7 +643,10 @@ class Api:
             pass
 
     async def job_start(self, request):
-        return await self._start(self._job_id(request))
+        from .routes.consumables import pre_start       # issue 23: materials and maintenance before a start
+        jid = self._job_id(request)
+        await pre_start(self, request, jid)
+        return await self._start(jid)
 
     async def _pause_resume(self, request, op: str, need: str) -> web.Response:
         jid = self._job_id(request)
@@ -884,6 +887,8 @@ class Api:
         _partmap_routes(r, self)
         from .pack_tasks import add_routes as _pack_task_routes              # issue 13: packing progress, cancel
         _pack_task_routes(r, self)
+        from .routes.consumables import add_routes as _consumables_routes    # issue 23: materials, maintenance
+        _consumables_routes(r, self)
         r.add_get("/websocket", self.websocket)
         self.access.add_routes(app)
         from .metrics import add_routes as add_metrics_routes

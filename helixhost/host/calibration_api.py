@@ -30,6 +30,11 @@ def _kind(request) -> str:
     return k
 
 
+def _who(request):
+    from .access import PRINCIPAL
+    return getattr(request.get(PRINCIPAL), "name", None)
+
+
 def add_routes(router, api) -> None:
     """Register the calibration routes on the daemon's aiohttp router (``api``: helixhost.api.Api)."""
     from aiohttp import web
@@ -103,6 +108,10 @@ def add_routes(router, api) -> None:
             written = bool(body.get("write")) and bool(pl.changes)
             if written:
                 await asyncio.to_thread(ap.write, pl)
+            if kind == "nozzle-check" and body.get("write"):      # head health history (issue 23)
+                from .headhealth import record_check
+                outs = pl.changes[0].new if pl.changes else machine.nozzles_out
+                await api.call(record_check, api.store, machine, outs, _who(request))
         except (ConfigError, TypeError, ValueError) as e:
             raise ApiError(422, "invalid_readings", f"{kind}: {e}") from None
         msg = ("nothing to change" if not pl.changes else

@@ -19,8 +19,8 @@ Per line and level (binder = drops x ``drop_volumes_pl`` of the level), per part
 nozzle: exact per chunk of ``L / CHUNKS`` lines (``nozzle_to`` is the last line whose chunk is counted);
 a print stopped for good mid-chunk leaves that chunk's nozzle counts out (at most ``L/32`` lines).
 
-Tables (created at first use, ``CREATE TABLE IF NOT EXISTS``): ``ledger_jobs``, ``ledger_parts``,
-``ledger_machine`` (lifetime per machine: lines, revolutions, drops, binder, nozzles).
+Tables (:mod:`.consumables_db`): ``ledger_jobs``, ``ledger_parts``, ``ledger_machine`` (lifetime per machine:
+lines, revolutions, drops, binder, travel, nozzles).
 """
 from __future__ import annotations
 
@@ -32,58 +32,9 @@ import weakref
 
 import numpy as np
 
+from .consumables_db import ensure
+
 log = logging.getLogger("helixhost.ledger")
-
-SCHEMA = """
-CREATE TABLE IF NOT EXISTS ledger_jobs (
-    job_id INTEGER PRIMARY KEY,
-    machine TEXT,
-    first_line INTEGER NOT NULL,
-    counted_to INTEGER NOT NULL,
-    nozzle_to INTEGER NOT NULL,
-    lines INTEGER NOT NULL DEFAULT 0,
-    revolutions INTEGER NOT NULL DEFAULT 0,
-    drops INTEGER NOT NULL DEFAULT 0,
-    binder_pl REAL NOT NULL DEFAULT 0,
-    levels TEXT NOT NULL DEFAULT '[]',
-    nozzles BLOB,
-    updated REAL
-);
-CREATE TABLE IF NOT EXISTS ledger_parts (
-    job_id INTEGER NOT NULL,
-    part INTEGER NOT NULL,
-    drops INTEGER NOT NULL DEFAULT 0,
-    binder_pl REAL NOT NULL DEFAULT 0,
-    PRIMARY KEY (job_id, part)
-);
-CREATE TABLE IF NOT EXISTS ledger_machine (
-    machine TEXT PRIMARY KEY,
-    lines INTEGER NOT NULL DEFAULT 0,
-    revolutions INTEGER NOT NULL DEFAULT 0,
-    drops INTEGER NOT NULL DEFAULT 0,
-    binder_pl REAL NOT NULL DEFAULT 0,
-    travel_mm REAL NOT NULL DEFAULT 0,
-    print_s REAL NOT NULL DEFAULT 0,
-    nozzles BLOB,
-    updated REAL
-);
-"""
-
-_ensured: "weakref.WeakSet" = weakref.WeakSet()
-_ensure_lock = threading.Lock()
-
-
-def ensure(store) -> None:
-    """Create the ledger's tables (and the materials/maintenance ones) in ``store`` once."""
-    if store in _ensured:
-        return
-    with _ensure_lock:
-        if store in _ensured:
-            return
-        from . import materials
-        store._db.executescript(SCHEMA + materials.SCHEMA)
-        _ensured.add(store)
-
 
 # ---------------------------------------------------------------------------------------------- the feed
 class Feed:
@@ -156,7 +107,9 @@ class Feed:
                     with self._lock:
                         self._revs.setdefault(jid, {}).setdefault(int(c.n), c)
                     self.derived += 1
-            catch_up(store, jid, self)
+            d = catch_up(store, jid, self)
+            log.info("ledger: job %s: lines %d..%d fired before the restart counted (%s; %d revolution(s) "
+                     "re-derived)", jid, counted + 1, journal, "done" if d else "nothing new", len(missing))
         except Exception:
             log.exception("ledger: counting the lines of job %s fired before the restart failed; they stay "
                           "uncounted until the job's next start", jid)

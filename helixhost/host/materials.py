@@ -7,62 +7,16 @@ the revolutions spread times the recoating model (``recoating:``, :mod:`helixhos
 activator with the sand; the use is kept per job and lot (``material_use``: the lots of a build record).
 
 :func:`needs_check` compares a job's needs (its estimate) with what is on hand before it starts.
-
-The schema of the consumables tables (created at first use by :func:`.ledger.ensure`) lives here.
 """
 from __future__ import annotations
 
 import time
 
+from .consumables_db import ensure
+
 KINDS = {"binder": "ml", "sand": "kg", "activator": "ml"}
 LOW_DEFAULT = {"binder": 0.10, "sand": 0.10, "activator": 0.10}     # low when below this fraction of the load
 
-SCHEMA = """
-CREATE TABLE IF NOT EXISTS materials (
-    kind TEXT PRIMARY KEY,
-    lot TEXT,
-    unit TEXT NOT NULL,
-    loaded REAL NOT NULL DEFAULT 0,
-    used REAL NOT NULL DEFAULT 0,
-    low REAL,
-    updated REAL,
-    by TEXT
-);
-CREATE TABLE IF NOT EXISTS material_loads (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    time REAL NOT NULL,
-    kind TEXT NOT NULL,
-    lot TEXT,
-    action TEXT NOT NULL,
-    amount REAL NOT NULL,
-    on_hand REAL NOT NULL,
-    by TEXT,
-    note TEXT
-);
-CREATE TABLE IF NOT EXISTS material_use (
-    job_id INTEGER NOT NULL,
-    kind TEXT NOT NULL,
-    lot TEXT NOT NULL,
-    used REAL NOT NULL DEFAULT 0,
-    PRIMARY KEY (job_id, kind, lot)
-);
-CREATE TABLE IF NOT EXISTS maintenance_log (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    item TEXT NOT NULL,
-    time REAL NOT NULL,
-    by TEXT,
-    note TEXT,
-    baseline TEXT NOT NULL
-);
-CREATE TABLE IF NOT EXISTS nozzle_checks (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    time REAL NOT NULL,
-    machine TEXT NOT NULL,
-    nozzles_out TEXT NOT NULL,
-    heads TEXT NOT NULL,
-    by TEXT
-);
-"""
 
 
 class MaterialError(ValueError):
@@ -70,7 +24,6 @@ class MaterialError(ValueError):
 
 
 def _ensure(store):
-    from .ledger import ensure
     ensure(store)
 
 
@@ -180,7 +133,8 @@ def consume(c, job_id: int, machine, d: dict) -> None:
 def needs_of(estimate: dict, machine) -> dict:
     """A job's needs from its estimate (``planning.estimate`` as a dict): binder ml, sand kg, activator ml."""
     rec = (machine.service or {}).get("recoating")
-    revs = int(estimate.get("revolutions") or 0)
+    r = estimate.get("revolutions") or 0
+    revs = int(r[1]) - int(r[0]) if isinstance(r, (list, tuple)) else int(r)
     sand = revs * rec.sand_kg_per_rev(machine) if rec is not None else 0.0
     return {"binder": float(estimate.get("binder_ml") or 0.0), "sand": sand,
             "activator": sand * (rec.activator_ml_per_kg if rec is not None else 0.0)}

@@ -203,6 +203,8 @@ async def render(api, faults: FaultCounter | None = None) -> str:
         kinds = [("inkjet", k) for k in LINK_FAULTS] + [("drive", k) for k in DRIVE_FAULTS]
         x.family("helixhost_faults_total", "counter", "faults by source and kind since the daemon started",
                  [({"source": s, "kind": k}, faults.counts.get((s, k), 0)) for s, k in kinds])
+    from .routes.consumables import metrics_samples
+    await metrics_samples(api, x)                       # issue 23: materials, counters, heads, maintenance
     try:
         jobs = api.store.list_jobs()
         x.family("helixhost_jobs", "gauge", "jobs in the store by state",
