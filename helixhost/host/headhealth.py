@@ -57,7 +57,8 @@ def health(store, machine) -> list[dict]:
     """Per head: score, out, trend, warnings (a check not yet applied: scored from the profile's nozzles_out)."""
     hist = history(store, machine.name, TREND_CHECKS)
     limits = (machine.service or {}).get("head_health")
-    now = head_scores(machine, hist[-1]["nozzles_out"] if hist else machine.nozzles_out)
+    outs = hist[-1]["nozzles_out"] if hist else list(machine.nozzles_out)
+    now = head_scores(machine, outs)
     out = []
     for h in now:
         scores = [next(x["score"] for x in c["heads"] if x["head"] == h["head"]) for c in hist] or [h["score"]]
@@ -71,5 +72,7 @@ def health(store, machine) -> list[dict]:
             warn.append(f"head {h['head']}: {h['out']} nozzles out ({100 * h['out_fraction']:.1f} %) is past the "
                         f"density compensation's limit of {100 * limits.redistribute_limit:.1f} %: its neighbours "
                         f"cannot carry their drops; expect light streaks")
-        out.append(dict(h, trend=scores[-1] - scores[0], history=scores, checks=len(hist), warnings=warn))
+        hd = machine.heads[h["head"]]
+        out.append(dict(h, trend=scores[-1] - scores[0], history=scores, checks=len(hist), warnings=warn,
+                        out_nozzles=[j - hd.first for j in outs if hd.first <= j < hd.stop]))
     return out

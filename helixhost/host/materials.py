@@ -89,11 +89,14 @@ def _put(store, k, action, a, lot, low, by, note) -> dict:
         r = c.execute("SELECT * FROM materials WHERE kind=?", (k,)).fetchone()
         on_hand = (float(r["loaded"]) - float(r["used"])) if r is not None else 0.0
         new = on_hand + a if action == "load" else a
+        # a load is a fresh fill (the bar's 100 %); a correction keeps the fill it corrects
+        loaded = new if action == "load" or r is None else max(float(r["loaded"]), new)
         lot = lot if lot is not None else (r["lot"] if r is not None else None)
         low = low if low is not None else (r["low"] if r is not None else None)
-        c.execute("INSERT INTO materials (kind, lot, unit, loaded, used, low, updated, by) VALUES (?,?,?,?,0,?,?,?) "
-                  "ON CONFLICT(kind) DO UPDATE SET lot=excluded.lot, loaded=excluded.loaded, used=0, "
-                  "low=excluded.low, updated=excluded.updated, by=excluded.by", (k, lot, KINDS[k], new, low, now, by))
+        c.execute("INSERT INTO materials (kind, lot, unit, loaded, used, low, updated, by) VALUES (?,?,?,?,?,?,?,?) "
+                  "ON CONFLICT(kind) DO UPDATE SET lot=excluded.lot, loaded=excluded.loaded, used=excluded.used, "
+                  "low=excluded.low, updated=excluded.updated, by=excluded.by",
+                  (k, lot, KINDS[k], loaded, loaded - new, low, now, by))
         c.execute("INSERT INTO material_loads (time, kind, lot, action, amount, on_hand, by, note) VALUES "
                   "(?,?,?,?,?,?,?,?)", (now, k, lot, action, a, new, by, note))
     return get(store, k)

@@ -45,7 +45,6 @@ def snapshot(store, machine) -> dict:
         edges = [(i * hd.nozzles) // STRIP_BINS for i in range(STRIP_BINS + 1)]
         h["strip"] = [int(sum(seg[a:b])) for a, b in zip(edges, edges[1:])]
         h["drops"] = int(sum(seg))
-        h["out_nozzles"] = [j - hd.first for j in (machine.nozzles_out or ()) if hd.first <= j < hd.stop]
     plan = maintenance.plan(store, machine)
     warnings = [f"{m['kind']} is low: {m['on_hand']:.2f} {m['unit']} on hand (lot {m['lot']})" for m in mats if m["low"]]
     warnings += [p["message"] for p in plan if p["state"] == "overdue"]
