@@ -172,3 +172,38 @@ def test_kill9_mid_print_counts_nothing_twice(procs, tmp_path, request):
         assert api.call("GET", f"/api/jobs/{jid2}")["job"]["state"] == "queued"
     finally:
         store.close()
+
+
+async def test_abort_mid_revolution_counts_exactly_what_fired(procs, tmp_path):
+    """An abort stops mid-revolution (mid-chunk): binder exact at once, per nozzle exact once settled."""
+    mini = Machine.load("helix-mini")
+    rec = tmp_path / "rec"
+    sim = Sim(procs, rec, time_scale=2.0)
+    store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
+    pc = PrintController(sim.settings(tmp_path, codec="auto"), store, mini, record_dir=rec)
+    await pc.start()
+    try:
+        job = small_job(store, tmp_path, mini, height_mm=4.0)
+        await pc.start_job(job["id"])
+        L = mini.lines_per_rev
+        import asyncio
+        while (pc._read_last_fired() or -1) < pc.info.first_line + L + L // 3:
+            await asyncio.sleep(0.02)
+        await pc.abort()
+        await wait_state(pc, ("idle", "error"), 30)
+        assert store.get_job(job["id"])["state"] == "aborted"
+        wait_record_written(sim)
+        st = sim.control(op="status")["inkjet"]
+        last = st["last_fired"]
+        assert_fired_exactly(st, pc.info.first_line, last, job_id=job["id"])
+        fired = fired_by_driver(rec, mini, range(pc.info.first_line // L, last // L + 1))
+
+        def settled():
+            t = ledger.job_totals(store, job["id"])
+            return t if t and t["counted_to"] == last and t["nozzle_to"] == last else None
+        wait_until(settled, 60, lambda: f"not settled: {ledger.job_totals(store, job['id'])}, last fired {last}")
+        assert last % L != L - 1                     # it did stop mid-revolution
+        assert_ledger_matches(store, job["id"], fired)
+    finally:
+        await pc.close()
+        store.close()

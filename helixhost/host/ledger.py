@@ -115,6 +115,70 @@ class Feed:
                           "uncounted until the job's next start", jid)
 
 
+    def done(self, job_id) -> threading.Thread | None:
+        """The job's pipeline closed: once the job is final (completed, aborted, failed: it never fires again),
+        the lines after its last whole nozzle chunk get their exact per-nozzle counts (in the background)."""
+        jid = int(job_id)
+        if jid not in self._meta:
+            return None
+        t = threading.Thread(target=self._settle, args=(jid,), name=f"ledger-settle-{jid}", daemon=True)
+        self.threads = [x for x in self.threads if x.is_alive()] + [t]
+        t.start()
+        return t
+
+    def _settle(self, jid: int) -> None:
+        store = self._store()
+        if store is None:
+            return
+        try:
+            for t in [x for x in self.threads if x.name == f"ledger-catch-up-{jid}" and x.is_alive()]:
+                t.join(120)
+            from .store import FINAL_STATES
+            t_end = time.monotonic() + 10.0          # the final state may still be on the writer thread
+            while store.get_job(jid).get("state") not in FINAL_STATES and time.monotonic() < t_end:
+                time.sleep(0.2)
+            settle_nozzles(store, jid, self)
+        except Exception:
+            log.exception("ledger: the last nozzle counts of job %s were not settled", jid)
+
+
+def settle_nozzles(store, jid: int, feed: "Feed") -> bool:
+    """A final job's lines (nozzle_to, counted_to] counted per nozzle exactly (re-derived); True if done."""
+    from .store import FINAL_STATES
+    ensure(store)
+    m = feed.meta(jid)
+    job = store.get_job(jid)
+    row = store._db.execute("SELECT counted_to, nozzle_to FROM ledger_jobs WHERE job_id=?", (jid,)).fetchone()
+    if m is None or row is None or job.get("state") not in FINAL_STATES or row["nozzle_to"] >= row["counted_to"]:
+        return False
+    L = m["machine"].lines_per_rev
+    a, b = int(row["nozzle_to"]) + 1, int(row["counted_to"])
+    n = a // L
+    if b // L != n:                        # the chunks of earlier revolutions were not in hand: leave them
+        log.warning("ledger: job %s: nozzle counts end at line %d, lines to %d span revolutions; left", jid, a - 1, b)
+        return False
+    import concurrent.futures
+    import multiprocessing
+    from .ledger_tally import derive_init, derive_nozzles
+    pipe = m["pipe"]
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                initializer=derive_init,
+                                                initargs=(pipe.model, pipe.machine.to_dict(), pipe.units)) as ex:
+        add = ex.submit(derive_nozzles, n, a - n * L, b - n * L + 1, tuple(pipe.exclusions)).result()
+    with store._tx(journal=True) as c:
+        r = c.execute("SELECT nozzles FROM ledger_jobs WHERE job_id=? AND nozzle_to=? AND counted_to=?",
+                      (jid, a - 1, b)).fetchone()
+        if r is None:                       # counted meanwhile: nothing to settle
+            return False
+        c.execute("UPDATE ledger_jobs SET nozzles=?, nozzle_to=? WHERE job_id=?", (_blob_add(r["nozzles"], add), b, jid))
+        mr = c.execute("SELECT nozzles FROM ledger_machine WHERE machine=?", (m["machine"].name,)).fetchone()
+        if mr is not None:
+            c.execute("UPDATE ledger_machine SET nozzles=? WHERE machine=?",
+                      (_blob_add(mr["nozzles"], add), m["machine"].name))
+    log.info("ledger: job %s: lines %d..%d counted per nozzle (the print ended mid-chunk)", jid, a, b)
+    return True
+
+
 def _derive(pipe, revs: list, exclusions) -> list:
     """RevCounts of ``revs`` re-derived in one fresh spawned process (never on the loop or in the daemon)."""
     import concurrent.futures

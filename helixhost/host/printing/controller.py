@@ -635,6 +635,7 @@ class PrintController:
                 ready.set_exception(PrintError(str(s)))
         finally:
             self._seg = None
+            ledger.feed_for(self.store).done(self.job_id)    # an aborted print's last nozzle counts (issue 23)
             await self._close_pipe()
 
     async def _stop_machine(self, s: _Stop) -> None:
