@@ -60,6 +60,9 @@ def test_ledger_counts_each_line_once_whatever_the_journal_steps(tmp_path):
         for k0 in range(0, L, 2048):
             t.add(k0, lv[k0:k0 + 2048])
         feed.add(jid, type("R", (), {"counts": t.done()})())
+    all_fired = np.concatenate([levels[n] for n in (10, 11, 12)])
+    binder_ml = float(np.bincount(all_fired.ravel(), minlength=4) @ np.array(m.drop_volumes_pl)) * 1e-9
+    materials.load(store, "binder", binder_ml * 1.05, lot="B-1")        # ends at 5 %: below its 10 % low mark
     steps = [first + 5, first + 5, first + 3000, first + 2999, first + L + 17, first + 2 * L - 1, first + 3 * L - 1]
     for s in steps:
         ledger.journal_write(store, jid, s)
@@ -72,6 +75,14 @@ def test_ledger_counts_each_line_once_whatever_the_journal_steps(tmp_path):
     assert tot["binder_ml"] == pytest.approx(float(want @ np.array(m.drop_volumes_pl)) * 1e-9, rel=1e-12)
     assert ledger.by_nozzle(store, jid) == np.count_nonzero(fired, axis=0).tolist()
     assert ledger.by_part(store, jid) == {1: {"drops": int(want[1:].sum()), "binder_ml": tot["binder_ml"]}}
+    b = materials.get(store, "binder")
+    assert b["on_hand"] == pytest.approx(binder_ml * 0.05) and b["low"]
+    low = [e for e in store.events(jid) if e["kind"] == "material_low"]
+    assert len(low) == 1 and "binder is low" in low[0]["message"], low
+    use = {u["kind"]: u for u in materials.job_use(store, jid)}
+    assert use["activator"]["lot"] is None and use["sand"]["used"] > 0            # used, though not loaded
+    assert use["binder"] == {"kind": "binder", "lot": "B-1", "used": pytest.approx(binder_ml),
+                                                "unit": "ml"}
     # the same line journalled again (a restart's recovery) counts nothing
     ledger.journal_write(store, jid, first + 3 * L - 1)
     assert ledger.job_totals(store, jid) == tot

@@ -149,4 +149,7 @@ def run_apply(args) -> int:
     ap.write(pl)
     print(f"written {pl.profile}; old values in {ap.history_path(pl.profile)}. Jobs already printing keep the "
           f"profile they started with; the daemon reads it when it starts (restart it to use the new values)")
+    if kind == "nozzle-check":                   # each head's health history (issue 23)
+        from ..host.headhealth import record_from_cli
+        print(record_from_cli(machine, pl.changes[0].new))
     return 0

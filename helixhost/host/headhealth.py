@@ -76,3 +76,23 @@ def health(store, machine) -> list[dict]:
         out.append(dict(h, trend=scores[-1] - scores[0], history=scores, checks=len(hist), warnings=warn,
                         out_nozzles=[j - hd.first for j in outs if hd.first <= j < hd.stop]))
     return out
+
+
+def record_from_cli(machine, nozzles_out, config=None) -> str:
+    """``helixhost calibrate apply nozzle-check --write``: keep the reading in the daemon's store (the settings'
+    data dir); a line saying what was kept, or why not."""
+    import getpass
+    from .settings import Settings
+    from .store import JobStore
+    try:
+        db = Settings.load(config).data_dir / "helixhost.db"
+    except Exception as e:
+        return f"head health history not kept: no daemon settings ({e})"
+    if not db.exists():
+        return f"head health history not kept: no daemon database at {db}"
+    store = JobStore(db)
+    try:
+        rec = record_check(store, machine, nozzles_out, by=f"cli:{getpass.getuser()}")
+    finally:
+        store.close()
+    return "head health: " + ", ".join(f"head {h['head']} {h['score']}/10 ({h['out']} out)" for h in rec["heads"])

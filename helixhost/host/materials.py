@@ -125,9 +125,15 @@ def consume(c, job_id: int, machine, d: dict) -> None:
     for k, x in use.items():
         if x <= 0:
             continue
-        r = c.execute("SELECT lot FROM materials WHERE kind=?", (k,)).fetchone()
+        r = c.execute("SELECT * FROM materials WHERE kind=?", (k,)).fetchone()
         if r is not None:
             c.execute("UPDATE materials SET used=used+? WHERE kind=?", (x, k))
+            before, after = _row(r), float(r["loaded"]) - float(r["used"]) - x
+            if not before["low"] and after <= before["low_at"]:       # crossed its low level: a history event
+                c.execute("INSERT INTO events (job_id, time, kind, message) VALUES (?,?,?,?)",
+                          (int(job_id), time.time(), "material_low",
+                           f"{k} is low: {after:.2f} {r['unit']} on hand (lot {r['lot'] or '-'}, low at "
+                           f"{before['low_at']:.2f}): load more before the next job"))
         c.execute("INSERT INTO material_use (job_id, kind, lot, used) VALUES (?,?,?,?) ON CONFLICT(job_id, kind, "
                   "lot) DO UPDATE SET used=used+excluded.used", (int(job_id), k, (r["lot"] if r else None) or "", x))
 
