@@ -80,7 +80,10 @@ class Feed:
         jid = int(job_id)
         self._meta[jid] = {"machine": pipe.machine, "first_line": int(pipe.info.first_line), "pipe": pipe,
                            "exclusions": tuple(pipe.exclusions)}
-        t = threading.Thread(target=self._catch_up, args=(jid,), name=f"ledger-catch-up-{jid}", daemon=True)
+        return self._spawn(self._catch_up, jid, "catch-up")
+
+    def _spawn(self, fn, jid: int, what: str) -> threading.Thread:
+        t = threading.Thread(target=fn, args=(jid,), name=f"ledger-{what}-{jid}", daemon=True)
         self.threads = [x for x in self.threads if x.is_alive()] + [t]
         t.start()
         return t
@@ -121,10 +124,7 @@ class Feed:
         jid = int(job_id)
         if jid not in self._meta:
             return None
-        t = threading.Thread(target=self._settle, args=(jid,), name=f"ledger-settle-{jid}", daemon=True)
-        self.threads = [x for x in self.threads if x.is_alive()] + [t]
-        t.start()
-        return t
+        return self._spawn(self._settle, jid, "settle")
 
     def _settle(self, jid: int) -> None:
         store = self._store()
@@ -157,13 +157,9 @@ def settle_nozzles(store, jid: int, feed: "Feed") -> bool:
     if b // L != n:                        # the chunks of earlier revolutions were not in hand: leave them
         log.warning("ledger: job %s: nozzle counts end at line %d, lines to %d span revolutions; left", jid, a - 1, b)
         return False
-    import concurrent.futures
-    import multiprocessing
-    from .ledger_tally import derive_init, derive_nozzles
+    from .ledger_tally import derive_nozzles
     pipe = m["pipe"]
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                                initializer=derive_init,
-                                                initargs=(pipe.model, pipe.machine.to_dict(), pipe.units)) as ex:
+    with _derive_pool(pipe) as ex:
         add = ex.submit(derive_nozzles, n, a - n * L, b - n * L + 1, tuple(pipe.exclusions)).result()
     with store._tx(journal=True) as c:
         r = c.execute("SELECT nozzles FROM ledger_jobs WHERE job_id=? AND nozzle_to=? AND counted_to=?",
@@ -179,14 +175,20 @@ def settle_nozzles(store, jid: int, feed: "Feed") -> bool:
     return True
 
 
-def _derive(pipe, revs: list, exclusions) -> list:
-    """RevCounts of ``revs`` re-derived in one fresh spawned process (never on the loop or in the daemon)."""
+def _derive_pool(pipe):
+    """One fresh spawned process that slices the job as its pipeline does (never the loop or the daemon)."""
     import concurrent.futures
     import multiprocessing
-    from .ledger_tally import derive_init, derive_rev
-    ctx = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=ctx, initializer=derive_init,
-                                                initargs=(pipe.model, pipe.machine.to_dict(), pipe.units)) as ex:
+    from .ledger_tally import derive_init
+    return concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                  initializer=derive_init,
+                                                  initargs=(pipe.model, pipe.machine.to_dict(), pipe.units))
+
+
+def _derive(pipe, revs: list, exclusions) -> list:
+    """RevCounts of ``revs`` re-derived (a crash left them fired, journalled and uncounted)."""
+    from .ledger_tally import derive_rev
+    with _derive_pool(pipe) as ex:
         return [f.result() for f in [ex.submit(derive_rev, n, tuple(exclusions)) for n in revs]]
 
 

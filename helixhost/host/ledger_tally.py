@@ -167,7 +167,7 @@ def derive_init(model, machine_dict: dict, units) -> None:
     _D["planner"] = FiringPlanner(m)
 
 
-def derive_rev(n: int, exclusions=()) -> RevCounts:
+def _derive_slicer(exclusions):
     s = _D["slicer"]
     if exclusions:
         from .exclusion import ExcludingSlicer, RunFilter
@@ -175,19 +175,18 @@ def derive_rev(n: int, exclusions=()) -> RevCounts:
         if f is None:
             f = _D["run_filter"] = RunFilter(_D["machine"], _D.get("part_meshes") or [_D["mesh"]])
         s = ExcludingSlicer(s, f, exclusions)
+    return s
+
+
+def derive_rev(n: int, exclusions=()) -> RevCounts:
+    s = _derive_slicer(exclusions)
     runs = _D["planner"].check_runs(s.runs(n), n)
     return tally_runs(_D, s, n, runs)
 
 
 def derive_nozzles(n: int, k0: int, k1: int, exclusions=()) -> "np.ndarray":
     """Exact drops per nozzle on lines k0..k1-1 of revolution ``n`` (a print ended mid-chunk)."""
-    s = _D["slicer"]
-    if exclusions:
-        from .exclusion import ExcludingSlicer, RunFilter
-        f = _D.get("run_filter")
-        if f is None:
-            f = _D["run_filter"] = RunFilter(_D["machine"], _D.get("part_meshes") or [_D["mesh"]])
-        s = ExcludingSlicer(s, f, exclusions)
+    s = _derive_slicer(exclusions)
     planner = _D["planner"]
     runs = planner.check_runs(s.runs(n), n)
     return np.count_nonzero(planner.levels_from_runs(runs, n, k0, k1, checked=True), axis=0).astype(np.int64)
