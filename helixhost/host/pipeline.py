@@ -42,6 +42,7 @@ import logging
 import numpy as np
 
 from ..geometry.machine import Machine
+from .ledger_tally import tally_runs, worker_tally   # what each revolution fires (issue 23)
 
 #: preview size (nozzle rows, line columns) of the live picture; max-pooled levels
 PREVIEW_ROWS = 128
@@ -291,7 +292,6 @@ def _coverage_preview(runs, L: int, N: int, rows: np.ndarray, cols_n: int, top: 
 def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float, s=None, exclusions=()) -> RevolutionData:
     """Codec 2: the revolution's coverage runs as codec-2 blocks; no levels unless recording."""
     from ..wire import encode_run_blocks
-    from .ledger_tally import tally_runs
     s = _slicer() if s is None else s
     m: Machine = _W["machine"]
     L, N, bpp = m.lines_per_rev, m.num_nozzles, m.bits_per_pixel
@@ -317,9 +317,7 @@ def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float, s=None, excl
         nz = np.count_nonzero(full[k_from:], axis=1)
         drops, lines_with = int(nz.sum()), int(np.count_nonzero(nz))
         _write_record(n, full, bpp, exclusions)
-        counts = tally_runs(_W, s, n, runs, full)
-        del full
-    counts = counts if _W["record_dir"] is not None else tally_runs(_W, s, n, runs)
+    counts = tally_runs(_W, s, n, runs, full if _W["record_dir"] is not None else None)
     delay = _W["delay_s"]
     if delay > 0:
         time.sleep(delay)
@@ -355,7 +353,6 @@ def _worker_produce(n: int, from_line: int | None, exclusions=()) -> RevolutionD
     blocks: list = []
     drops = 0
     lines_with = 0
-    from .ledger_tally import worker_tally
     tally = worker_tally(_W, s, n)
     for k0, lv in planner.revolution(s, n, chunk_lines=_W["chunk_lines"]):
         lv = np.asarray(lv, dtype=np.uint8)
