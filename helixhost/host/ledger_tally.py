@@ -46,6 +46,60 @@ class RevCounts:
         return out
 
 
+_LO = np.uint64(0x0101010101010101)
+
+
+def _words(lv: np.ndarray):
+    """The first N - N % 8 columns as uint64 words (8 nozzles each, byte i = nozzle 8w + i), and the rest."""
+    n8 = lv.shape[1] - lv.shape[1] % 8
+    return np.ascontiguousarray(lv[:, :n8]).view(np.uint64), lv[:, n8:]
+
+
+def line_level_counts(lv: np.ndarray, levels: int) -> np.ndarray:
+    """uint32 (lines, levels): drops of each level on each line (column 0: samples without a drop)."""
+    out = np.zeros((lv.shape[0], levels), dtype=np.uint32)
+    if levels > 4:                                           # 4 bits per pixel: plainly
+        for v in range(1, levels):
+            out[:, v] = np.count_nonzero(lv == v, axis=1)
+        return out
+    w, rest = _words(lv)                                     # 1 or 2 bits: 8 samples per word (SWAR)
+    b0 = w & _LO                                             # bytes 0/1: bit 0 of the level (levels 1, 3)
+    b1 = np.right_shift(w, np.uint64(1)) & _LO               # bit 1 (levels 2, 3)
+    c0, c1 = _byte_sums(b0), _byte_sums(b1)
+    c3 = _byte_sums(np.bitwise_and(b0, b1, out=b0)) if levels > 2 else np.zeros_like(c0)
+    out[:, 1] = c0 - c3
+    if levels > 2:
+        out[:, 2], out[:, 3] = c1 - c3, c3
+    if rest.shape[1]:
+        for v in range(1, levels):
+            out[:, v] += np.count_nonzero(rest == v, axis=1).astype(np.uint32)
+    return out
+
+
+def _byte_sums(m: np.ndarray) -> np.ndarray:
+    """Per row, the sum of all bytes of ``m`` (uint64 words whose bytes are 0/1): words summed 255 at a time
+    (no byte lane overflows), then their bytes."""
+    if m.shape[1] == 0:
+        return np.zeros(m.shape[0], dtype=np.int64)
+    g = np.add.reduceat(m, np.arange(0, m.shape[1], 255), axis=1, dtype=np.uint64)
+    return np.ascontiguousarray(g).view(np.uint8).reshape(m.shape[0], -1).sum(axis=1, dtype=np.int64)
+
+
+def nozzle_counts(lv: np.ndarray) -> np.ndarray:
+    """uint32 (N,): drops per nozzle over the lines of ``lv`` (levels of at most 2 bits summed 8 at a time)."""
+    if lv.size and int(lv.max()) > 3:
+        return np.count_nonzero(lv, axis=0).astype(np.uint32)
+    w, rest = _words(lv)
+    nz = (w | (w >> np.uint64(1))) & _LO
+    out = np.zeros(lv.shape[1], dtype=np.uint32)
+    n8 = w.shape[1] * 8
+    for r in range(0, nz.shape[0], 255):                     # a byte lane holds up to 255 rows
+        out[:n8] += nz[r:r + 255].sum(axis=0, dtype=np.uint64).view(np.uint8)
+    if rest.shape[1]:
+        out[n8:] = np.count_nonzero(rest, axis=0)
+    return out
+
+
 class Tally:
     """Accumulates a revolution's drop levels chunk by chunk (in the order the planner yields them).
 
@@ -65,19 +119,22 @@ class Tally:
 
     def add(self, k0: int, lv: np.ndarray) -> None:
         lv = np.asarray(lv)
-        cnt = lv.shape[0]
-        if cnt == 0:
+        rows = np.flatnonzero(lv.any(axis=1)) if lv.shape[0] else ()
+        if len(rows) == 0:                 # nothing fires here (most chunks of a sparse build)
             return
-        for v in range(1, self.levels):
-            self.line_levels[k0:k0 + cnt, v] = np.count_nonzero(lv == v, axis=1)
-        nz = lv != 0
+        r0, r1 = int(rows[0]), int(rows[-1]) + 1
+        cols = np.flatnonzero(lv[r0:r1].any(axis=0))     # the box that fires: counted 8 nozzles a word
+        j0, j1 = int(cols[0]) & ~7, int(cols[-1]) + 1
+        box = lv[r0:r1, j0:j1]
+        k0 += r0
+        self.line_levels[k0:k0 + box.shape[0]] = line_level_counts(box, self.levels)
         c0 = int(np.searchsorted(self.edges, k0, side="right")) - 1
-        while c0 < CHUNKS and self.edges[c0] < k0 + cnt:
-            a, b = max(k0, int(self.edges[c0])), min(k0 + cnt, int(self.edges[c0 + 1]))
-            self.nozzles[c0] += nz[a - k0:b - k0].sum(axis=0, dtype=np.uint32)
+        while c0 < CHUNKS and self.edges[c0] < k0 + box.shape[0]:
+            a, b = max(k0, int(self.edges[c0])), min(k0 + box.shape[0], int(self.edges[c0 + 1]))
+            self.nozzles[c0, j0:j1] += nozzle_counts(box[a - k0:b - k0])
             c0 += 1
         if self.runs is not None:
-            self._add_parts(k0, lv)
+            self._add_parts(k0 - r0, lv)
 
     def _add_parts(self, k0: int, lv: np.ndarray) -> None:
         offsets, start, stop = self.runs
