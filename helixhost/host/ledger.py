@@ -297,7 +297,7 @@ def journal_write(store, job_id, abs_line: int) -> None:
     """``store.journal_write`` plus, in the same transaction, the counts of the lines fired since the last one."""
     feed = _FEEDS.get(store)
     jid = int(job_id)
-    if feed is None or not feed.knows(jid):
+    if feed is None or not feed.knows(jid) or not hasattr(store, "_tx"):     # (a stand-in store: no ledger)
         store.journal_write(jid, abs_line)
         return
     ensure(store)
