@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry.machine import Machine
+from .ledger_tally import tally_runs, worker_tally   # what each revolution fires (issue 23)
 
 #: preview size (nozzle rows, line columns) of the live picture; max-pooled levels
 PREVIEW_ROWS = 128
@@ -85,6 +86,7 @@ class RevolutionData:
     covered: int = 0
     cpu_s: float = 0.0
     wall_s: float = 0.0
+    counts: object = None      # ledger_tally.RevCounts: the whole revolution's drops (issue 23, host.ledger)
 
     @property
     def lines(self) -> int:
@@ -351,12 +353,12 @@ def _produce_tile(n: int, k_from: int, t_wall: float, t_cpu: float, s=None, excl
         nz = np.count_nonzero(full[k_from:], axis=1)
         drops, lines_with = int(nz.sum()), int(np.count_nonzero(nz))
         _write_record(n, full, bpp, exclusions)
-        del full
+    counts = tally_runs(_W, s, n, runs, full if _W["record_dir"] is not None else None)
     delay = _W["delay_s"]
     if delay > 0:
         time.sleep(delay)
     return RevolutionData(n=n, first_line=base + k_from, end_line=base + L, blocks=blocks, preview=preview,
-                          drops=drops, lines_with_drops=lines_with, covered=covered, codec=2,
+                          drops=drops, lines_with_drops=lines_with, covered=covered, codec=2, counts=counts,
                           encoded_bytes=sum(_block_size(b) for b in blocks),
                           cpu_s=time.process_time() - t_cpu, wall_s=time.perf_counter() - t_wall)
 
@@ -387,8 +389,10 @@ def _worker_produce(n: int, from_line: int | None, exclusions=()) -> RevolutionD
     blocks: list = []
     drops = 0
     lines_with = 0
+    tally = worker_tally(_W, s, n)
     for k0, lv in planner.revolution(s, n, chunk_lines=_W["chunk_lines"]):
         lv = np.asarray(lv, dtype=np.uint8)
+        tally.add(k0, lv)
         cnt = lv.shape[0]
         if full is not None:
             full[k0:k0 + cnt] = lv
@@ -416,7 +420,7 @@ def _worker_produce(n: int, from_line: int | None, exclusions=()) -> RevolutionD
     if delay > 0:
         time.sleep(delay)
     return RevolutionData(n=n, first_line=base + k_from, end_line=base + L, blocks=blocks, preview=preview,
-                          drops=drops, lines_with_drops=lines_with,
+                          drops=drops, lines_with_drops=lines_with, counts=tally.done(),
                           encoded_bytes=sum(_block_size(b) for b in blocks),
                           cpu_s=time.process_time() - t_cpu, wall_s=time.perf_counter() - t_wall)
 

@@ -42,7 +42,7 @@ import time
 
 from ...geometry.machine import Machine
 from ..pipeline import PipelineError, RevolutionPipeline, WorkerPool
-from .. import exclusion
+from .. import exclusion, ledger
 from .keeper import ConnectionKeeper
 from . import drivestop
 from .base import (ACTIVE_JOB_STATES, LoopLag, PrintConfig, PrintError, StopPrint as _Stop,  # noqa: F401 (re-exported)
@@ -352,6 +352,7 @@ class PrintController(ControllerEvents, SegmentRunner, Stopping, Recovering):
                 self.info = await self._pipe.start()
                 # parts excluded earlier (before a pause, a crash or a restart): they stay out
                 self._pipe.exclusions = exclusion.exclusions_of(self.store.get_job(job["id"]))
+                ledger.feed_for(self.store).job(self.job_id, self._pipe)   # fired counts from here (issue 23)
                 if len(self.info.revolutions) == 0:
                     raise PrintError(f"job {self.job_id}: the model holds no material inside the printable "
                                      f"annulus ({self.machine.r_min_mm:.1f}..{self.machine.r_max_mm:.1f} mm)")
@@ -447,6 +448,7 @@ class PrintController(ControllerEvents, SegmentRunner, Stopping, Recovering):
                 ready.set_exception(PrintError(str(s)))
         finally:
             self._seg = None
+            ledger.feed_for(self.store).done(self.job_id)    # an aborted print's last nozzle counts (issue 23)
             await self._close_pipe()
 
     # ------------------------------------------------------------------ status & report

@@ -29,6 +29,7 @@ import numpy as np
 from ...motion.errors import DriveError
 from ...wire.link import DriverLostError, LinkClosedError, LinkError, LinkTimeout
 from ..pipeline import PipelineBroken
+from .. import ledger
 from . import bounded, drivestop
 from .base import StopPrint as _Stop, block_range, wire_job_id
 from .governor import production_rate
@@ -225,6 +226,7 @@ class SegmentRunner:
                 return
             self.pictures.keep(rev.n, rev.preview)
             seg.rev = rev
+            ledger.feed_for(self.store).add(self.job_id, rev)        # its drops, for the journal's ledger (issue 23)
             firsts = np.array([block_range(b)[0] for b in rev.blocks], dtype=np.int64)
             cum = np.cumsum([getattr(b, "nbytes", 0) + 16 for b in rev.blocks], dtype=np.int64)
             seg.firsts, seg.cum = firsts, cum
