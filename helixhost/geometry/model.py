@@ -503,6 +503,7 @@ class Part:
     rotate_deg: tuple = (0.0, 0.0, 0.0)     # about the part's own centre, x then y then z, before translation
     copies: int = 1
     copy_pitch_deg: float | None = None     # None: 360 / copies
+    mark: object = None                     # geometry.marks.MarkSpec: the serial cut into each copy (issue 22)
 
     @property
     def pitch_deg(self) -> float:
@@ -563,7 +564,9 @@ class Job:
                                   minlen=3, maxlen=3)
             copies = ps.getint("copies", 1, minval=1, maxval=1000)
             pitch = ps.getfloat("copy_pitch_deg", None, minval=-360.0, maxval=360.0)
-            parts.append(Part(fp, units, tuple(tr) if tr is not None else None, tuple(rot), copies, pitch))
+            from .marks import parse_mark     # issue 22: the serial cut into the part
+            mark = parse_mark(ps.getsection("mark")) if "mark" in ps.data else None
+            parts.append(Part(fp, units, tuple(tr) if tr is not None else None, tuple(rot), copies, pitch, mark))
         sec.check_unused()
         return cls(name=name, parts=parts, machine=machine, source=source)
 
@@ -583,6 +586,7 @@ class PlacedPart:
     z_min_mm: float
     z_max_mm: float
     faces: int
+    mark: object = None     # the job part's mark (geometry.marks.MarkSpec) or None
 
 
 @dataclass
@@ -786,6 +790,7 @@ def _prepare_job(job: Job, machine) -> PreparedModel:
                 mc.apply_transform(trimesh.transformations.rotation_matrix(ang, [0, 0, 1]))
             label = part.file.name + (f" copy {c + 1}" if part.copies > 1 else "")
             placed.append(_placed(idx, label, str(part.file), c + 1, mc))
+            placed[-1].mark = part.mark
             meshes.append(mc)
     check_fit(placed, machine)
     _bleed_warnings(placed, meshes, machine, total)
