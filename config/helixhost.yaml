@@ -61,3 +61,5 @@ print:
   #                        # 1 = drop levels (works with every driver, up to ~67 % of a 3 Mbaud link);
   #                        # 2 = coverage runs on the driver's drop tile (protocol 1.1, < 1.1 % of the
   #                        # link; the tile is uploaded once per machine profile, ~21 s on helix-ref)
+  serial_pattern: "{machine}-{yyyymmdd}-{job}-{part:03d}"   # each part's serial (the build record, marks);
+  #                        # fields: machine, yyyymmdd, yymmdd (the job's queue date, UTC), job, part, build

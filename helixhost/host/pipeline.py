@@ -119,7 +119,7 @@ _W: dict = {}
 
 
 def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_s: float,
-                 units: str | None = None, codec: int = 1) -> None:
+                 units: str | None = None, codec: int = 1, mark_texts: dict | None = None) -> None:
     """Runs once in each worker process: build the slicer and the firing planner for the job."""
     _watch_parent()
     from ..geometry.slicer import HelixSlicer
@@ -144,6 +144,9 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
             model = apply_scale(model.copy(), machine)
         _W["mesh"] = model
         _W["slicer"] = HelixSlicer(model, machine)
+        if isinstance(_W["model"], str):     # issue 22: the parts' serial marks cut into their samples
+            from ..geometry.marks import marking
+            _W["slicer"] = marking(_W["slicer"], pm, machine, mark_texts)
         from ..datapath import FiringPlanner
         _W["planner"] = FiringPlanner(machine)          # warm before the clock starts
         rd = _W["record_dir"]
@@ -445,6 +448,7 @@ class RevolutionPipeline:
         self.worker_cpu_s = 0.0
         self.worker_wall_s = 0.0
         self.exclusions: list = []      # [(part, from_line)] applied to every revolution submitted
+        self.mark_texts: dict | None = None   # {part: serial} the parts' marks carry (geometry.marks)
         self.pool_restarts = 0          # worker pools restarted after a worker died (BrokenProcessPool)
         self._broken_in_row = 0         # breaks since the last revolution that came back
 
@@ -456,7 +460,7 @@ class RevolutionPipeline:
         return concurrent.futures.ProcessPoolExecutor(
             max_workers=self.workers, mp_context=self._ctx, initializer=_worker_init,
             initargs=(self.model, self.machine.to_dict(), self.record_dir, self.chunk_lines,
-                      self.worker_delay_s, self.units, self.codec))
+                      self.worker_delay_s, self.units, self.codec, self.mark_texts))
 
     def _restart_pool(self, n: int, err) -> None:
         """The pool broke preparing revolution ``n``: start a fresh one and submit again every revolution

@@ -108,6 +108,7 @@ class PrintSettings:
     auto_resume_after_s: float = 5.0    # a job paused by a link loss resumes once the link was healthy this long (0: off)
     auto_resume_max: int = 3            # at most this many automatic resumes per job (0: off)
     codec: str | int = "auto"           # "auto", 1 (drop levels) or 2 (coverage runs on the driver's tile)
+    serial_pattern: str = "{machine}-{yyyymmdd}-{job}-{part:03d}"   # part serials (helixhost.host.serials)
 
 
 @dataclass(frozen=True)
@@ -223,7 +224,7 @@ class Settings:
             auto_resume=pr.getbool("auto_resume", True),
             auto_resume_after_s=pr.getfloat("auto_resume_after_s", 5.0, minval=0.0, maxval=3600.0),
             auto_resume_max=pr.getint("auto_resume_max", 3, minval=0, maxval=100),
-            codec=_codec(pr, "codec", "auto"))
+            codec=_codec(pr, "codec", "auto"), serial_pattern=_serial_pattern(pr))
 
         top.check_unused()
         return cls(server=server, machine=machine, inkjet=inkjet, drive=drive, print=prt, source=source)
@@ -285,6 +286,14 @@ def _origin(x, where):
 
 #: print.codec values: auto = codec 2 when the driver's hello reports it, else codec 1
 CODEC_CHOICES = ("auto", 1, 2)
+
+
+def _serial_pattern(sec: Section) -> str:
+    from .serials import DEFAULT_PATTERN, check_pattern      # issue 22: part serials
+    try:
+        return check_pattern(sec.getstr("serial_pattern", DEFAULT_PATTERN), "serial_pattern")
+    except ValueError as e:
+        raise sec.error(None, str(e)) from None
 
 
 def _codec(sec: Section, key: str, default) -> str | int:

@@ -40,6 +40,7 @@ import urllib.parse
 from pathlib import Path
 from typing import Any, Iterable
 
+from .serials import MIGRATION_SQL as _PART_SERIALS_SQL, PartSerialRecords
 from .store_access import KeyAuditRecords
 
 STATES = ("queued", "printing", "paused", "completed", "aborted", "failed", "interrupted")
@@ -61,7 +62,7 @@ JOB_FIELDS = frozenset({"progress", "last_line", "started", "finished", "message
 MODEL_EXTENSIONS = (".stl", ".obj", ".ply", ".3mf", ".off", ".glb", ".gltf", ".yaml", ".yml")
 MAX_NAME = 120
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 _MIGRATIONS = {
     1: """
     CREATE TABLE files (
@@ -129,6 +130,7 @@ _MIGRATIONS = {
     );
     CREATE INDEX audit_time ON audit(time);
     """,
+    4: _PART_SERIALS_SQL,       # issue 22: build and part UUIDs and serials (helixhost.host.serials)
 }
 
 
@@ -188,7 +190,7 @@ def _now() -> float:
     return time.time()
 
 
-class JobStore(KeyAuditRecords):
+class JobStore(KeyAuditRecords, PartSerialRecords):
     """SQLite job store. ``path``: database file; ``files_dir``: folder for uploaded files."""
 
     def __init__(self, path: str | os.PathLike, files_dir: str | os.PathLike | None = None):

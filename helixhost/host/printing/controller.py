@@ -45,7 +45,7 @@ import numpy as np
 from ...geometry.machine import Machine
 from ..pipeline import PipelineBroken, PipelineError, RevolutionPipeline
 from . import recovery
-from .. import exclusion
+from .. import exclusion, serials
 from .keeper import ConnectionKeeper
 from ...motion.errors import DriveError
 from ...wire.link import DriverLostError, LinkClosedError, LinkError, LinkTimeout
@@ -91,6 +91,7 @@ class PrintController:
     def __init__(self, settings, store, machine, *, record_dir=None, worker_delay_s: float = 0.0,
                  mp_context: str = "spawn"):
         self.cfg = read_settings(settings)
+        self._serial_pattern = getattr(getattr(settings, "print", None), "serial_pattern", None)  # issue 22
         if record_dir is not None:
             self.cfg.record_dir = os.fspath(record_dir)
         self.store = store
@@ -536,6 +537,7 @@ class PrintController:
                                                 lookahead_revs=self.cfg.lookahead_revs,
                                                 record_dir=self.cfg.record_dir, codec=self.codec,
                                                 worker_delay_s=self.worker_delay_s, mp_context=self.mp_context)
+                self._pipe.mark_texts = await serials.mark_texts(self.store, job, self._serial_pattern, self.machine)
                 self.info = await self._pipe.start()
                 # parts excluded earlier (before a pause, a crash or a restart): they stay out
                 self._pipe.exclusions = exclusion.exclusions_of(self.store.get_job(job["id"]))

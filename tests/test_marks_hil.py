@@ -1,0 +1,49 @@
+"""Marks printed on the simulator (issue 22): a 10-part job, each part's serial cut into its top face as a
+Data Matrix; every mark read back from the simulated driver's own record (printed/rev_NNNNN.png) by the
+geometry contract and decoded with libdmtx (the encoder is zxing-cpp's writer)."""
+from __future__ import annotations
+
+import pytest
+import trimesh
+import yaml
+
+from driver_record import assert_fired_exactly, wait_record_written
+from test_printer_hil import Rig, mini, wait_state  # noqa: F401  (fixture)
+
+pytest.importorskip("pylibdmtx.pylibdmtx", reason="libdmtx (apt libdmtx0b) + pylibdmtx read the marks back")
+pytestmark = pytest.mark.timeout(400)
+
+
+def marked_job(store, tmp, parts=10, face="top"):
+    trimesh.creation.box(extents=[16, 16, 2.4]).export(tmp / "tag.stl")
+    store.add_file("tag.stl", (tmp / "tag.stl").read_bytes())
+    job = {"name": "tags", "parts": [{"file": "tag.stl", "translate_mm": [56, 0, 0], "copies": parts,
+                                      "mark": {"code": "datamatrix", "face": face, "module_mm": 0.6,
+                                               "depth_mm": 0.8}}]}
+    (tmp / "tags.yaml").write_text(yaml.safe_dump(job))
+    name = store.add_file("tags.yaml", (tmp / "tags.yaml").read_bytes())
+    return store.create_job(name), str(store.file_path(name))
+
+
+async def test_ten_marked_parts_decode_from_the_driver_record(procs, tmp_path, mini):
+    from helixhost.host.record.verify import printed_source, verify_marks
+    async with Rig(procs, tmp_path, mini, time_scale=5.0, codec="auto") as r:
+        job, path = marked_job(r.store, tmp_path)
+        await r.pc.start_job(job["id"])
+        await wait_state(r.pc, ("idle", "error"), 300)
+        assert r.pc.state == "idle", r.pc.message
+        assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])
+        wait_record_written(r.sim)
+        serials = r.store.serials_get(job["id"])
+        assert [p["part"] for p in serials["parts"]] == list(range(1, 11))
+        assert len({p["serial"] for p in serials["parts"]}) == 10
+        assert len({p["uuid"] for p in serials["parts"]}) == 10
+        L, N = mini.lines_per_rev, mini.num_nozzles
+        # the driver's own record
+        rows = verify_marks(r.store.get_job(job["id"]), serials, mini, path,
+                            printed_source(tmp_path / "rec" / "printed", L, N))
+        assert [x["decoded"] for x in rows] == [p["serial"] for p in serials["parts"]], rows
+        # the host's side: the sliced pictures up to the last line the driver confirmed fired
+        rows = verify_marks(r.store.get_job(job["id"]), serials, mini, path,
+                            printed_source(tmp_path / "rec" / "sliced", L, N, r.store.get_job(job["id"])["last_line"]))
+        assert all(x["ok"] for x in rows), rows
