@@ -47,3 +47,42 @@ async def test_ten_marked_parts_decode_from_the_driver_record(procs, tmp_path, m
         rows = verify_marks(r.store.get_job(job["id"]), serials, mini, path,
                             printed_source(tmp_path / "rec" / "sliced", L, N, r.store.get_job(job["id"])["last_line"]))
         assert all(x["ok"] for x in rows), rows
+        # the build record: binder per part adds up to the simulator's own drop count; written twice,
+        # byte-identical; the PDF read as a person would (pdftotext holds every serial)
+        from helixhost.host import record
+        out1 = record.write(r.store, job["id"], mini, tmp_path / "rec1", cache_dir=tmp_path / "cache")
+        out2 = record.write(r.store, job["id"], mini, tmp_path / "rec2", cache_dir=tmp_path / "cache")
+        assert out1["reproducible"] is True
+        for name in ("record.json", "record.pdf"):
+            assert (tmp_path / "rec1" / name).read_bytes() == (tmp_path / "rec2" / name).read_bytes(), name
+        rec = out1["record"]
+        sim_drops = sim_drop_count(tmp_path / "rec" / "printed")
+        assert sum(p["drops_fired"] for p in rec["parts"]) == sim_drops > 0
+        assert [p["serial"] for p in rec["parts"]] == [p["serial"] for p in serials["parts"]]
+        assert rec["driver"]["firmware"] and rec["driver"]["protocol"]
+        assert {e["kind"] for e in rec["events"]} >= {"start", "end"}
+        audit = [a for a in r.store.audit_list(10) if a["method"] == "RECORD"]
+        assert out1["sha256"]["record.pdf"] in audit[0]["detail"]
+        check_pdf(tmp_path / "rec1" / "record.pdf", [p["serial"] for p in serials["parts"]])
+
+
+def sim_drop_count(printed) -> int:
+    import numpy as np
+    from PIL import Image
+    return sum(int(np.count_nonzero(np.asarray(Image.open(p)) < 255)) for p in sorted(printed.glob("rev_*.png")))
+
+
+def check_pdf(pdf, serials):
+    """pdftotext holds every serial; pdftoppm renders every page (the pages kept beside the PDF)."""
+    import shutil
+    import subprocess
+    if not shutil.which("pdftotext") or not shutil.which("pdftoppm"):
+        pytest.skip("poppler-utils (pdftotext, pdftoppm) not installed")
+    text = subprocess.run(["pdftotext", "-layout", str(pdf), "-"], capture_output=True, text=True,
+                          check=True).stdout
+    missing = [s for s in serials if s not in text]
+    assert not missing, f"serials not in the PDF's text: {missing}"
+    assert "Timeline" in text and "Per-part fidelity" in text
+    subprocess.run(["pdftoppm", "-r", "60", "-png", str(pdf), str(pdf.with_suffix(""))], check=True)
+    pages = sorted(pdf.parent.glob("record-*.png"))
+    assert len(pages) >= 3, pages

@@ -235,3 +235,20 @@ async def mark_texts(store, job: dict, pattern: str | None, machine) -> dict | N
         from .pipeline import PipelineError
         raise PipelineError(f"job {job.get('id')}: {e}") from e
     return texts_of(got)
+
+
+DRIVER_EVENT = "driver"
+
+
+def driver_event(writer, job_id, info: dict | None) -> None:
+    """At each start/resume of a job's print: the driver's HELLO reply (firmware, protocol) as a ``driver``
+    event of the job (the build record names the driver that fired it).  ``writer``: the controller's
+    store writer (``.event(job_id, kind, message)``)."""
+    if job_id is None or not info:
+        return
+    d = {"firmware": info.get("firmware"), "protocol": f"{info.get('version_major')}.{info.get('version_minor')}",
+         "codecs": info.get("codecs"), "url": info.get("url")}
+    try:
+        writer.event(job_id, DRIVER_EVENT, json.dumps(d, sort_keys=True, default=str))
+    except Exception:                # the record then says the driver is unknown; the print goes on
+        pass

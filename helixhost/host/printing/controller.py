@@ -539,6 +539,7 @@ class PrintController:
                                                 worker_delay_s=self.worker_delay_s, mp_context=self.mp_context)
                 self._pipe.mark_texts = await serials.mark_texts(self.store, job, self._serial_pattern, self.machine)
                 self.info = await self._pipe.start()
+                serials.driver_event(self.storeguard, self.job_id, getattr(self.link, "info", None))  # issue 22
                 # parts excluded earlier (before a pause, a crash or a restart): they stay out
                 self._pipe.exclusions = exclusion.exclusions_of(self.store.get_job(job["id"]))
                 ledger.feed_for(self.store).job(self.job_id, self._pipe)   # fired counts from here (issue 23)
