@@ -346,7 +346,7 @@ class MarkingSlicer:
 
 def marking(slicer, prepared, machine, texts: dict | None):
     """The worker's hook: ``slicer`` wrapped to cut the marks of ``prepared``'s parts (a PreparedModel),
-    or ``slicer`` itself when no part asks for a mark."""
+    or ``slicer`` itself when no part asks for a mark (or ``prepared`` is None: a built-in model)."""
     parts = list(getattr(prepared, "parts", None) or [])
     if not any(getattr(p, "mark", None) is not None for p in parts):
         return slicer

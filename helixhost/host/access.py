@@ -88,6 +88,9 @@ ROUTE_ROLES: dict[tuple[str, str], str] = {
     ("POST", "/api/jobs/{id}/abort"): "operator",
     ("POST", "/api/jobs/{id}/exclude"): "operator",
     ("GET", "/api/jobs/{id}/partmap.png"): "viewer",         # which part is at each pixel of the live disk
+    ("GET", "/api/jobs/{id}/record"): "viewer",              # the build record (issue 22; routes/record.py)
+    ("GET", "/api/jobs/{id}/record.pdf"): "viewer",
+    ("GET", "/api/jobs/{id}/parts"): "viewer",               # serials and UUIDs of the job's parts
     ("GET", "/api/jobs/pack/{task}"): "viewer",               # a background packing's progress / result
     ("DELETE", "/api/jobs/pack/{task}"): "operator",          # cancel it
     ("GET", "/api/history"): "viewer",

@@ -882,6 +882,8 @@ class Api:
         _calibration_routes(r, self)
         from .partmap_api import add_routes as _partmap_routes               # issue 13: click a part on the disk
         _partmap_routes(r, self)
+        from .routes.record import add_routes as _record_routes              # issue 22: the build record
+        _record_routes(r, self)
         from .pack_tasks import add_routes as _pack_task_routes              # issue 13: packing progress, cancel
         _pack_task_routes(r, self)
         r.add_get("/websocket", self.websocket)

@@ -237,6 +237,8 @@ from .calibration_api import openapi_paths as _calibration_paths   # noqa: E402 
 SPEC["paths"].update(_calibration_paths(_op, _json, _err, _png))
 from .partmap_api import openapi_paths as _partmap_paths   # noqa: E402  (issue 13)
 SPEC["paths"].update(_partmap_paths(_op, _err, _png, JOB_ID))
+from .routes.record import openapi_paths as _record_paths   # noqa: E402  (issue 22)
+SPEC["paths"].update(_record_paths(_op, _json, _err, JOB_ID))
 from .pack_tasks import openapi_paths as _pack_task_paths   # noqa: E402  (issue 13)
 SPEC["paths"].update(_pack_task_paths(_op, _json, _err))
 

@@ -42,6 +42,7 @@ import logging
 import numpy as np
 
 from ..geometry.machine import Machine
+from ..geometry.marks import marking
 
 #: preview size (nozzle rows, line columns) of the live picture; max-pooled levels
 PREVIEW_ROWS = 128
@@ -137,17 +138,14 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
         if isinstance(model, str):
             from ..geometry.model import prepare
             pm = prepare(model, machine, **({"units": units} if units else {}))
-            model = pm.mesh
+            model, _W["prepared"] = pm.mesh, pm
             _W["part_meshes"] = list(pm.part_meshes or [model])
             _W["parts"] = [(int(p.index), str(p.label)) for p in pm.parts]
         elif machine.compensation.scales:           # a built-in model: shrink-scaled like a file (issue 14)
             from ..geometry.shrink import apply_scale
             model = apply_scale(model.copy(), machine)
         _W["mesh"] = model
-        _W["slicer"] = HelixSlicer(model, machine)
-        if isinstance(_W["model"], str):     # issue 22: the parts' serial marks cut into their samples
-            from ..geometry.marks import marking
-            _W["slicer"] = marking(_W["slicer"], pm, machine, mark_texts)
+        _W["slicer"] = marking(HelixSlicer(model, machine), _W.get("prepared"), machine, mark_texts)  # issue 22
         from ..datapath import FiringPlanner
         _W["planner"] = FiringPlanner(machine)          # warm before the clock starts
         rd = _W["record_dir"]
@@ -455,7 +453,6 @@ class RevolutionPipeline:
         self.worker_cpu_s = 0.0
         self.worker_wall_s = 0.0
         self.exclusions: list = []      # [(part, from_line)] applied to every revolution submitted
-        self.mark_texts: dict | None = None   # {part: serial} the parts' marks carry (geometry.marks)
         self.pool_restarts = 0          # worker pools restarted after a worker died (BrokenProcessPool)
         self._broken_in_row = 0         # breaks since the last revolution that came back
 
@@ -467,7 +464,7 @@ class RevolutionPipeline:
         return concurrent.futures.ProcessPoolExecutor(
             max_workers=self.workers, mp_context=self._ctx, initializer=_worker_init,
             initargs=(self.model, self.machine.to_dict(), self.record_dir, self.chunk_lines,
-                      self.worker_delay_s, self.units, self.codec, self.mark_texts))
+                      self.worker_delay_s, self.units, self.codec, getattr(self, "mark_texts", None)))
 
     def _restart_pool(self, n: int, err) -> None:
         """The pool broke preparing revolution ``n``: start a fresh one and submit again every revolution
