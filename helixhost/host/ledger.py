@@ -169,7 +169,8 @@ def _derive(pipe, revs: list, exclusions) -> list:
     from .ledger_tally import derive_init, derive_rev
     ctx = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(1, mp_context=ctx, initializer=derive_init,
-                                                initargs=(pipe.model, pipe.machine.to_dict(), pipe.units)) as ex:
+                                                initargs=(pipe.model, pipe.machine.to_dict(), pipe.units,
+                                                          getattr(pipe, "mark_texts", None))) as ex:
         return [f.result() for f in [ex.submit(derive_rev, n, tuple(exclusions)) for n in revs]]
 
 

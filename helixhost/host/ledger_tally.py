@@ -147,13 +147,14 @@ def tally_runs(W: dict, s, n: int, runs, full=None) -> RevCounts:
 _D: dict = {}
 
 
-def derive_init(model, machine_dict: dict, units) -> None:
+def derive_init(model, machine_dict: dict, units, mark_texts=None) -> None:
     from ..datapath import FiringPlanner
     from ..geometry.machine import Machine
     from ..geometry.slicer import HelixSlicer
     m = Machine.from_dict(machine_dict, source=machine_dict.get("name", "<machine>"))
     _D.clear()
     _D["machine"] = m
+    pm = None
     if isinstance(model, str):
         from ..geometry.model import prepare
         pm = prepare(model, m, **({"units": units} if units else {}))
@@ -163,7 +164,8 @@ def derive_init(model, machine_dict: dict, units) -> None:
         from ..geometry.shrink import apply_scale
         model = apply_scale(model.copy(), m)
     _D["mesh"] = model
-    _D["slicer"] = HelixSlicer(model, m)
+    from ..geometry.marks import marking      # issue 22: the marks cut, as the pipeline's workers cut them
+    _D["slicer"] = marking(HelixSlicer(model, m), pm, m, mark_texts)
     _D["planner"] = FiringPlanner(m)
 
 

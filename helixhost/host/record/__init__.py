@@ -58,11 +58,17 @@ def build(store, job_id: int, machine, pattern: str | None = None, cache_dir=Non
     rec = gather(store, job_id, machine, model_path(store, job), est, host_version=__version__)
     if est and est.get("why"):
         rec["binder"]["estimate_why"] = est["why"]
-    rec["reproducible"] = rec["build"]["final"]
-    if not rec["reproducible"]:
+    last, counted = rec["lines"]["last_fired"], rec["binder"].get("counted_to_line")
+    behind = last is not None and counted is not None and counted < last
+    rec["reproducible"] = rec["build"]["final"] and not behind
+    if not rec["build"]["final"]:
         rec["reproducible_why"] = (f"the job is {rec['build']['state']}: its events, lines and binder still "
                                    f"change; the record of a completed, aborted or failed job is byte-identical "
                                    f"each time it is written")
+    elif behind:
+        rec["reproducible_why"] = (f"the fired ledger has counted the drops up to line {counted} of the {last} the "
+                                   f"driver fired (after a restart it counts the lines fired before it in the "
+                                   f"background): the binder figures are still growing; ask again in a moment")
     return rec
 
 

@@ -263,6 +263,7 @@ def gather(store, job_id: int, machine, model_path, estimate: dict | None = None
         "parts": parts,
         "binder": {"fired_ml": None if totals is None else round(float(totals["binder_ml"]), 9),
                    "drops_fired": None if totals is None else int(totals["drops"]),
+                   "counted_to_line": None if totals is None else int(totals["counted_to"]),
                    "estimate_ml": None if estimate is None else estimate.get("binder_ml"),
                    "source": "the fired ledger: drops the driver confirmed fired x the profile's drop volumes",
                    **({"why": binder_why} if binder_why else {})},
