@@ -31,13 +31,9 @@ def register(sub) -> None:
 
 
 def _job_id(raw: str) -> int:
-    try:
-        jid = int(raw)
-        if jid < 1:
-            raise ValueError
-        return jid
-    except ValueError:
-        raise SystemExit(f"helixhost record: {raw!r} is not a job number (helixhost job list shows them)") from None
+    if not raw.isdigit() or int(raw) < 1:
+        raise SystemExit(f"helixhost record: {raw!r} is not a job number (helixhost job list shows them)")
+    return int(raw)
 
 
 def run(args) -> int:
