@@ -164,3 +164,46 @@ def test_cli_writes_the_record_of_a_queued_job(tmp_path, mini, capsys):
     assert main(["record", "verify-marks", str(jid), "--config", str(cfg)]) == 1
     assert "no marked parts" in capsys.readouterr().err
     assert main(["record", "99", "--config", str(cfg)]) == 1
+
+
+async def test_api_refuses_a_mark_at_queue_time_and_serves_parts_and_record(tmp_path):
+    """POST /api/jobs of a job whose mark the face cannot hold: 422 mark_refused naming the part and no job
+    queued; a good job: its serials at GET /parts, its record at GET /record and /record.pdf (viewer key)."""
+    from test_api import _harness, upload
+    hh, ring = await _harness(tmp_path)
+    try:
+        trimesh.creation.box(extents=[16, 16, 2.4]).export(tmp_path / "tag.stl")
+        async with hh.session() as s:
+            assert (await upload(s, "tag.stl", (tmp_path / "tag.stl").read_bytes()))[0] == 201
+            for name, module in (("big.yaml", 1.2), ("ok.yaml", 0.6)):
+                data = yaml.safe_dump({"name": name, "parts": [{"file": "tag.stl", "translate_mm": [56, 0, 0],
+                                       "copies": 2, "mark": {"code": "datamatrix", "face": "top",
+                                                             "module_mm": module, "depth_mm": 0.8}}]})
+                assert (await upload(s, name, data.encode()))[0] == 201
+            async with s.post("/api/jobs", json={"file": "big.yaml"}) as r:
+                body = await r.json()
+                assert r.status == 422 and body["error"]["code"] == "mark_refused", body
+                assert "part 1" in body["error"]["message"] and "cannot hold" in body["error"]["message"]
+            async with s.get("/api/jobs") as r:
+                assert (await r.json())["jobs"] == []
+            async with s.post("/api/jobs", json={"file": "ok.yaml"}) as r:
+                jid = (await r.json())["job"]["id"]
+            async with s.get(f"/api/jobs/{jid}/parts") as r:
+                parts = (await r.json())["parts"]
+            assert [p["part"] for p in parts] == [1, 2] and parts[0]["mark"]["module_mm"] == 0.6
+            async with s.get(f"/api/jobs/{jid}/record") as r:
+                ans = await r.json()
+                assert r.status == 200, ans
+            assert [p["serial"] for p in ans["record"]["parts"]] == [p["serial"] for p in parts]
+            assert ans["reproducible"] is False
+            async with s.get(f"/api/jobs/{jid}/record.pdf") as r:
+                assert r.status == 200 and r.content_type == "application/pdf"
+                assert (await r.read()).startswith(b"%PDF")
+            async with s.get("/api/jobs/999/record") as r:
+                assert r.status == 404
+    finally:
+        await hh.api.engine.close()
+        await hh.server.close()
+        hh.store.close()
+        import logging
+        logging.getLogger("helixhost").removeHandler(ring)

@@ -39,7 +39,7 @@ from .openapi import spec as openapi_spec
 from .http.errors import HTTP_CODES as _HTTP_CODES, ApiError, EngineUnavailable, error_response
 from .http.hub import Hub
 from .http.jsonutil import jsonable as _jsonable
-from . import store_calls
+from . import serials, store_calls
 from .store import (ACTIVE_STATES, Conflict, IllegalTransition, InvalidName, JobStore, NotFound, StoreError,
                     sanitize_filename)
 
@@ -474,6 +474,7 @@ class Api:
         await asyncio.to_thread(self._validate_model, path, file, units)
         job = await self._call(self.store.create_job, file, name, options,
                                machine=getattr(self.machine, "name", None) or self.settings.machine.profile)
+        await serials.queued(self, job)      # issue 22: part serials given, marks checked (422 and no job)
         log.info("job %s queued: %s (%s)", job["id"], job["name"], file)
         self.publish_job("created", job)
         return web.json_response({"job": job, "message": f"job {job['id']} queued"}, status=201)

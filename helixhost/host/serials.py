@@ -252,3 +252,20 @@ def driver_event(writer, job_id, info: dict | None) -> None:
         writer.event(job_id, DRIVER_EVENT, json.dumps(d, sort_keys=True, default=str))
     except Exception:                # the record then says the driver is unknown; the print goes on
         pass
+
+
+async def queued(ctx, job: dict) -> None:
+    """At ``POST /api/jobs`` (``ctx``: the API): the new job's serials given and its marks planned, off the
+    loop; a mark that cannot be cut removes the job again and answers 422 ``mark_refused`` with the reason."""
+    import asyncio
+    import logging
+    from ..geometry.marks import MarkError
+    from .http.errors import ApiError
+    pattern = getattr(ctx.settings.print, "serial_pattern", None) or DEFAULT_PATTERN
+    try:
+        await asyncio.to_thread(ensure, ctx.store, job, pattern, ctx.machine_profile())
+    except MarkError as e:
+        await ctx.call(ctx.store.delete_job, job["id"])
+        raise ApiError(422, "mark_refused", f"{job['file']}: {e}") from None
+    except Exception as e:           # given at the print's start instead (serials.mark_texts)
+        logging.getLogger("helixhost.serials").warning("job %s: serials not given at queue time: %s", job["id"], e)
