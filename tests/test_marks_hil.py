@@ -86,3 +86,35 @@ def check_pdf(pdf, serials):
     subprocess.run(["pdftoppm", "-r", "60", "-png", str(pdf), str(pdf.with_suffix(""))], check=True)
     pages = sorted(pdf.parent.glob("record-*.png"))
     assert len(pages) >= 3, pages
+
+
+async def test_excluded_marked_part_is_recorded_from_its_line(procs, tmp_path, mini):
+    """A part excluded mid-print: the record names it excluded from the line the job recorded, its binder
+    stops there (the ledger, which adds up to the simulator's drops), its serial is unchanged; the other marked
+    parts still decode from the driver's record, the excluded one's mark was never printed."""
+    from helixhost.host import record
+    from helixhost.host.record.verify import printed_source, verify_marks
+    from test_printer_hil import wait_line
+    async with Rig(procs, tmp_path, mini, time_scale=5.0, codec="auto") as r:
+        job, path = marked_job(r.store, tmp_path, parts=3)
+        await r.pc.start_job(job["id"])
+        serials_before = r.store.serials_get(job["id"])
+        await wait_line(r.pc, r.pc.info.first_line + mini.lines_per_rev, 60)
+        ex = await r.pc.exclude(job["id"], 2)
+        await wait_state(r.pc, ("idle", "error"), 300)
+        assert r.pc.state == "idle", r.pc.message
+        wait_record_written(r.sim)
+        assert r.store.serials_get(job["id"]) == serials_before
+        rec = record.build(r.store, job["id"], mini)
+        p2 = rec["parts"][1]
+        assert p2["status"] == "excluded" and p2["excluded_from_line"] == ex["from_line"]
+        assert p2["serial"] == serials_before["parts"][1]["serial"]
+        assert p2["printed_fraction_of_lines"] < 1.0 == rec["parts"][0]["printed_fraction_of_lines"]
+        assert p2["binder_fired_vs_estimate"] < rec["parts"][0]["binder_fired_vs_estimate"] - 0.05
+        assert sum(p["drops_fired"] for p in rec["parts"]) == sim_drop_count(tmp_path / "rec" / "printed")
+        exc = [e for e in rec["events"] if e["kind"] == "exclude"]
+        assert exc and exc[0]["line"] == ex["from_line"] and exc[0]["part"] == 2
+        rows = verify_marks(r.store.get_job(job["id"]), r.store.serials_get(job["id"]), mini, path,
+                            printed_source(tmp_path / "rec" / "printed", mini.lines_per_rev, mini.num_nozzles))
+        assert [x["ok"] for x in rows] == [True, False, True], rows
+        assert rows[1]["excluded_from_line"] == ex["from_line"]
