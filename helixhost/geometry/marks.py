@@ -125,10 +125,13 @@ class MarkPlan:
                     out.append(self.origin + a * self.right + b * self.up - dd * self.nrm)
         return np.array(out)
 
-    def classify(self, P: np.ndarray):
-        """Face coordinates of points P (..., 3) -> (u, v, d, dark bool, in_symbol bool)."""
-        Q = P - self.origin
-        u, v, d = Q @ self.right, Q @ self.up, -(Q @ self.nrm)
+    def classify(self, P):
+        """Face coordinates of points P (..., 3), or a tuple (x, y, z) of arrays -> (u, v, d, dark, in_symbol)."""
+        x, y, z = (P[..., 0], P[..., 1], P[..., 2]) if isinstance(P, np.ndarray) else P
+        qx, qy, qz = x - self.origin[0], y - self.origin[1], z - self.origin[2]
+        u = qx * self.right[0] + qy * self.right[1] + qz * self.right[2]
+        v = qx * self.up[0] + qy * self.up[1] + qz * self.up[2]
+        d = -(qx * self.nrm[0] + qy * self.nrm[1] + qz * self.nrm[2])
         H, W = self.modules.shape
         m = self.spec.module_mm
         c = np.floor(u / m + W / 2).astype(np.int64)
@@ -268,20 +271,25 @@ def _candidates(plan: MarkPlan, machine, n: int, margin: float = 0.0, depth=None
     if len(J) == 0 or k1 <= k0:
         return None
     K = np.mod(np.arange(k0, min(k1, k0 + L)), L)
-    a = machine.phi0_rad + 2 * math.pi * K[:, None] / L + ph[J][None, :]
+    th = machine.phi0_rad + 2 * math.pi * K / L                  # the contract's angle, by angle addition
+    ck, sk, cj, sj = np.cos(th)[:, None], np.sin(th)[:, None], np.cos(ph[J])[None, :], np.sin(ph[J])[None, :]
     r = rad[J][None, :]
+    x = r * (ck * cj - sk * sj)
+    y = r * (sk * cj + ck * sj)
     z = machine.z0_mm + (n + K[:, None] / L) * machine.layer_mm + machine.nozzle_dz_mm[J][None, :]
-    pos = np.stack(np.broadcast_arrays(r * np.cos(a), r * np.sin(a), z), axis=-1)
-    return K, J, pos
+    return K, J, (x, y, np.broadcast_to(z, x.shape))
 
 
 def _dense(runs, lines: np.ndarray, N: int) -> np.ndarray:
-    offsets, start, stop = runs
+    """Dense bool (len(lines), N) coverage of the sorted ``lines`` (runs are disjoint and never adjacent, so
+    no two of a line share a start or a stop)."""
+    offsets, start, stop = (np.asarray(x, dtype=np.int64) for x in runs)
+    line = np.repeat(np.arange(len(offsets) - 1, dtype=np.int64), np.diff(offsets))
+    sel = np.isin(line, lines)
+    row = np.searchsorted(lines, line[sel])
     out = np.zeros((len(lines), N + 1), dtype=np.int8)
-    for row, k in enumerate(lines):
-        a, b = int(offsets[k]), int(offsets[k + 1])
-        np.add.at(out[row], start[a:b], 1)
-        np.add.at(out[row], stop[a:b], -1)
+    out[row, start[sel]] = 1
+    out[row, stop[sel]] = -1
     return np.cumsum(out, axis=1)[:, :N] > 0
 
 
@@ -305,6 +313,7 @@ def cut_runs(runs, n: int, machine, plans) -> tuple:
     """The CSR runs of revolution ``n`` with every mark of ``plans`` cut out (a pure function; the same
     object when no mark reaches this revolution)."""
     L, N = machine.lines_per_rev, machine.num_nozzles
+    cuts = []
     for plan in plans:
         c = _candidates(plan, machine, n)
         if c is None:
@@ -312,16 +321,19 @@ def cut_runs(runs, n: int, machine, plans) -> tuple:
         K, J, pos = c
         _, _, d, dark, _ = plan.classify(pos)
         cut = dark & (d >= 0) & (d < plan.spec.depth_mm)
-        if not cut.any():
-            continue
         rows = np.flatnonzero(cut.any(axis=1))
-        lines = K[rows]
-        dense = _dense(runs, lines, N)
-        sub = dense[:, J]
-        sub[cut[rows]] = False
-        dense[:, J] = sub
-        runs = _replace(runs, lines, dense, L)
-    return runs
+        if len(rows):
+            cuts.append((K[rows], J, cut[rows]))
+    if not cuts:
+        return runs
+    lines = np.unique(np.concatenate([k for k, _, _ in cuts]))
+    dense = _dense(runs, lines, N)
+    for k, J, cut in cuts:
+        ri = np.searchsorted(lines, k)
+        sub = dense[np.ix_(ri, J)]
+        sub[cut] = False
+        dense[np.ix_(ri, J)] = sub
+    return _replace(runs, lines, dense, L)
 
 
 class MarkingSlicer:
