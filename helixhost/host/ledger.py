@@ -19,8 +19,8 @@ Per line and level (binder = drops x ``drop_volumes_pl`` of the level), per part
 nozzle: exact per chunk of ``L / CHUNKS`` lines (``nozzle_to`` is the last line whose chunk is counted);
 a print stopped for good mid-chunk leaves that chunk's nozzle counts out (at most ``L/32`` lines).
 
-Tables (created at first use, ``CREATE TABLE IF NOT EXISTS``): ``ledger_jobs``, ``ledger_parts``,
-``ledger_machine`` (lifetime per machine: lines, revolutions, drops, binder, nozzles).
+Tables (:mod:`.consumables_db`): ``ledger_jobs``, ``ledger_parts``, ``ledger_machine`` (lifetime per machine:
+lines, revolutions, drops, binder, travel, nozzles).
 """
 from __future__ import annotations
 
@@ -32,58 +32,9 @@ import weakref
 
 import numpy as np
 
+from .consumables_db import ensure
+
 log = logging.getLogger("helixhost.ledger")
-
-SCHEMA = """
-CREATE TABLE IF NOT EXISTS ledger_jobs (
-    job_id INTEGER PRIMARY KEY,
-    machine TEXT,
-    first_line INTEGER NOT NULL,
-    counted_to INTEGER NOT NULL,
-    nozzle_to INTEGER NOT NULL,
-    lines INTEGER NOT NULL DEFAULT 0,
-    revolutions INTEGER NOT NULL DEFAULT 0,
-    drops INTEGER NOT NULL DEFAULT 0,
-    binder_pl REAL NOT NULL DEFAULT 0,
-    levels TEXT NOT NULL DEFAULT '[]',
-    nozzles BLOB,
-    updated REAL
-);
-CREATE TABLE IF NOT EXISTS ledger_parts (
-    job_id INTEGER NOT NULL,
-    part INTEGER NOT NULL,
-    drops INTEGER NOT NULL DEFAULT 0,
-    binder_pl REAL NOT NULL DEFAULT 0,
-    PRIMARY KEY (job_id, part)
-);
-CREATE TABLE IF NOT EXISTS ledger_machine (
-    machine TEXT PRIMARY KEY,
-    lines INTEGER NOT NULL DEFAULT 0,
-    revolutions INTEGER NOT NULL DEFAULT 0,
-    drops INTEGER NOT NULL DEFAULT 0,
-    binder_pl REAL NOT NULL DEFAULT 0,
-    travel_mm REAL NOT NULL DEFAULT 0,
-    print_s REAL NOT NULL DEFAULT 0,
-    nozzles BLOB,
-    updated REAL
-);
-"""
-
-_ensured: "weakref.WeakSet" = weakref.WeakSet()
-_ensure_lock = threading.Lock()
-
-
-def ensure(store) -> None:
-    """Create the ledger's tables (and the materials/maintenance ones) in ``store`` once."""
-    if store in _ensured:
-        return
-    with _ensure_lock:
-        if store in _ensured:
-            return
-        from . import materials
-        store._db.executescript(SCHEMA + materials.SCHEMA)
-        _ensured.add(store)
-
 
 # ---------------------------------------------------------------------------------------------- the feed
 class Feed:
@@ -129,7 +80,10 @@ class Feed:
         jid = int(job_id)
         self._meta[jid] = {"machine": pipe.machine, "first_line": int(pipe.info.first_line), "pipe": pipe,
                            "exclusions": tuple(pipe.exclusions)}
-        t = threading.Thread(target=self._catch_up, args=(jid,), name=f"ledger-catch-up-{jid}", daemon=True)
+        return self._spawn(self._catch_up, jid, "catch-up")
+
+    def _spawn(self, fn, jid: int, what: str) -> threading.Thread:
+        t = threading.Thread(target=fn, args=(jid,), name=f"ledger-{what}-{jid}", daemon=True)
         self.threads = [x for x in self.threads if x.is_alive()] + [t]
         t.start()
         return t
@@ -156,21 +110,86 @@ class Feed:
                     with self._lock:
                         self._revs.setdefault(jid, {}).setdefault(int(c.n), c)
                     self.derived += 1
-            catch_up(store, jid, self)
+            d = catch_up(store, jid, self)
+            log.info("ledger: job %s: lines %d..%d fired before the restart counted (%s; %d revolution(s) "
+                     "re-derived)", jid, counted + 1, journal, "done" if d else "nothing new", len(missing))
         except Exception:
             log.exception("ledger: counting the lines of job %s fired before the restart failed; they stay "
                           "uncounted until the job's next start", jid)
 
 
-def _derive(pipe, revs: list, exclusions) -> list:
-    """RevCounts of ``revs`` re-derived in one fresh spawned process (never on the loop or in the daemon)."""
+    def done(self, job_id) -> threading.Thread | None:
+        """The job's pipeline closed: once the job is final (completed, aborted, failed: it never fires again),
+        the lines after its last whole nozzle chunk get their exact per-nozzle counts (in the background)."""
+        jid = int(job_id)
+        if jid not in self._meta:
+            return None
+        return self._spawn(self._settle, jid, "settle")
+
+    def _settle(self, jid: int) -> None:
+        store = self._store()
+        if store is None:
+            return
+        try:
+            for t in [x for x in self.threads if x.name == f"ledger-catch-up-{jid}" and x.is_alive()]:
+                t.join(120)
+            from .store import FINAL_STATES
+            t_end = time.monotonic() + 10.0          # the final state may still be on the writer thread
+            while store.get_job(jid).get("state") not in FINAL_STATES and time.monotonic() < t_end:
+                time.sleep(0.2)
+            settle_nozzles(store, jid, self)
+        except Exception:
+            log.exception("ledger: the last nozzle counts of job %s were not settled", jid)
+
+
+def settle_nozzles(store, jid: int, feed: "Feed") -> bool:
+    """A final job's lines (nozzle_to, counted_to] counted per nozzle exactly (re-derived); True if done."""
+    from .store import FINAL_STATES
+    ensure(store)
+    m = feed.meta(jid)
+    job = store.get_job(jid)
+    row = store._db.execute("SELECT counted_to, nozzle_to FROM ledger_jobs WHERE job_id=?", (jid,)).fetchone()
+    if m is None or row is None or job.get("state") not in FINAL_STATES or row["nozzle_to"] >= row["counted_to"]:
+        return False
+    L = m["machine"].lines_per_rev
+    a, b = int(row["nozzle_to"]) + 1, int(row["counted_to"])
+    n = a // L
+    if b // L != n:                        # the chunks of earlier revolutions were not in hand: leave them
+        log.warning("ledger: job %s: nozzle counts end at line %d, lines to %d span revolutions; left", jid, a - 1, b)
+        return False
+    from .ledger_tally import derive_nozzles
+    pipe = m["pipe"]
+    with _derive_pool(pipe) as ex:
+        add = ex.submit(derive_nozzles, n, a - n * L, b - n * L + 1, tuple(pipe.exclusions)).result()
+    with store._tx(journal=True) as c:
+        r = c.execute("SELECT nozzles FROM ledger_jobs WHERE job_id=? AND nozzle_to=? AND counted_to=?",
+                      (jid, a - 1, b)).fetchone()
+        if r is None:                       # counted meanwhile: nothing to settle
+            return False
+        c.execute("UPDATE ledger_jobs SET nozzles=?, nozzle_to=? WHERE job_id=?", (_blob_add(r["nozzles"], add), b, jid))
+        mr = c.execute("SELECT nozzles FROM ledger_machine WHERE machine=?", (m["machine"].name,)).fetchone()
+        if mr is not None:
+            c.execute("UPDATE ledger_machine SET nozzles=? WHERE machine=?",
+                      (_blob_add(mr["nozzles"], add), m["machine"].name))
+    log.info("ledger: job %s: lines %d..%d counted per nozzle (the print ended mid-chunk)", jid, a, b)
+    return True
+
+
+def _derive_pool(pipe):
+    """One fresh spawned process that slices the job as its pipeline does (never the loop or the daemon)."""
     import concurrent.futures
     import multiprocessing
-    from .ledger_tally import derive_init, derive_rev
-    ctx = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=ctx, initializer=derive_init,
-                                                initargs=(pipe.model, pipe.machine.to_dict(), pipe.units,
-                                                          getattr(pipe, "mark_texts", None))) as ex:
+    from .ledger_tally import derive_init
+    return concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                                  initializer=derive_init,
+                                                  initargs=(pipe.model, pipe.machine.to_dict(), pipe.units,
+                                                            getattr(pipe, "mark_texts", None)))
+
+
+def _derive(pipe, revs: list, exclusions) -> list:
+    """RevCounts of ``revs`` re-derived (a crash left them fired, journalled and uncounted)."""
+    from .ledger_tally import derive_rev
+    with _derive_pool(pipe) as ex:
         return [f.result() for f in [ex.submit(derive_rev, n, tuple(exclusions)) for n in revs]]
 
 
@@ -279,7 +298,7 @@ def journal_write(store, job_id, abs_line: int) -> None:
     """``store.journal_write`` plus, in the same transaction, the counts of the lines fired since the last one."""
     feed = _FEEDS.get(store)
     jid = int(job_id)
-    if feed is None or not feed.knows(jid):
+    if feed is None or not feed.knows(jid) or not hasattr(store, "_tx"):     # (a stand-in store: no ledger)
         store.journal_write(jid, abs_line)
         return
     ensure(store)

@@ -7,62 +7,16 @@ the revolutions spread times the recoating model (``recoating:``, :mod:`helixhos
 activator with the sand; the use is kept per job and lot (``material_use``: the lots of a build record).
 
 :func:`needs_check` compares a job's needs (its estimate) with what is on hand before it starts.
-
-The schema of the consumables tables (created at first use by :func:`.ledger.ensure`) lives here.
 """
 from __future__ import annotations
 
 import time
 
+from .consumables_db import ensure
+
 KINDS = {"binder": "ml", "sand": "kg", "activator": "ml"}
 LOW_DEFAULT = {"binder": 0.10, "sand": 0.10, "activator": 0.10}     # low when below this fraction of the load
 
-SCHEMA = """
-CREATE TABLE IF NOT EXISTS materials (
-    kind TEXT PRIMARY KEY,
-    lot TEXT,
-    unit TEXT NOT NULL,
-    loaded REAL NOT NULL DEFAULT 0,
-    used REAL NOT NULL DEFAULT 0,
-    low REAL,
-    updated REAL,
-    by TEXT
-);
-CREATE TABLE IF NOT EXISTS material_loads (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    time REAL NOT NULL,
-    kind TEXT NOT NULL,
-    lot TEXT,
-    action TEXT NOT NULL,
-    amount REAL NOT NULL,
-    on_hand REAL NOT NULL,
-    by TEXT,
-    note TEXT
-);
-CREATE TABLE IF NOT EXISTS material_use (
-    job_id INTEGER NOT NULL,
-    kind TEXT NOT NULL,
-    lot TEXT NOT NULL,
-    used REAL NOT NULL DEFAULT 0,
-    PRIMARY KEY (job_id, kind, lot)
-);
-CREATE TABLE IF NOT EXISTS maintenance_log (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    item TEXT NOT NULL,
-    time REAL NOT NULL,
-    by TEXT,
-    note TEXT,
-    baseline TEXT NOT NULL
-);
-CREATE TABLE IF NOT EXISTS nozzle_checks (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    time REAL NOT NULL,
-    machine TEXT NOT NULL,
-    nozzles_out TEXT NOT NULL,
-    heads TEXT NOT NULL,
-    by TEXT
-);
-"""
 
 
 class MaterialError(ValueError):
@@ -70,7 +24,6 @@ class MaterialError(ValueError):
 
 
 def _ensure(store):
-    from .ledger import ensure
     ensure(store)
 
 
@@ -136,11 +89,14 @@ def _put(store, k, action, a, lot, low, by, note) -> dict:
         r = c.execute("SELECT * FROM materials WHERE kind=?", (k,)).fetchone()
         on_hand = (float(r["loaded"]) - float(r["used"])) if r is not None else 0.0
         new = on_hand + a if action == "load" else a
+        # a load is a fresh fill (the bar's 100 %); a correction keeps the fill it corrects
+        loaded = new if action == "load" or r is None else max(float(r["loaded"]), new)
         lot = lot if lot is not None else (r["lot"] if r is not None else None)
         low = low if low is not None else (r["low"] if r is not None else None)
-        c.execute("INSERT INTO materials (kind, lot, unit, loaded, used, low, updated, by) VALUES (?,?,?,?,0,?,?,?) "
-                  "ON CONFLICT(kind) DO UPDATE SET lot=excluded.lot, loaded=excluded.loaded, used=0, "
-                  "low=excluded.low, updated=excluded.updated, by=excluded.by", (k, lot, KINDS[k], new, low, now, by))
+        c.execute("INSERT INTO materials (kind, lot, unit, loaded, used, low, updated, by) VALUES (?,?,?,?,?,?,?,?) "
+                  "ON CONFLICT(kind) DO UPDATE SET lot=excluded.lot, loaded=excluded.loaded, used=excluded.used, "
+                  "low=excluded.low, updated=excluded.updated, by=excluded.by",
+                  (k, lot, KINDS[k], loaded, loaded - new, low, now, by))
         c.execute("INSERT INTO material_loads (time, kind, lot, action, amount, on_hand, by, note) VALUES "
                   "(?,?,?,?,?,?,?,?)", (now, k, lot, action, a, new, by, note))
     return get(store, k)
@@ -169,9 +125,15 @@ def consume(c, job_id: int, machine, d: dict) -> None:
     for k, x in use.items():
         if x <= 0:
             continue
-        r = c.execute("SELECT lot FROM materials WHERE kind=?", (k,)).fetchone()
+        r = c.execute("SELECT * FROM materials WHERE kind=?", (k,)).fetchone()
         if r is not None:
             c.execute("UPDATE materials SET used=used+? WHERE kind=?", (x, k))
+            before, after = _row(r), float(r["loaded"]) - float(r["used"]) - x
+            if not before["low"] and after <= before["low_at"]:       # crossed its low level: a history event
+                c.execute("INSERT INTO events (job_id, time, kind, message) VALUES (?,?,?,?)",
+                          (int(job_id), time.time(), "material_low",
+                           f"{k} is low: {after:.2f} {r['unit']} on hand (lot {r['lot'] or '-'}, low at "
+                           f"{before['low_at']:.2f}): load more before the next job"))
         c.execute("INSERT INTO material_use (job_id, kind, lot, used) VALUES (?,?,?,?) ON CONFLICT(job_id, kind, "
                   "lot) DO UPDATE SET used=used+excluded.used", (int(job_id), k, (r["lot"] if r else None) or "", x))
 
@@ -180,7 +142,8 @@ def consume(c, job_id: int, machine, d: dict) -> None:
 def needs_of(estimate: dict, machine) -> dict:
     """A job's needs from its estimate (``planning.estimate`` as a dict): binder ml, sand kg, activator ml."""
     rec = (machine.service or {}).get("recoating")
-    revs = int(estimate.get("revolutions") or 0)
+    r = estimate.get("revolutions") or 0
+    revs = int(r[1]) - int(r[0]) if isinstance(r, (list, tuple)) else int(r)
     sand = revs * rec.sand_kg_per_rev(machine) if rec is not None else 0.0
     return {"binder": float(estimate.get("binder_ml") or 0.0), "sand": sand,
             "activator": sand * (rec.activator_ml_per_kg if rec is not None else 0.0)}

@@ -241,6 +241,8 @@ from .routes.record import openapi_paths as _record_paths   # noqa: E402  (issue
 SPEC["paths"].update(_record_paths(_op, _json, _err, JOB_ID))
 from .pack_tasks import openapi_paths as _pack_task_paths   # noqa: E402  (issue 13)
 SPEC["paths"].update(_pack_task_paths(_op, _json, _err))
+from .routes.consumables import openapi_paths as _consumables_paths   # noqa: E402  (issue 23)
+SPEC["paths"].update(_consumables_paths(_op, _json, _err))
 
 
 def spec() -> dict:
