@@ -346,8 +346,9 @@ class MarkingSlicer:
         return cut_runs(self._s.runs(n), n, self._s.machine, self.plans)
 
     def coverage(self, n: int):
-        from .slicer import HelixSlicer
-        return HelixSlicer.coverage(self, n)
+        """Dense bool (L, N) of the cut runs (as ``HelixSlicer.coverage``)."""
+        L = self._s.machine.lines_per_rev
+        return _dense(self.runs(n), np.arange(L, dtype=np.int64), self._s.machine.num_nozzles)
 
     def runs_faces(self, n: int):
         return None                      # cut runs carry no face labels

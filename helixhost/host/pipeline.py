@@ -42,7 +42,6 @@ import logging
 import numpy as np
 
 from ..geometry.machine import Machine
-from ..geometry.marks import marking
 from .ledger_tally import tally_runs, worker_tally   # what each revolution fires (issue 23)
 
 #: preview size (nozzle rows, line columns) of the live picture; max-pooled levels
@@ -125,7 +124,7 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
                  units: str | None = None, codec: int = 1, mark_texts: dict | None = None) -> None:
     """Runs once in each worker process: build the slicer and the firing planner for the job."""
     _watch_parent()
-    from ..geometry.slicer import HelixSlicer
+    from ..geometry import marks, slicer     # the slicer, and the parts' serial marks (issue 22)
     machine = Machine.from_dict(machine_dict, source=machine_dict.get("name", "<machine>"))
     _W.clear()
     _W["machine"] = machine
@@ -146,7 +145,7 @@ def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_
             from ..geometry.shrink import apply_scale
             model = apply_scale(model.copy(), machine)
         _W["mesh"] = model
-        _W["slicer"] = marking(HelixSlicer(model, machine), _W.get("prepared"), machine, mark_texts)  # issue 22
+        _W["slicer"] = marks.marking(slicer.HelixSlicer(model, machine), _W.get("prepared"), machine, mark_texts)
         from ..datapath import FiringPlanner
         _W["planner"] = FiringPlanner(machine)          # warm before the clock starts
         rd = _W["record_dir"]
