@@ -126,6 +126,7 @@ class PlacedPart:
     z_min_mm: float
     z_max_mm: float
     faces: int
+    mark: object = None     # the job part's mark (geometry.marks.MarkSpec) or None (issue 22)
 
 
 @dataclass

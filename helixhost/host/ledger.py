@@ -182,7 +182,8 @@ def _derive_pool(pipe):
     from .ledger_tally import derive_init
     return concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
                                                   initializer=derive_init,
-                                                  initargs=(pipe.model, pipe.machine.to_dict(), pipe.units))
+                                                  initargs=(pipe.model, pipe.machine.to_dict(), pipe.units,
+                                                            getattr(pipe, "mark_texts", None)))
 
 
 def _derive(pipe, revs: list, exclusions) -> list:

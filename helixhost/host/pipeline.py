@@ -169,7 +169,7 @@ class RevolutionPipeline:
 
     def _args(self) -> tuple:
         return (self.model, self.machine.to_dict(), self.record_dir, self.chunk_lines, self.worker_delay_s,
-                self.units, self.codec)
+                self.units, self.codec, getattr(self, "mark_texts", None))
 
     def _submit(self, n: int, fl):
         if self._warm is not None:
@@ -181,8 +181,7 @@ class RevolutionPipeline:
             return self._warm.replace(broken) if broken is not None else self._warm.executor()
         return concurrent.futures.ProcessPoolExecutor(
             max_workers=self.workers, mp_context=self._ctx, initializer=_worker_init,
-            initargs=(self.model, self.machine.to_dict(), self.record_dir, self.chunk_lines,
-                      self.worker_delay_s, self.units, self.codec))
+            initargs=self._args())
 
     def _restart_pool(self, n: int, err) -> None:
         """The pool broke preparing revolution ``n``: start a fresh one and submit again every revolution

@@ -98,10 +98,10 @@ _W: dict = {}
 
 
 def _worker_init(model, machine_dict: dict, record_dir, chunk_lines: int, delay_s: float,
-                 units: str | None = None, codec: int = 1) -> None:
+                 units: str | None = None, codec: int = 1, mark_texts: dict | None = None) -> None:
     """Runs once in each worker process of a per-job pool: build the slicer and the firing planner."""
     _watch_parent()
-    _setup_job(model, machine_dict, record_dir, chunk_lines, delay_s, units, codec)
+    _setup_job(model, machine_dict, record_dir, chunk_lines, delay_s, units, codec, mark_texts)
 
 
 #: firing planners by machine (name, dict repr), kept across jobs in a warm worker (0.2-0.5 s to build)
@@ -119,10 +119,11 @@ def _planner_for(machine: Machine, machine_dict: dict):
 
 
 def _setup_job(model, machine_dict: dict, record_dir, chunk_lines: int, delay_s: float,
-               units: str | None = None, codec: int = 1) -> None:
-    """Set this worker up for a job: the model (a file path, ``builtin:NAME`` or a mesh), its slicer and
-    the machine's firing planner (kept from the last job of the same machine)."""
-    from ..geometry.slicer import HelixSlicer
+               units: str | None = None, codec: int = 1, mark_texts: dict | None = None) -> None:
+    """Set this worker up for a job: the model (a file path, ``builtin:NAME`` or a mesh), its slicer (with the
+    parts' serial marks cut in, issue 22) and the machine's firing planner (kept from the last job of the
+    same machine)."""
+    from ..geometry import marks, slicer
     machine = Machine.from_dict(machine_dict, source=machine_dict.get("name", "<machine>"))
     _W.clear()
     _W["machine"] = machine
@@ -138,14 +139,14 @@ def _setup_job(model, machine_dict: dict, record_dir, chunk_lines: int, delay_s:
         if isinstance(model, str):
             from ..geometry.model import prepare
             pm = prepare(model, machine, **({"units": units} if units else {}))
-            model = pm.mesh
+            model, _W["prepared"] = pm.mesh, pm
             _W["part_meshes"] = list(pm.part_meshes or [model])
             _W["parts"] = [(int(p.index), str(p.label)) for p in pm.parts]
         elif machine.compensation.scales:           # a built-in model: shrink-scaled like a file (issue 14)
             from ..geometry.shrink import apply_scale
             model = apply_scale(model.copy(), machine)
         _W["mesh"] = model
-        _W["slicer"] = HelixSlicer(model, machine)
+        _W["slicer"] = marks.marking(slicer.HelixSlicer(model, machine), _W.get("prepared"), machine, mark_texts)
         _W["planner"] = _planner_for(machine, machine_dict)     # warm before the clock starts
         rd = _W["record_dir"]
         if rd is not None and not (rd / "model.stl").exists():

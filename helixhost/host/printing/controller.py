@@ -42,7 +42,7 @@ import time
 
 from ...geometry.machine import Machine
 from ..pipeline import PipelineError, RevolutionPipeline, WorkerPool
-from .. import exclusion, ledger
+from .. import exclusion, ledger, serials
 from .keeper import ConnectionKeeper
 from . import drivestop
 from .base import (ACTIVE_JOB_STATES, LoopLag, PrintConfig, PrintError, StopPrint as _Stop,  # noqa: F401 (re-exported)
@@ -90,6 +90,7 @@ class PrintController(ControllerEvents, SegmentRunner, Stopping, Recovering):
     def __init__(self, settings, store, machine, *, record_dir=None, worker_delay_s: float = 0.0,
                  mp_context: str = "spawn"):
         self.cfg = read_settings(settings)
+        self._serial_pattern = getattr(getattr(settings, "print", None), "serial_pattern", None)  # issue 22
         if record_dir is not None:
             self.cfg.record_dir = os.fspath(record_dir)
         self.store = store
@@ -349,7 +350,9 @@ class PrintController(ControllerEvents, SegmentRunner, Stopping, Recovering):
                                                 record_dir=self.cfg.record_dir, codec=self.codec,
                                                 worker_delay_s=self.worker_delay_s, mp_context=self.mp_context,
                                                 pool=self.workers)
+                self._pipe.mark_texts = await serials.mark_texts(self.store, job, self._serial_pattern, self.machine)
                 self.info = await self._pipe.start()
+                serials.driver_event(self.storeguard, self.job_id, getattr(self.link, "info", None))  # issue 22
                 # parts excluded earlier (before a pause, a crash or a restart): they stay out
                 self._pipe.exclusions = exclusion.exclusions_of(self.store.get_job(job["id"]))
                 ledger.feed_for(self.store).job(self.job_id, self._pipe)   # fired counts from here (issue 23)
