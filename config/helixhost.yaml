@@ -22,6 +22,13 @@ server:
   #                        # ["http://192.168.1.20:8080"]; "*" allows any (the API key is still required)
   status_hz: 4             # WebSocket status messages per second (2 .. 50)
   control_timeout_s: 30    # longest an API call waits for the print engine to confirm start/pause/...
+  # the event loop streams to the inkjet driver and polls the drive: at start the daemon asks for
+  # SCHED_RR for its loop thread (its worker threads and processes keep normal scheduling), or else a
+  # negative nice, and logs what it got (also in GET /api/version and /api/printer, "scheduling")
+  scheduling: auto         # auto (rr, else nice, else normal) | rr | nice | off
+  rt_priority: 10          # SCHED_RR priority (1 .. 99)
+  nice: -5                 # niceness of the loop thread without SCHED_RR (-20 .. 0; needs root/CAP_SYS_NICE)
+  loop_warn_ms: 100        # log "event loop blocked N ms" (once per burst) for a wake-up this late
   # access (issue 15): keys with roles are made with 'helixhost keys add NAME --role viewer|operator|admin';
   # the key above (or data_dir/api_key) is the admin key 'legacy'
   allow_key_in_url: false  # accept /websocket?api_key= (keys end up in access logs); the dashboard uses tokens

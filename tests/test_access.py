@@ -200,7 +200,8 @@ async def test_legacy_key_is_admin_and_revocation_is_immediate(ha):
                             "revoke", "k-operator"], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
         async with s.get("/api/access/whoami", headers=hdr) as r:
-            assert r.status == 403 and "revoked" in (await r.json())["error"]["message"]
+            assert r.status == 401 and "revoked" in (await r.json())["error"]["message"]
+            assert r.headers["WWW-Authenticate"].startswith("ApiKey ")
         async with s.get("/api/access/keys", headers={"X-Api-Key": KEY}) as r:
             keys = {k["name"]: k for k in (await r.json())["keys"]}
         assert keys["k-operator"]["revoked"] and keys["legacy"]["legacy"] and "hash" not in keys["legacy"]
@@ -217,13 +218,13 @@ async def test_websocket_oneshot_token(ha):
             assert (await ws.receive_json(timeout=5))["type"] == "hello"
         with pytest.raises(aiohttp.WSServerHandshakeError) as ei:          # one connection per token
             await s.ws_connect(f"/websocket?token={tok}")
-        assert ei.value.status == 403
+        assert ei.value.status == 401
         async with s.post("/api/access/oneshot", headers={"X-Api-Key": ha.keys["viewer"]}) as r:
             tok = (await r.json())["token"]
         ha.api.access.tokens.clock = lambda: time.monotonic() + 10.5      # 10.5 s later
         with pytest.raises(aiohttp.WSServerHandshakeError) as ei:
             await s.ws_connect(f"/websocket?token={tok}")
-        assert ei.value.status == 403
+        assert ei.value.status == 401
         ha.api.access.tokens.clock = time.monotonic
         # the key in the URL is refused (it would end up in access logs), with a pointer to the token
         async with s.get(f"/websocket?api_key={ha.keys['viewer']}") as r:
@@ -254,7 +255,7 @@ async def test_failed_auth_backoff_over_http(tmp_path, caplog):
         async with aiohttp.ClientSession(hh.url) as s:
             for _ in range(3):
                 async with s.get("/api/jobs", headers={"X-Api-Key": "wrong-wrong-wrong"}) as r:
-                    assert r.status == 403
+                    assert r.status == 401
             for key in ("wrong-wrong-wrong", KEY):                       # even the right key waits
                 async with s.get("/api/jobs", headers={"X-Api-Key": key}) as r:
                     assert r.status == 429 and r.headers["Retry-After"] == "1"
@@ -266,13 +267,13 @@ async def test_failed_auth_backoff_over_http(tmp_path, caplog):
             async with s.post("/api/printer/emergency_stop", headers={"X-Api-Key": KEY}) as r:
                 assert r.status not in (401, 403, 429), (r.status, await r.text())
             async with s.post("/api/printer/emergency_stop", headers={"X-Api-Key": "wrong-wrong-wrong"}) as r:
-                assert r.status == 403
+                assert r.status == 401
             await asyncio.sleep(1.1)
             async with s.get("/api/jobs", headers={"X-Api-Key": KEY}) as r:
                 assert r.status == 200
             for _ in range(3):
                 async with s.get("/api/jobs", headers={"X-Api-Key": "wrong-again-wrong"}) as r:
-                    assert r.status == 403
+                    assert r.status == 401
             async with s.get("/api/jobs", headers={"X-Api-Key": KEY}) as r:
                 assert r.status == 429 and r.headers["Retry-After"] == "2"     # doubled
     finally:
@@ -297,7 +298,7 @@ async def test_audit_trail(ha):
         async with s.post(f"/api/jobs/{jid}/start", headers={"X-Api-Key": ha.keys["viewer"]}) as r:
             assert r.status == 403                                       # refused, and recorded
         async with s.delete(f"/api/jobs/{jid}", headers={"X-Api-Key": "wrong-key-wrong"}) as r:
-            assert r.status == 403
+            assert r.status == 401                                       # a wrong key: recorded too
         async with s.post("/api/printer/emergency_stop", headers={"X-Api-Key": ha.keys["viewer"]}) as r:
             assert r.status == 200
         async with s.post("/api/access/oneshot", headers=op) as r:       # issues a token, changes nothing
@@ -311,7 +312,7 @@ async def test_audit_trail(ha):
     assert [(r["who"], r["role"], r["method"], r["path"], r["status"]) for r in rows] == [
         ("k-operator", "operator", "POST", "/api/jobs", 201),
         ("k-viewer", "viewer", "POST", f"/api/jobs/{jid}/start", 403),
-        (None, None, "DELETE", f"/api/jobs/{jid}", 403),
+        (None, None, "DELETE", f"/api/jobs/{jid}", 401),
         ("k-viewer", "viewer", "POST", "/api/printer/emergency_stop", 200)]
     assert all(r["remote"] == "127.0.0.1" for r in rows)
     assert json.loads(rows[1]["detail"]) == {"id": str(jid), "error": "role_required"}

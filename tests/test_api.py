@@ -161,7 +161,8 @@ async def test_missing_and_wrong_key(h):
                 assert body["error"]["code"] == "unauthorized" and "X-Api-Key" in body["error"]["message"]
     async with h.session("wrong-key-wrong-key") as s:
         async with s.get("/api/jobs") as r:
-            assert r.status == 403 and (await r.json())["error"]["code"] == "forbidden"
+            assert r.status == 401 and (await r.json())["error"]["code"] == "unauthorized"
+            assert r.headers["WWW-Authenticate"] == 'ApiKey realm="helixhost", header="X-Api-Key"'
         async with s.get("/api/version") as r:
             assert r.status == 200
     async with h.session() as s:
@@ -464,7 +465,7 @@ def test_real_daemon(procs, tmp_path):
             async with s.get(base + "/api/printer") as r:
                 assert r.status == 401
             async with s.get(base + "/api/printer", headers={"X-Api-Key": key + "x"}) as r:
-                assert r.status == 403
+                assert r.status == 401 and "WWW-Authenticate" in r.headers
             hdr = {"X-Api-Key": key}
             async with s.get(base + "/api/printer", headers=hdr) as r:
                 st = await r.json()

@@ -67,11 +67,11 @@ def test_bad_submit(daemon, tmp_path):
 
 def test_key_errors_and_unreachable(daemon):
     r = job(daemon, "list", key="wrong-wrong-wrong")
-    assert r.returncode == 1 and "403" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert r.returncode == 1 and "401" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     r = job(daemon, "list", "--data-dir", str(daemon["data"]), env_key=False)   # key from data_dir/api_key
     assert r.returncode == 0, r.stderr
     r = job(daemon, "--api-key", "x" * 10, "list", env_key=False)
-    assert r.returncode == 1 and "403" in r.stderr
+    assert r.returncode == 1 and "401" in r.stderr
     from conftest import free_port
     r = job(daemon, "list", url=f"http://127.0.0.1:{free_port()}")
     assert r.returncode == 1 and "cannot reach the daemon" in r.stderr

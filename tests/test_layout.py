@@ -233,3 +233,96 @@ def test_no_module_is_too_long():
         if n > 650 and rel not in allowed:
             long[rel] = n
     assert not long, f"modules over ~600 lines: {long}"
+
+
+# ------------------------------------------------------------------------------------------------
+# import circles (issue 21): none anywhere in helixhost/ or sim/, counting imports inside functions
+# ------------------------------------------------------------------------------------------------
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the modules of helixhost/helixsim it imports (any import anywhere in the file, relative ones
+    resolved; old paths of helixhost/_compat/ under the names they are imported by)."""
+    files = []
+    for path in sorted(PKG.rglob("*.py")):
+        if "_compat" in path.parts:
+            if path.stem == "__init__":
+                continue
+            files.append((path, f"helixhost.{path.stem}", False))
+        else:
+            files.append((path, *module_name(path, PKG, "helixhost")))
+    files += [(path, *module_name(path, SIM, "helixsim")) for path in sorted(SIM.rglob("*.py"))]
+    known = {name for _, name, _ in files}
+    graph: dict[str, set[str]] = {name: set() for name in known}
+    for path, name, is_pkg in files:
+        for _, mod in imports_of(path, name, is_pkg):
+            while mod and mod not in known:            # helixhost.x.y.Name -> the module that holds it
+                mod = mod.rpartition(".")[0]
+            if mod and mod != name:
+                graph[name].add(mod)
+    return graph
+
+
+def import_circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each as a sorted list."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+    sys.setrecursionlimit(max(sys.getrecursionlimit(), 10_000))
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_import_circle():
+    """No two modules of helixhost/ or sim/ import each other, directly or around a circle, at the top of the
+    module or inside a function: a function-level import that dodges a circle at import time still ties the
+    two modules together (neither can be read, tested or replaced alone)."""
+    graph = import_graph()
+    circles = import_circles(graph)
+    text = []
+    for comp in circles:
+        members = set(comp)
+        edges = [f"    {a} -> {b}" for a in comp for b in sorted(graph[a] & members)]
+        text.append(f"  {len(comp)} modules import each other: {', '.join(comp)}\n" + "\n".join(edges))
+    assert not circles, ("import circles (break each: move what both need one floor down, e.g. into "
+                         "helixhost.host.http for the API's route modules):\n" + "\n".join(text))
+
+
+def test_the_circle_checker_sees_a_function_level_circle(tmp_path):
+    """The checker itself: a circle closed by an import inside a function is found, a one-way chain is not."""
+    a, b, c = tmp_path / "a.py", tmp_path / "b.py", tmp_path / "c.py"
+    a.write_text("from . import b\n")
+    b.write_text("def f():\n    from .c import g\n    return g\n")
+    c.write_text("def g():\n    from .a import x\n")
+    graph = {}
+    for p in (a, b, c):
+        graph[f"pkg.{p.stem}"] = {m for _, m in imports_of(p, f"pkg.{p.stem}", False)
+                                  if m.startswith("pkg.")} - {f"pkg.{p.stem}"}
+    assert graph == {"pkg.a": {"pkg.b"}, "pkg.b": {"pkg.c"}, "pkg.c": {"pkg.a"}}
+    assert import_circles(graph) == [["pkg.a", "pkg.b", "pkg.c"]]
+    graph["pkg.c"] = set()
+    assert import_circles(graph) == []

@@ -120,7 +120,7 @@ def test_metrics_during_a_real_print(procs, tmp_path):
             async with s.get("/metrics") as r:
                 assert r.status == 401
             async with s.get("/metrics", headers={"Authorization": "Bearer wrong-wrong-wrong-wrong"}) as r:
-                assert r.status == 403
+                assert r.status == 401 and r.headers["WWW-Authenticate"].startswith("Bearer ")
             async with s.get("/api/jobs", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
                 assert r.status == 401
 

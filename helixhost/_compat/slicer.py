@@ -4,5 +4,9 @@ This module IS that module (same object in sys.modules), so every name, and monk
 """
 import importlib as _importlib
 import sys as _sys
+import warnings as _warnings
+
+_warnings.warn("helixhost.slicer is an old module path kept for compatibility: import helixhost.geometry.slicer instead",
+               DeprecationWarning, stacklevel=2)
 
 _sys.modules[__name__] = _importlib.import_module("helixhost.geometry.slicer")

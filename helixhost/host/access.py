@@ -44,6 +44,7 @@ from dataclasses import dataclass
 from aiohttp import web
 
 from . import store_calls
+from .http.errors import ApiError
 
 log = logging.getLogger("helixhost.host.access")
 
@@ -371,8 +372,20 @@ class FailureLimiter:
 # the access layer of the API
 # ------------------------------------------------------------------------------------------------
 def _err(status: int, code: str, message: str, **extra):
-    from .http.errors import ApiError
     return ApiError(status, code, message, extra or None)
+
+
+#: the challenge of a 401 (RFC 9110 11.6.1): the scheme is the X-Api-Key header (not Basic: no browser dialog)
+CHALLENGE = {"WWW-Authenticate": 'ApiKey realm="helixhost", header="X-Api-Key"'}
+BEARER_CHALLENGE = {"WWW-Authenticate": 'Bearer realm="helixhost metrics"'}
+REFUSED = "credential_refused"             # request key: a credential was given and refused (audited)
+
+
+def _unauthorized(request, code: str, message: str, challenge=CHALLENGE, refused: bool = True) -> ApiError:
+    """401 with WWW-Authenticate: no credential, or a wrong, expired or revoked one."""
+    if refused:
+        request[REFUSED] = True
+    return ApiError(401, code, message, headers=challenge)
 
 
 class Access:
@@ -443,8 +456,8 @@ class Access:
                 p, why = None, "the key that asked for the token was revoked"
             if p is None:
                 self.limiter.failure(addr)
-                raise _err(403, "forbidden", f"WebSocket token refused: {why}; ask for a new one with "
-                                             f"POST /api/access/oneshot right before connecting")
+                raise _unauthorized(request, "token_refused", f"WebSocket token refused: {why}; ask for a new one "
+                                                              f"with POST /api/access/oneshot right before connecting")
             return Principal(p.name, p.role, p.key_id, via="oneshot")
         given = request.headers.get("X-Api-Key")
         if given is None and path == "/websocket" and "api_key" in request.query:
@@ -460,17 +473,20 @@ class Access:
                 if hmac.compare_digest(auth[7:].strip().encode("utf-8", "replace"), self.metrics_token):
                     return Principal("metrics-scraper", SCRAPE, via="scrape")
                 self.limiter.failure(addr)
-                raise _err(403, "forbidden", "the scrape token is wrong; use server.metrics_token")
+                raise _unauthorized(request, "unauthorized", "the scrape token is wrong; use server.metrics_token",
+                                    BEARER_CHALLENGE)
         if given is None or given == "":
-            raise _err(401, "unauthorized", "this request needs an API key: send it in the X-Api-Key header "
-                                            "(an admin creates keys with 'helixhost keys add'; the key of "
-                                            "earlier versions is in data_dir/api_key)")
+            raise _unauthorized(request, "unauthorized", "this request needs an API key: send it in the X-Api-Key "
+                                                         "header (an admin creates keys with 'helixhost keys add'; "
+                                                         "the key of earlier versions is in data_dir/api_key)",
+                                refused=False)
         p = await self.keys.verify(given)
         if p is None:
             self.limiter.failure(addr)
             log.debug("wrong or revoked API key from %s for %s %s", addr, request.method, request.path)
-            raise _err(403, "forbidden", "the API key is wrong or was revoked; use a key from 'helixhost keys "
-                                         "add' (or the key of earlier versions in data_dir/api_key)")
+            raise _unauthorized(request, "unauthorized", "the API key is wrong or was revoked; use a key from "
+                                                         "'helixhost keys add' (or the key of earlier versions in "
+                                                         "data_dir/api_key)")
         self.limiter.success(addr)
         return p
 
@@ -506,7 +522,7 @@ class Access:
         path = route_path(request.match_info.route)
         if (request.method, path) in NOT_AUDITED or status == 429:
             return
-        if p is None and status not in (403,):
+        if p is None and not request.get(REFUSED):
             return                                # no credential at all (401) or an open route
         detail = {}
         if request.match_info:
@@ -604,11 +620,16 @@ class Access:
         return web.json_response({"audit": self.store.audit_list(min(limit, 10_000))})
 
 
+def add_routes(router, ctx) -> None:
+    """The access route component: ``/api/access/*`` and ``/api/audit`` of ``ctx.access``."""
+    ctx.access.add_routes(ctx.app)
+
+
 # ------------------------------------------------------------------------------------------------
 # OpenAPI
 # ------------------------------------------------------------------------------------------------
 def openapi_paths() -> dict:
-    from .openapi import _err as e, _json as j, _op
+    from .http.spec import err as e, json_body as j, op as _op
     return {
         "/api/access/oneshot": {"post": _op("A one-shot WebSocket token (one connection within 10 s)", {
             "200": j("token", schema={"type": "object", "properties": {
@@ -641,8 +662,10 @@ def annotate_spec(doc: dict) -> dict:
             text = f"Role: {role_label(role, method.upper(), path)}."
             op["description"] = text + (" " + op["description"] if op.get("description") else "")
             if role != OPEN:
-                op["responses"].setdefault("403", {"description": "wrong key, or the key's role is too low "
-                                                                  "(the error names the role needed)"})
+                op["responses"].setdefault("401", {"description": "no key, or a wrong or revoked one "
+                                                                  "(WWW-Authenticate)"})
+                op["responses"].setdefault("403", {"description": "the key's role is too low (the error names "
+                                                                  "the role needed)"})
                 op["responses"].setdefault("429", {"description": "too many failed authentications from this "
                                                                   "address; wait (backoff)"})
     doc["info"]["description"] += (" Roles: viewer < operator < admin (see each operation's x-required-role); "

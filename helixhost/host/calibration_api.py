@@ -52,14 +52,14 @@ def add_routes(router, api) -> None:
 
     async def create(request):
         kind = _kind(request)
-        machine = api._machine()
+        machine = api.machine_profile()
         try:
             name, data, sheet, _ = await asyncio.to_thread(make, kind, machine)
         except ValueError as e:
             raise ApiError(422, "invalid_model", f"{kind} for {machine.name}: {e}") from None
-        stored = await api._call(api.store.add_file, name, data)
-        api.hub.publish({"type": "file", "event": "uploaded", "file": api.store.get_file(stored)})
-        job = await api._call(api.store.create_job, stored, f"{kind} ({machine.name})", {"units": "mm"},
+        stored = await api.call(api.store.add_file, name, data)
+        api.hub.publish({"type": "file", "event": "uploaded", "file": await api.call(api.store.get_file, stored)})
+        job = await api.call(api.store.create_job, stored, f"{kind} ({machine.name})", {"units": "mm"},
                               machine=machine.name)
         api.publish_job("created", job)
         return web.json_response({"job": job, "file": stored, "sheet": sheet,
@@ -68,7 +68,7 @@ def add_routes(router, api) -> None:
 
     async def sheet_png(request):
         kind = _kind(request)
-        machine = api._machine()
+        machine = api.machine_profile()
         try:
             png = (await asyncio.to_thread(make, kind, machine))[3]
         except ValueError as e:
@@ -92,12 +92,12 @@ def add_routes(router, api) -> None:
     async def apply_readings(request):
         from ..calibration import apply as ap
         kind = _kind(request)
-        body = await api._json_body(request)
+        body = await api.json_body(request)
         rd = body.get("readings")
         if not isinstance(rd, dict) or not rd:
             raise ApiError(400, "bad_request", 'give the readings: {"readings": {...}, "write": false} '
                                                '(see GET /api/openapi.json, calibration)')
-        machine = api._machine()
+        machine = api.machine_profile()
         try:
             pl = await asyncio.to_thread(plan_of, kind, machine, rd)
             written = bool(body.get("write")) and bool(pl.changes)

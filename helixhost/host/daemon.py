@@ -27,6 +27,7 @@ from .access import plaintext_warning, server_ssl_context
 from .api import EngineUnavailable, make_app
 from ..config import ConfigError
 from .logs import setup_logging
+from .scheduling import describe as describe_scheduling, elevate, worker_executor
 from .settings import API_KEY_FILE, Settings
 from .store import JobStore, StoreError
 
@@ -161,6 +162,37 @@ async def run(settings: Settings, verbose: int = 0, engine_factory=None) -> int:
     """Run the daemon until SIGTERM/SIGINT. Returns the exit code (0 clean, 1 cannot serve, 2 config)."""
     ring = setup_logging(settings, verbose)
     log.info("helixhost %s starting; settings %s; data in %s", __version__, settings.source, settings.data_dir)
+    before = describe_scheduling()
+    try:
+        return await _run(settings, ring, engine_factory)
+    finally:
+        _restore_scheduling(before)      # run() inside another program (tests): leave its thread as it was
+
+
+def _restore_scheduling(before: dict) -> None:
+    import os
+    try:
+        if before.get("policy") == "SCHED_OTHER" and os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        if before.get("nice") is not None and os.getpriority(os.PRIO_PROCESS, 0) != before["nice"]:
+            os.setpriority(os.PRIO_PROCESS, 0, before["nice"])
+    except (AttributeError, OSError):
+        pass
+
+
+def _start_scheduling(settings) -> dict:
+    """The loop thread's elevated scheduling (helixhost.host.scheduling), its workers at normal priority;
+    logged once: what the daemon asked for and what it got."""
+    asyncio.get_running_loop().set_default_executor(worker_executor())
+    srv = settings.server
+    got = elevate(getattr(srv, "scheduling", "auto"), getattr(srv, "rt_priority", 10), getattr(srv, "nice", -5))
+    prio = f" priority {got['priority']}" if got.get("policy") in ("SCHED_RR", "SCHED_FIFO") else ""
+    log.info("scheduling of the event loop thread: %s%s, nice %s (asked: %s)%s", got.get("policy"), prio,
+             got.get("nice"), got.get("asked"), f"; {got['note']}" if got.get("note") else "")
+    return got
+
+
+async def _run(settings: Settings, ring, engine_factory) -> int:
     try:
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         key, generated = settings.ensure_api_key()
@@ -190,7 +222,8 @@ async def run(settings: Settings, verbose: int = 0, engine_factory=None) -> int:
     if n:
         log.info("released %d stale start claim(s) of a previous run", n)
     engine = Engine(settings, store, machine, factory=engine_factory)
-    app = make_app(settings, store, key, machine=machine, engine=engine, ring=ring)
+    sched = _start_scheduling(settings)
+    app = make_app(settings, store, key, machine=machine, engine=engine, ring=ring, scheduling=sched)
     runner = web.AppRunner(app, access_log=logging.getLogger("aiohttp.access"), handle_signals=False,
                            shutdown_timeout=5.0)
     await runner.setup()

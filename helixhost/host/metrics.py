@@ -19,6 +19,7 @@ import math
 from aiohttp import web
 
 from .. import __version__
+from .http.events import engine_events
 from .store import STATES
 
 log = logging.getLogger("helixhost.host.metrics")
@@ -71,6 +72,12 @@ class Exposition:
     def counter(self, name, help_, value, **labels):
         self.family(name, "counter", help_, [(labels, value)])
 
+    def histogram(self, name, help_, buckets, total, count) -> None:
+        """``buckets``: cumulative [(le, count)] ending with "+Inf"."""
+        self.out += [f"# HELP {name} {help_}", f"# TYPE {name} histogram",
+                     *(f'{name}_bucket{{le="{le}"}} {n}' for le, n in buckets),
+                     f"{name}_sum {_num(float(total))}", f"{name}_count {int(count)}"]
+
     def text(self) -> str:
         return "\n".join(self.out) + "\n"
 
@@ -95,34 +102,16 @@ class FaultCounter:
                 pass
 
     async def _run(self) -> None:
-        from .http.errors import ApiError
-        try:
-            ctl = await self.api.engine.get(timeout=3600)
-        except ApiError:
-            return
-        sub = getattr(ctl, "subscribe", None)
-        if sub is None:
-            return
-        q = sub()
-        try:
-            while True:
-                ev = await q.get()
-                if not isinstance(ev, dict):
-                    continue
-                kind = str(ev.get("event", ""))
-                if ev.get("type") == "link" and kind in LINK_FAULTS:
-                    key = ("inkjet", kind)
-                elif ev.get("type") == "drive" and kind in DRIVE_FAULTS and \
-                        "commanded by the host" not in str(ev.get("message", "")):
-                    key = ("drive", kind)
-                else:
-                    continue
-                self.counts[key] = self.counts.get(key, 0) + 1
-        finally:
-            try:
-                ctl.unsubscribe(q)
-            except Exception:
-                pass
+        async for ev in engine_events(self.api.engine):
+            kind = str(ev.get("event", ""))
+            if ev.get("type") == "link" and kind in LINK_FAULTS:
+                key = ("inkjet", kind)
+            elif ev.get("type") == "drive" and kind in DRIVE_FAULTS and \
+                    "commanded by the host" not in str(ev.get("message", "")):
+                key = ("drive", kind)
+            else:
+                continue
+            self.counts[key] = self.counts.get(key, 0) + 1
 
 
 async def _following_error(ctl, timeout: float = 0.5) -> float | None:
@@ -138,7 +127,7 @@ async def _following_error(ctl, timeout: float = 0.5) -> float | None:
 
 
 async def render(api, faults: FaultCounter | None = None) -> str:
-    st = api.printer_status()
+    st = await api.status()
     ctl = api.engine.controller if api.engine.available else None
     x = Exposition()
     x.gauge("helixhost_info", "helixhost version and machine profile", 1, version=__version__,
@@ -181,6 +170,13 @@ async def render(api, faults: FaultCounter | None = None) -> str:
         x.family("helixhost_loop_lag_seconds", "gauge", "event loop lag over the recent window",
                  [({"stat": k}, lag[k] / 1000.0) for k in ("p50", "p99", "max")
                   if isinstance(lag.get(k), (int, float))])
+    mon = getattr(api, "loop_monitor", None)
+    if mon is not None:
+        buckets, total, count = mon.histogram()
+        x.histogram("helixhost_event_loop_lag_seconds", "how late the daemon's event loop woke up (sampled "
+                    "every 50 ms, with or without a job); a late wake-up is a callback that held the loop",
+                    buckets, total, count)
+        x.counter("helixhost_event_loop_blocked_total", f"wake-ups at least {mon.warn_ms:g} ms late", mon.blocked)
     drive = st.get("drive") or {}
     dstate = drive.get("state")
     if dstate:
@@ -204,7 +200,7 @@ async def render(api, faults: FaultCounter | None = None) -> str:
         x.family("helixhost_faults_total", "counter", "faults by source and kind since the daemon started",
                  [({"source": s, "kind": k}, faults.counts.get((s, k), 0)) for s, k in kinds])
     try:
-        jobs = api.store.list_jobs()
+        jobs = await api.call(api.store.list_jobs)
         x.family("helixhost_jobs", "gauge", "jobs in the store by state",
                  [({"state": s}, sum(1 for j in jobs if j["state"] == s)) for s in STATES])
     except Exception:
@@ -212,11 +208,12 @@ async def render(api, faults: FaultCounter | None = None) -> str:
     return x.text()
 
 
-def add_routes(app: web.Application, api) -> None:
-    faults = FaultCounter(api)
-    app.on_startup.append(faults.start)
-    app.on_cleanup.append(faults.stop)
+def add_routes(router, ctx) -> None:
+    """The ``/metrics`` route component (``ctx``: the API context; its fault counter starts with the app)."""
+    faults = FaultCounter(ctx)
+    ctx.app.on_startup.append(faults.start)
+    ctx.app.on_cleanup.append(faults.stop)
 
     async def metrics(request):
-        return web.Response(text=await render(api, faults), headers={"Content-Type": CONTENT_TYPE})
-    app.router.add_get("/metrics", metrics)
+        return web.Response(text=await render(ctx, faults), headers={"Content-Type": CONTENT_TYPE})
+    router.add_get("/metrics", metrics)

@@ -10,38 +10,7 @@ import copy
 from .. import __version__
 
 
-def _err(desc: str) -> dict:
-    return {"description": desc, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}}
-
-
-def _json(desc: str, ref: str | None = None, schema: dict | None = None) -> dict:
-    sch = {"$ref": f"#/components/schemas/{ref}"} if ref else (schema or {"type": "object"})
-    return {"description": desc, "content": {"application/json": {"schema": sch}}}
-
-
-def _png(desc: str) -> dict:
-    return {"description": desc, "content": {"image/png": {"schema": {"type": "string", "format": "binary"}}}}
-
-
-AUTH_ERRORS = {"401": _err("X-Api-Key header missing"), "403": _err("X-Api-Key wrong")}
-JOB_ID = {"name": "id", "in": "path", "required": True, "schema": {"type": "integer", "minimum": 1},
-          "description": "job number"}
-
-
-def _op(summary: str, responses: dict, *, tag: str, auth: bool = True, params=None, body=None,
-        description: str | None = None) -> dict:
-    op = {"summary": summary, "tags": [tag], "responses": dict(responses)}
-    if description:
-        op["description"] = description
-    if auth:
-        op["responses"].update(AUTH_ERRORS)
-    else:
-        op["security"] = []
-    if params:
-        op["parameters"] = params
-    if body:
-        op["requestBody"] = body
-    return op
+from .http.spec import AUTH_ERRORS, JOB_ID, err as _err, json_body as _json, op as _op, png as _png  # noqa: F401
 
 
 def _control(verb: str, extra: str = "") -> dict:

@@ -1,4 +1,5 @@
-"""Packing as a background task with progress and cancel (issue 13), mounted by helixhost.api.
+"""``POST /api/jobs/pack``, and packing as a background task with progress and cancel (issue 13): a route
+component (:func:`add_routes`) over the planning helpers of :mod:`helixhost.host.planning_api`.
 
 ``POST /api/jobs/pack`` with ``"background": true`` (operator) answers 202 at once with the task; the packer
 (:func:`helixhost.planning.pack.pack`) runs in a worker thread and reports after each copy placed.
@@ -21,6 +22,11 @@ import asyncio
 import secrets
 import threading
 import time
+
+from aiohttp import web
+
+from .http.errors import ApiError
+from .planning_api import pack_answer, pack_request, run_pack
 
 KEEP = 16
 PUBLISH_MIN_S = 0.2
@@ -52,49 +58,66 @@ class PackTask:
         return d
 
 
-def _tasks(api) -> dict:
-    return api.__dict__.setdefault("_pack_tasks", {})
+class PackTasks:
+    """The packing tasks of one API (``ctx``): started, followed and cancelled over HTTP."""
 
+    def __init__(self, ctx):
+        self.ctx = ctx
+        self.tasks: dict[str, PackTask] = {}
 
-def _publish(api, task: PackTask, force: bool = False) -> None:
-    now = time.monotonic()
-    if force or now - task._published >= PUBLISH_MIN_S:
-        task._published = now
-        api.hub.publish({"type": "pack", "task": task.to_dict(result=False)})
+    def publish(self, task: PackTask, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now - task._published >= PUBLISH_MIN_S:
+            task._published = now
+            self.ctx.hub.publish({"type": "pack", "task": task.to_dict(result=False)})
 
+    async def pack_job(self, request):
+        """Body ``{"parts": [{"file": NAME, "copies": N, "units": "mm"}], "gap_mm": 3, "rotate": "z",
+        "name": "...", "partial": false}`` -> 201 ``{"file": job.yaml (a stored file), "picture_png_base64",
+        "summary", "placements"}``; 422 ``does_not_fit`` with ``unplaced`` when not all fit (unless partial).
+        ``"background": true`` -> 202 ``{"task": ...}`` at once: the packing runs as a task with progress and
+        cancel (GET / DELETE /api/jobs/pack/{task})."""
+        body = await self.ctx.json_body(request)
+        req = await pack_request(self.ctx, body)
+        if body.get("background"):
+            return await self.start(req)
+        res = await run_pack(self.ctx, req)
+        return web.json_response(await pack_answer(self.ctx, req, res), status=201)
 
-async def start_task(api, req: dict):
-    from aiohttp import web
+    async def start(self, req: dict):
+        tasks = self.tasks
+        running = [t for t in tasks.values() if t.state == "running"]
+        if running:
+            raise ApiError(409, "busy", f"a packing is running already (task {running[0].id}, {running[0].done} of "
+                                        f"{running[0].total} parts): wait for it, or cancel it with DELETE "
+                                        f"/api/jobs/pack/{running[0].id}",
+                           extra={"task": running[0].to_dict(result=False)})
+        task = PackTask(req)
+        tasks[task.id] = task
+        for old in [t for t in tasks.values() if t.state != "running"][:-KEEP]:
+            del tasks[old.id]
+        loop = asyncio.get_running_loop()
 
-    from .http.errors import ApiError
-    tasks = _tasks(api)
-    running = [t for t in tasks.values() if t.state == "running"]
-    if running:
-        raise ApiError(409, "busy", f"a packing is running already (task {running[0].id}, {running[0].done} of "
-                                    f"{running[0].total} parts): wait for it, or cancel it with DELETE "
-                                    f"/api/jobs/pack/{running[0].id}", extra={"task": running[0].to_dict(result=False)})
-    task = PackTask(req)
-    tasks[task.id] = task
-    for old in [t for t in tasks.values() if t.state != "running"][:-KEEP]:
-        del tasks[old.id]
-    loop = asyncio.get_running_loop()
+        def progress(done, total, label):              # in the packer's thread
+            def update():
+                task.done, task.total, task.label = int(done), int(total), str(label)
+                task.message = f"placed {done} of {total} parts ({label})"
+                self.publish(task)
+            loop.call_soon_threadsafe(update)
 
-    def progress(done, total, label):              # in the packer's thread
-        def update():
-            task.done, task.total, task.label = int(done), int(total), str(label)
-            task.message = f"placed {done} of {total} parts ({label})"
-            _publish(api, task)
-        loop.call_soon_threadsafe(update)
+        task.runner = self.ctx.spawn(self._run(task, req, progress), name=f"pack-{task.id}")  # cancelled at stop
+        self.publish(task, force=True)
+        return web.json_response({"task": task.to_dict(), "message": f"packing {task.total} parts as task "
+                                                                     f"{task.id}: GET /api/jobs/pack/{task.id} for "
+                                                                     f"its progress, DELETE to cancel"}, status=202)
 
-    async def run():
-        from .http.errors import ApiError as _ApiError
-        from .planning_api import pack_answer, run_pack
+    async def _run(self, task: PackTask, req: dict, progress) -> None:
         from ..planning.pack import PackCancelled
         try:
-            res = await run_pack(api, req, progress, task.cancel)
+            res = await run_pack(self.ctx, req, progress, task.cancel)
             if task.cancel.is_set():
                 raise PackCancelled("packing cancelled")
-            task.result = await pack_answer(api, req, res)
+            task.result = await pack_answer(self.ctx, req, res)
             task.state, task.done = "done", task.total
             task.message = task.result["message"]
         except asyncio.CancelledError:              # the daemon stops: stop the packer's thread too
@@ -103,7 +126,7 @@ async def start_task(api, req: dict):
             raise
         except PackCancelled:
             task.state, task.message = "cancelled", f"cancelled after {task.done} of {task.total} parts; nothing stored"
-        except _ApiError as e:
+        except ApiError as e:
             task.state, task.message = "failed", e.message
             task.error = {"code": e.code, "message": e.message, **(e.extra or {})}
         except Exception as e:                      # never a silent task: say what broke
@@ -111,44 +134,36 @@ async def start_task(api, req: dict):
             task.error = {"code": "internal", "message": task.message}
         finally:
             task.finished = time.time()
-            _publish(api, task, force=True)
-    task.runner = loop.create_task(run(), name=f"pack-{task.id}")
-    api._tasks.append(task.runner)                  # cancelled if the daemon stops
-    task.runner.add_done_callback(lambda t: api._tasks.remove(t) if t in api._tasks else None)
-    _publish(api, task, force=True)
-    return web.json_response({"task": task.to_dict(), "message": f"packing {task.total} parts as task {task.id}: "
-                                                                 f"GET /api/jobs/pack/{task.id} for its progress, "
-                                                                 f"DELETE to cancel"}, status=202)
+            self.publish(task, force=True)
 
-
-def add_routes(router, api) -> None:
-    from aiohttp import web
-
-    from .http.errors import ApiError
-
-    def find(request) -> PackTask:
+    def find(self, request) -> PackTask:
         tid = request.match_info["task"]
-        task = _tasks(api).get(tid)
+        task = self.tasks.get(tid)
         if task is None:
             raise ApiError(404, "not_found", f"no packing task {tid!r} (tasks are kept in memory until the daemon "
                                              f"restarts, the last {KEEP}); start one with POST /api/jobs/pack "
                                              f'and "background": true')
         return task
 
-    async def get(request):
-        return web.json_response({"task": find(request).to_dict()})
+    async def get(self, request):
+        return web.json_response({"task": self.find(request).to_dict()})
 
-    async def cancel(request):
-        task = find(request)
+    async def cancel(self, request):
+        task = self.find(request)
         if task.state != "running":
             raise ApiError(409, "illegal_transition", f"packing task {task.id} is {task.state}: only a running "
-                                                      f"packing can be cancelled", extra={"task": task.to_dict(result=False)})
+                                                      f"packing can be cancelled",
+                           extra={"task": task.to_dict(result=False)})
         task.cancel.set()
-        _publish(api, task, force=True)
+        self.publish(task, force=True)
         return web.json_response({"task": task.to_dict(), "message": f"cancelling packing task {task.id}"}, status=202)
 
-    router.add_get("/api/jobs/pack/{task}", get)
-    router.add_delete("/api/jobs/pack/{task}", cancel)
+
+def add_routes(router, ctx) -> None:
+    packs = PackTasks(ctx)
+    router.add_post("/api/jobs/pack", packs.pack_job)
+    router.add_get("/api/jobs/pack/{task}", packs.get)
+    router.add_delete("/api/jobs/pack/{task}", packs.cancel)
 
 
 def openapi_paths(_op, _json, _err) -> dict:

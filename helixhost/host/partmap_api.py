@@ -42,8 +42,8 @@ def add_routes(router, api) -> None:
         if f.startswith("builtin:"):
             src, sha = f, f
         else:
-            src = str(await api._call(api.store.file_path, f))
-            sha = (await api._call(api.store.get_file, f))["sha256"]
+            src = str(await api.call(api.store.file_path, f))
+            sha = (await api.call(api.store.get_file, f))["sha256"]
         key = (jid, sha, units)
         async with locks.setdefault(jid, asyncio.Lock()):
             if key not in meshes:
@@ -59,9 +59,9 @@ def add_routes(router, api) -> None:
 
     async def partmap(request):
         from .partmap import disk_frame, label_image, label_png
-        jid = api._job_id(request)
-        job = await api._call(api.store.get_job, jid)
-        machine = api._machine()
+        jid = api.job_id(request)
+        job = await api.call(api.store.get_job, jid)
+        machine = api.machine_profile()
         top = int(machine.build_height_mm / machine.layer_mm) + 1
         raw = request.query.get("rev")
         if raw is None:

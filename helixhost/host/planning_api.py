@@ -1,5 +1,6 @@
-"""HTTP handlers for build planning, mounted by helixhost.api: ``POST /api/jobs/pack`` and
-``GET /api/jobs/{id}/estimate``.  They run the planners in a worker thread (never on the event loop)
+"""Build planning over HTTP: ``GET /api/jobs/{id}/estimate`` (a route component: :func:`add_routes`), and
+the checked packing request, the packer and its answer that ``POST /api/jobs/pack``
+(:mod:`helixhost.host.pack_tasks`) uses.  They run the planners in a worker thread (never on the event loop)
 and answer in the API's error format (``ApiError``: code, message saying what to do)."""
 from __future__ import annotations
 
@@ -12,21 +13,6 @@ import secrets
 from aiohttp import web
 
 MAX_COPIES = 1000
-
-
-async def pack_job(api, request):
-    """Body ``{"parts": [{"file": NAME, "copies": N, "units": "mm"}], "gap_mm": 3, "rotate": "z",
-    "name": "...", "partial": false}`` -> 201 ``{"file": job.yaml (a stored file), "picture_png_base64",
-    "summary", "placements"}``; 422 ``does_not_fit`` with ``unplaced`` when not all fit (unless partial).
-    ``"background": true`` -> 202 ``{"task": ...}`` at once: the packing runs as a task with progress and
-    cancel (helixhost.host.pack_tasks: GET / DELETE /api/jobs/pack/{task})."""
-    body = await api._json_body(request)
-    req = await pack_request(api, body)
-    if body.get("background"):
-        from .pack_tasks import start_task
-        return await start_task(api, req)
-    res = await run_pack(api, req)
-    return web.json_response(await pack_answer(api, req, res), status=201)
 
 
 async def pack_request(api, body: dict) -> dict:
@@ -48,7 +34,7 @@ async def pack_request(api, body: dict) -> dict:
         if not isinstance(units, str):
             raise ApiError(400, "bad_request", f'parts[{i}].units must be text such as "mm" or "inch"')
         f = p["file"]
-        path = f if f.startswith("builtin:") else str(await api._call(api.store.file_path, f))
+        path = f if f.startswith("builtin:") else str(await api.call(api.store.file_path, f))
         specs.append(PartSpec(path, units, copies))
     gap = body.get("gap_mm", 3.0)
     if not isinstance(gap, (int, float)) or isinstance(gap, bool) or not math.isfinite(gap) or not 0 <= gap <= 100:
@@ -60,7 +46,7 @@ async def pack_request(api, body: dict) -> dict:
     if not isinstance(name, str):
         raise ApiError(400, "bad_request", '"name" must be text')
     return {"specs": specs, "gap": float(gap), "rotate": rotate, "name": name,
-            "partial": bool(body.get("partial", False)), "machine": api._machine()}
+            "partial": bool(body.get("partial", False)), "machine": api.machine_profile()}
 
 
 async def run_pack(api, req: dict, progress=None, cancel=None):
@@ -112,20 +98,27 @@ async def pack_answer(api, req: dict, res) -> dict:
                        f'POST /api/jobs {{"file": "{job_file}"}}'}
 
 
-async def estimate_job(api, request):
+def add_routes(router, ctx) -> None:
+    cache: dict = {}
+
+    async def job_estimate(request):
+        return await estimate_job(ctx, request, cache)
+    router.add_get("/api/jobs/{id}/estimate", job_estimate)
+
+
+async def estimate_job(api, request, cache: dict):
     """``GET /api/jobs/{id}/estimate[?preflight=0]`` -> the estimate of the job's file (one worker: the
     daemon does not fork its worker pool for this), cached per job and file content."""
     from .http.errors import ApiError
     from ..planning.estimate import PreflightError, estimate
-    jid = api._job_id(request)
-    job = await api._call(api.store.get_job, jid)
+    jid = api.job_id(request)
+    job = await api.call(api.store.get_job, jid)
     pre = request.query.get("preflight", "1")
     if pre not in ("0", "1"):
         raise ApiError(400, "bad_request", f"preflight={pre!r}: give 0 (time and sand only) or 1 (default)")
-    src = job["file"] if job["file"].startswith("builtin:") else str(await api._call(api.store.file_path, job["file"]))
+    src = job["file"] if job["file"].startswith("builtin:") else str(await api.call(api.store.file_path, job["file"]))
     units = (job.get("options") or {}).get("units", "mm")
-    sha = job["file"] if job["file"].startswith("builtin:") else (await api._call(api.store.get_file, job["file"]))["sha256"]
-    cache = api.__dict__.setdefault("_estimate_cache", {})
+    sha = job["file"] if job["file"].startswith("builtin:") else (await api.call(api.store.get_file, job["file"]))["sha256"]
     key = (jid, sha, units, pre)
     if key in cache:
         return web.json_response({"estimate": cache[key]})
@@ -136,7 +129,7 @@ async def estimate_job(api, request):
         model = src
         if units != "mm" and not src.startswith("builtin:") and Path(src).suffix.lower() not in (".yaml", ".yml"):
             model = Job(name=Path(src).stem, parts=[Part(Path(src), normalize_units(units, src))], source=src)
-        return estimate(model, api._machine(), preflight=pre == "1", workers=1,
+        return estimate(model, api.machine_profile(), preflight=pre == "1", workers=1,
                         accel_rps2=api.settings.print.accel_rps2).to_dict()
     try:
         d = await asyncio.to_thread(run)

@@ -60,6 +60,11 @@ class ServerSettings:
     tls_key: Path | None = None         # PEM private key of tls_cert
     auth_max_failures: int = 5          # failed authentications per client address before backoff
     auth_backoff_max_s: float = 300.0   # longest backoff after repeated failures
+    # the event loop (issue 20, helixhost.host.scheduling, helixhost.host.http.looplag)
+    scheduling: str = "auto"            # auto | rr | nice | off: elevated scheduling of the loop thread
+    rt_priority: int = 10               # SCHED_RR priority of the loop thread (1..99)
+    nice: int = -5                      # the loop thread's niceness when SCHED_RR is not to be had
+    loop_warn_ms: float = 100.0         # a wake-up this late logs "event loop blocked N ms" (once a burst)
 
     @property
     def upload_limit_bytes(self) -> int:
@@ -175,6 +180,10 @@ class Settings:
         cors = s.getlist("cors_origins", [], item=_origin)
         status_hz = s.getfloat("status_hz", 4.0, minval=2.0, maxval=50.0)
         control_timeout_s = s.getfloat("control_timeout_s", 30.0, minval=1.0, maxval=600.0)
+        loop = dict(scheduling=s.getstr("scheduling", "auto", choices=("auto", "rr", "nice", "off")),
+                    rt_priority=s.getint("rt_priority", 10, minval=1, maxval=99),
+                    nice=s.getint("nice", -5, minval=-20, maxval=0),
+                    loop_warn_ms=s.getfloat("loop_warn_ms", 100.0, minval=10.0, maxval=60_000.0))
         if ov.get("port") is not None:
             port = int(ov["port"])
             if not 0 <= port <= 65535:
@@ -185,7 +194,7 @@ class Settings:
                                 data_dir=data_dir, upload_limit_mb=upload_limit_mb, log_file=log_file,
                                 log_max_bytes=log_max_bytes, log_backups=log_backups, log_level=log_level,
                                 log_ring_lines=log_ring_lines, cors_origins=tuple(cors),
-                                status_hz=status_hz, control_timeout_s=control_timeout_s,
+                                status_hz=status_hz, control_timeout_s=control_timeout_s, **loop,
                                 **_access_settings(s, base))
 
         # machine ----------------------------------------------------------------------------

@@ -11,7 +11,8 @@ from __future__ import annotations
 import asyncio
 import sqlite3
 
-from .store import StoreError
+from .http.errors import ApiError
+from .store import Conflict, IllegalTransition, InvalidName, NotFound, StoreError
 
 API_BUSY_MS = 1500     # an API request waits at most this long for a lock, then answers 503
 
@@ -50,3 +51,26 @@ def bounded(store, fn, *a, busy_ms: int = API_BUSY_MS, **kw):
 async def call(store, fn, *a, busy_ms: int = API_BUSY_MS, **kw):
     """Await ``fn(*a, **kw)`` run on a worker thread, bounded as :func:`bounded` is (the loop never waits)."""
     return await asyncio.to_thread(bounded, store, fn, *a, busy_ms=busy_ms, **kw)
+
+
+def api_error(e: StoreError) -> ApiError:
+    """The API's answer to a store error: 503 busy, 404, 409, 400."""
+    if isinstance(e, StoreBusy):                  # locked / full / read-only: try again later (s12h)
+        return ApiError(503, e.code, str(e))
+    if isinstance(e, NotFound):
+        return ApiError(404, "not_found", str(e))
+    if isinstance(e, IllegalTransition):
+        return ApiError(409, "illegal_transition", str(e))
+    if isinstance(e, Conflict):
+        return ApiError(409, "conflict", str(e))
+    if isinstance(e, InvalidName):
+        return ApiError(400, "invalid_name", str(e))
+    return ApiError(400, getattr(e, "code", "bad_request"), str(e))
+
+
+async def api_call(store, fn, *a, **kw):
+    """:func:`call` with the store's errors as the API's (:func:`api_error`)."""
+    try:
+        return await call(store, fn, *a, **kw)
+    except StoreError as e:
+        raise api_error(e) from None

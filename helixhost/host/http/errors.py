@@ -11,9 +11,11 @@ __all__ = ["ApiError", "EngineUnavailable", "error_response", "HTTP_CODES"]
 
 
 class ApiError(Exception):
-    def __init__(self, status: int, code: str, message: str, extra: dict | None = None):
+    def __init__(self, status: int, code: str, message: str, extra: dict | None = None,
+                 headers: dict | None = None):
         super().__init__(message)
         self.status, self.code, self.message, self.extra = status, code, message, extra or {}
+        self.headers = dict(headers or {})       # e.g. WWW-Authenticate on a 401
 
 
 class EngineUnavailable(ApiError):
