@@ -341,8 +341,10 @@ async def test_logs(h):
     logging.getLogger("helixhost.test").info("marker line 12345")
     async with h.session() as s:
         async with s.get("/api/logs?lines=5") as r:
+            assert 1 <= len((await r.json())["lines"]) <= 5
+        async with s.get("/api/logs?lines=200") as r:          # the engine may log after the marker (it retries)
             lines = (await r.json())["lines"]
-        assert 1 <= len(lines) <= 5 and "marker line 12345" in lines[-1]["line"]
+        assert any("marker line 12345" in x["line"] for x in lines)
         async with s.get("/api/logs?lines=-3") as r:
             assert r.status == 400
 

@@ -45,6 +45,7 @@ from aiohttp import web
 
 from . import store_calls
 from .http.errors import ApiError
+from .http.jsonutil import cancel_and_wait, query_int
 
 log = logging.getLogger("helixhost.host.access")
 
@@ -235,7 +236,7 @@ class KeyRing:
         return self.store.key_by_name(LEGACY_NAME)
 
     async def verify(self, secret: str) -> Principal | None:
-        row = self._row_for(secret)
+        row = await store_calls.api_call(self.store, self._row_for, secret)     # off the loop (a store read)
         if row is None or row["revoked"] is not None or row["role"] not in ROLES:
             return None
         digest = hashlib.sha256(secret.encode("utf-8", "replace")).digest()
@@ -452,7 +453,7 @@ class Access:
     async def _credential(self, request, path, addr) -> Principal:
         if path == "/websocket" and "token" in request.query:
             p, why = self.tokens.redeem(request.query.get("token", ""), request.remote)
-            if p is not None and not self.keys.still_valid(p):
+            if p is not None and not await store_calls.api_call(self.store, self.keys.still_valid, p):
                 p, why = None, "the key that asked for the token was revoked"
             if p is None:
                 self.limiter.failure(addr)
@@ -563,7 +564,7 @@ class Access:
                     continue
                 if p.key_id not in valid:
                     try:
-                        valid[p.key_id] = self.keys.still_valid(p)
+                        valid[p.key_id] = await store_calls.call(self.store, self.keys.still_valid, p)
                     except Exception:
                         valid[p.key_id] = True          # a busy database closes nobody
                 if not valid[p.key_id]:
@@ -575,13 +576,7 @@ class Access:
                         pass
 
     async def _stop_watch(self, app) -> None:
-        t = self._watch_task
-        if t is not None:
-            t.cancel()
-            try:
-                await t
-            except (asyncio.CancelledError, Exception):
-                pass
+        await cancel_and_wait(self._watch_task)
 
     # -- routes ---------------------------------------------------------------------------------
     def add_routes(self, app) -> None:
@@ -607,17 +602,13 @@ class Access:
                                   "roles": list(ROLES[:RANK.get(p.role, 0) + 1]) if p.role in ROLES else []})
 
     async def list_keys(self, request):
-        return web.json_response({"keys": [public_key(k) for k in self.store.key_list()]})
+        return web.json_response({"keys": [public_key(k) for k in
+                                           await store_calls.api_call(self.store, self.store.key_list)]})
 
     async def audit(self, request):
-        raw = request.query.get("limit", "100")
-        try:
-            limit = int(raw)
-            if limit < 1:
-                raise ValueError
-        except ValueError:
-            raise _err(400, "bad_request", f"limit={raw!r}: give a whole number >= 1") from None
-        return web.json_response({"audit": self.store.audit_list(min(limit, 10_000))})
+        limit = query_int(request, "limit", 100)
+        return web.json_response({"audit": await store_calls.api_call(self.store, self.store.audit_list,
+                                                                      min(limit, 10_000))})
 
 
 def add_routes(router, ctx) -> None:

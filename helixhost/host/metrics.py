@@ -127,7 +127,8 @@ async def _following_error(ctl, timeout: float = 0.5) -> float | None:
 
 
 async def render(api, faults: FaultCounter | None = None) -> str:
-    st = await api.status()
+    counts = dict(faults.counts) if faults is not None else {}    # with the engine's status, in one loop step:
+    st = await api.status()                                         # (a fault is counted after its state change)
     ctl = api.engine.controller if api.engine.available else None
     x = Exposition()
     x.gauge("helixhost_info", "helixhost version and machine profile", 1, version=__version__,
@@ -198,7 +199,7 @@ async def render(api, faults: FaultCounter | None = None) -> str:
     if faults is not None:
         kinds = [("inkjet", k) for k in LINK_FAULTS] + [("drive", k) for k in DRIVE_FAULTS]
         x.family("helixhost_faults_total", "counter", "faults by source and kind since the daemon started",
-                 [({"source": s, "kind": k}, faults.counts.get((s, k), 0)) for s, k in kinds])
+                 [({"source": s, "kind": k}, counts.get((s, k), 0)) for s, k in kinds])
     try:
         jobs = await api.call(api.store.list_jobs)
         x.family("helixhost_jobs", "gauge", "jobs in the store by state",

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["jsonable"]
+__all__ = ["jsonable", "query_int", "cancel_and_wait"]
 
 
 def jsonable(x: Any):
@@ -22,3 +22,29 @@ def jsonable(x: Any):
         except Exception:
             pass
     return str(x)
+
+
+def query_int(request, name: str, default: int, example: str = "") -> int:
+    """The query parameter ``name`` as a whole number >= 1 (``default`` when absent); 400 naming it otherwise."""
+    from .errors import ApiError
+    raw = request.query.get(name, str(default))
+    try:
+        n = int(raw)
+        if n < 1:
+            raise ValueError
+    except ValueError:
+        raise ApiError(400, "bad_request", f"{name}={raw!r}: give a whole number >= 1"
+                                           f"{', e.g. ' + example if example else ''}") from None
+    return n
+
+
+async def cancel_and_wait(task) -> None:
+    """Cancel a background task and wait until it has stopped (its own errors swallowed: it is being stopped)."""
+    import asyncio
+    if task is None:
+        return
+    task.cancel()
+    try:
+        await task
+    except (asyncio.CancelledError, Exception):
+        pass

@@ -12,6 +12,8 @@ from __future__ import annotations
 import asyncio
 import logging
 
+from .jsonutil import cancel_and_wait
+
 __all__ = ["LoopMonitor", "BUCKETS_S"]
 
 log = logging.getLogger("helixhost.loop")
@@ -39,12 +41,7 @@ class LoopMonitor:
 
     async def stop(self) -> None:
         t, self._task = self._task, None
-        if t is not None:
-            t.cancel()
-            try:
-                await t
-            except (asyncio.CancelledError, Exception):
-                pass
+        await cancel_and_wait(t)
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()

@@ -10,6 +10,7 @@ import logging
 from aiohttp import web
 
 from ..http.errors import ApiError
+from ..http.jsonutil import query_int
 from .common import validate_model
 
 log = logging.getLogger("helixhost.api")
@@ -90,13 +91,7 @@ class Jobs:
         return web.json_response({"deleted": jid})
 
     async def history(self, request):
-        raw = request.query.get("limit", "50")
-        try:
-            limit = int(raw)
-            if limit < 1:
-                raise ValueError
-        except ValueError:
-            raise ApiError(400, "bad_request", f"limit={raw!r}: give a whole number >= 1")
+        limit = query_int(request, "limit", 50)
         return web.json_response({"jobs": await self.ctx.call(self.ctx.store.history, limit),
                                   "events": await self.ctx.call(self.ctx.store.events, None, limit)})
 

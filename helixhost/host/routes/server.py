@@ -4,7 +4,7 @@ from __future__ import annotations
 from aiohttp import web
 
 from ... import __version__
-from ..http.errors import ApiError
+from ..http.jsonutil import query_int
 from ..http.app import API_VERSION
 from ..openapi import spec as openapi_spec
 
@@ -20,13 +20,7 @@ def add_routes(router, ctx) -> None:
         return web.json_response(openapi_spec())
 
     async def logs(request):
-        raw = request.query.get("lines", "200")
-        try:
-            n = int(raw)
-            if n < 1:
-                raise ValueError
-        except ValueError:
-            raise ApiError(400, "bad_request", f"lines={raw!r}: give a whole number >= 1, e.g. /api/logs?lines=100")
+        n = query_int(request, "lines", 200, "/api/logs?lines=100")
         lines = ctx.ring.lines(min(n, 100_000)) if ctx.ring is not None else []
         return web.json_response({"lines": lines})
 
