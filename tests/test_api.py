@@ -464,6 +464,8 @@ def test_real_daemon(procs, tmp_path):
         async with aiohttp.ClientSession() as s:
             async with s.get(base + "/api/version") as r:
                 assert r.status == 200
+                sched = (await r.json())["scheduling"]
+                assert sched["asked"] == "auto" and sched["policy"].startswith("SCHED_"), sched
             async with s.get(base + "/api/printer") as r:
                 assert r.status == 401
             async with s.get(base + "/api/printer", headers={"X-Api-Key": key + "x"}) as r:
@@ -486,7 +488,9 @@ def test_real_daemon(procs, tmp_path):
     rest = p.communicate(timeout=30)[0].decode()
     assert p.returncode == 0, rest
     assert "stopped" in rest
-    assert "listening on" in (data / "daemon.log").read_text()
+    log_text = (data / "daemon.log").read_text()
+    assert "listening on" in log_text
+    assert "scheduling of the event loop thread: SCHED_" in log_text      # it says what it got (issue 20)
     # restart on the same data: same key, the job is still there
     p2, port2, _, out2 = start_daemon(procs, tmp_path)
     assert not any("generated a new API key" in line for line in out2)

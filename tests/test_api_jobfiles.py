@@ -116,3 +116,25 @@ async def test_status_codes_for_keys_and_roles(hj):
     assert r.returncode == 0, r.stderr
     st, hdr, body = await asyncio.to_thread(http, url, "GET", None, {"X-Api-Key": viewer})
     assert st == 401 and "WWW-Authenticate" in hdr and "revoked" in body["error"]["message"], (st, body)
+
+
+async def test_the_cli_sends_a_local_job_file_with_its_parts(hj, tmp_path):
+    """On the controller PC a job file names local parts (relative or absolute): ``helixhost job submit``
+    uploads them first and sends the job file naming the uploaded files; the daemon's rule holds."""
+    local = tmp_path / "work"
+    (local / "sub").mkdir(parents=True)
+    (local / "sub" / "bracket.stl").write_bytes(stl())
+    (local / "lid.stl").write_bytes(stl())
+    job = local / "two.yaml"
+    job.write_text(f"name: two\nparts:\n  - file: sub/bracket.stl\n  - file: {local / 'lid.stl'}\n")
+    p = await asyncio.create_subprocess_exec(PYTHON, "-m", "helixhost.cli", "job", "--url", hj.url, "--api-key", KEY,
+                                             "submit", str(job), stdout=asyncio.subprocess.PIPE,
+                                             stderr=asyncio.subprocess.PIPE)
+    out, err = await asyncio.wait_for(p.communicate(), 120)
+    assert p.returncode == 0, (out.decode(), err.decode())
+    names = {f["name"] for f in hj.store.list_files()}
+    assert {"bracket.stl", "lid.stl", "two.yaml"} <= names, names
+    (jb,) = hj.store.list_jobs()
+    assert jb["file"] == "two.yaml"
+    text = hj.store.file_path("two.yaml").read_text()
+    assert str(local) not in text and "bracket.stl" in text, text

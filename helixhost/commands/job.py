@@ -76,7 +76,7 @@ class Client:
     def post(self, path, obj=None):
         return self.request("POST", path, json.dumps(obj or {}).encode(), "application/json")
 
-    def upload(self, path: Path, units: str | None = None) -> dict:
+    def upload(self, path: Path, units: str | None = None, data: bytes | None = None) -> dict:
         boundary = uuid.uuid4().hex
         parts = []
         if units:
@@ -84,9 +84,30 @@ class Client:
         fname = path.name.replace('"', "_")
         parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="{fname}"\r\n'
                      f'Content-Type: application/octet-stream\r\n\r\n'.encode())
-        parts.append(path.read_bytes())
+        parts.append(path.read_bytes() if data is None else data)
         parts.append(f"\r\n--{boundary}--\r\n".encode())
         return self.request("POST", "/api/files", b"".join(parts), f"multipart/form-data; boundary={boundary}")
+
+
+def _with_parts_uploaded(c: Client, p: Path) -> bytes | None:
+    """A job file's local parts (issue 24): the daemon resolves parts only among its uploaded files, so upload
+    each part named by a local path first and send the job file naming the uploaded names (None: not a job
+    file, sent as it is)."""
+    if p.suffix.lower() not in (".yaml", ".yml"):
+        return None
+    import yaml
+    data = yaml.safe_load(p.read_text())
+    if not isinstance(data, dict) or "pattern" in data or not isinstance(data.get("parts"), list):
+        return None
+    for part in data["parts"]:
+        f = part.get("file") if isinstance(part, dict) else None
+        if isinstance(f, str) and not f.startswith("builtin:"):
+            local = (p.parent / f).expanduser()
+            if not local.is_file():
+                raise ApiFailure(0, "no_file", f"{p}: part {f!r}: no such file ({local})")
+            part["file"] = c.upload(local, part.get("units"))["file"]["name"]
+            print(f"uploaded part {local.name} as {part['file']}")
+    return yaml.safe_dump(data, sort_keys=False).encode()
 
 
 def register(sub) -> None:
@@ -231,7 +252,7 @@ def run(args) -> int:
                 p = Path(f)
                 if not p.is_file():
                     raise ApiFailure(0, "no_file", f"{f}: no such file")
-                up = c.upload(p, args.units)
+                up = c.upload(p, args.units, _with_parts_uploaded(c, p))
                 name = up["file"]["name"]
                 print(f"uploaded {p.name} as {name} ({up['file']['size']} bytes)")
             body = {"file": name}
