@@ -156,7 +156,8 @@ SPEC: dict = {
                 "type": "object", "required": ["code", "message"],
                 "properties": {"code": {"type": "string"}, "message": {"type": "string"}}}}},
             "Version": {"type": "object", "properties": {"server": {"type": "string"}, "api": {"type": "string"},
-                                                         "version": {"type": "string"}, "text": {"type": "string"}}},
+                                                         "version": {"type": "string"}, "text": {"type": "string"},
+                                                         "scheduling": {"type": "object", "description": "the event loop thread's scheduling (policy, priority, nice, asked, note)"}}},
             "File": {"type": "object", "properties": {"name": {"type": "string"}, "original": {"type": "string"},
                                                       "size": {"type": "integer"}, "sha256": {"type": "string"},
                                                       "uploaded": {"type": "number"}}},
@@ -196,7 +197,7 @@ SPEC: dict = {
                                       "available": {"type": "boolean"}, "state": {"type": "string"},
                                       "error": {"type": ["string", "null"]}}},
                                   "job": {"oneOf": [{"$ref": "#/components/schemas/Job"}, {"type": "null"}]},
-                                  "machine": {"type": "string"}}},
+                                  "machine": {"type": "string"}, "scheduling": {"type": "object", "description": "the event loop thread's scheduling (policy, priority, nice, asked, note)"}}},
         },
     },
 }
