@@ -29,10 +29,14 @@ def test_pack_progress_bar_and_cancel(stack):    # noqa: F811
             # the bar follows the daemon's task: wait until it has placed two parts, then compare
             wait_for(lambda: stack.api("GET", f"/api/jobs/pack/{tid}")["task"]["done"] >= 2, timeout=120,
                      what="two parts placed")
-            shown = wait_for(lambda: (lambda m: int(m.group(1)) if m and int(m.group(1)) >= 2 else None)(
-                re.match(r"(\d+) / 60 parts", text(d, "pack-progress-text") or "")), timeout=10,
-                what="the bar showing two parts")
-            frac = float(d.find_element("id", "pack-progress").get_attribute("data-progress"))
+            def text_and_progress():                  # in one read: the task goes on between two reads
+                return d.execute_script(
+                    "return [document.getElementById('pack-progress-text').textContent,"
+                    " document.getElementById('pack-progress').dataset.progress]")
+            shown, frac = wait_for(lambda: (lambda tp, m: (int(m.group(1)), float(tp[1]))
+                                            if m and int(m.group(1)) >= 2 else None)(
+                *(lambda tp: (tp, re.match(r"(\d+) / 60 parts", tp[0] or "")))(text_and_progress())),
+                timeout=10, what="the bar showing two parts")
             assert abs(frac - shown / 60) < 1e-3 and visible(d, "pack-progress") and visible(d, "btn-pack-cancel")
             # the bar's drawn width follows (it eases over 0.4 s, and the task goes on): drawn width and the
             # progress read in one go must agree once the easing has settled
