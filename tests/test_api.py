@@ -161,7 +161,8 @@ async def test_missing_and_wrong_key(h):
                 assert body["error"]["code"] == "unauthorized" and "X-Api-Key" in body["error"]["message"]
     async with h.session("wrong-key-wrong-key") as s:
         async with s.get("/api/jobs") as r:
-            assert r.status == 403 and (await r.json())["error"]["code"] == "forbidden"
+            assert r.status == 401 and (await r.json())["error"]["code"] == "unauthorized"
+            assert r.headers["WWW-Authenticate"] == 'ApiKey realm="helixhost", header="X-Api-Key"'
         async with s.get("/api/version") as r:
             assert r.status == 200
     async with h.session() as s:
@@ -340,8 +341,10 @@ async def test_logs(h):
     logging.getLogger("helixhost.test").info("marker line 12345")
     async with h.session() as s:
         async with s.get("/api/logs?lines=5") as r:
+            assert 1 <= len((await r.json())["lines"]) <= 5
+        async with s.get("/api/logs?lines=200") as r:          # the engine may log after the marker (it retries)
             lines = (await r.json())["lines"]
-        assert 1 <= len(lines) <= 5 and "marker line 12345" in lines[-1]["line"]
+        assert any("marker line 12345" in x["line"] for x in lines)
         async with s.get("/api/logs?lines=-3") as r:
             assert r.status == 400
 
@@ -461,10 +464,12 @@ def test_real_daemon(procs, tmp_path):
         async with aiohttp.ClientSession() as s:
             async with s.get(base + "/api/version") as r:
                 assert r.status == 200
+                sched = (await r.json())["scheduling"]
+                assert sched["asked"] == "auto" and sched["policy"].startswith("SCHED_"), sched
             async with s.get(base + "/api/printer") as r:
                 assert r.status == 401
             async with s.get(base + "/api/printer", headers={"X-Api-Key": key + "x"}) as r:
-                assert r.status == 403
+                assert r.status == 401 and "WWW-Authenticate" in r.headers
             hdr = {"X-Api-Key": key}
             async with s.get(base + "/api/printer", headers=hdr) as r:
                 st = await r.json()
@@ -483,7 +488,9 @@ def test_real_daemon(procs, tmp_path):
     rest = p.communicate(timeout=30)[0].decode()
     assert p.returncode == 0, rest
     assert "stopped" in rest
-    assert "listening on" in (data / "daemon.log").read_text()
+    log_text = (data / "daemon.log").read_text()
+    assert "listening on" in log_text
+    assert "scheduling of the event loop thread: SCHED_" in log_text      # it says what it got (issue 20)
     # restart on the same data: same key, the job is still there
     p2, port2, _, out2 = start_daemon(procs, tmp_path)
     assert not any("generated a new API key" in line for line in out2)

@@ -152,6 +152,10 @@ async def metrics_samples(ctx, x) -> None:
 
 
 def add_routes(router, ctx) -> None:
+    if hasattr(ctx, "start_checks"):
+        ctx.start_checks.append(pre_start)      # the materials and maintenance check before every start
+    if hasattr(ctx, "metrics_sources"):
+        ctx.metrics_sources.append(metrics_samples)   # materials, counters, heads, maintenance in /metrics
     def _kind(request) -> str:
         try:
             return materials._kind(request.match_info["kind"])
