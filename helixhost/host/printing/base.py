@@ -53,6 +53,7 @@ class PrintConfig:
     codec: str | int                 # auto: 2 when the driver reports it, else 1
     auto_resume_after_s: float = 5.0     # self-healing (:mod:`.heal`): link healthy this long, then resume
     auto_resume_max: int = 3             # at most this many automatic resumes per job
+    serial_pattern: str | None = None    # print.serial_pattern: the parts' serials (issue 22, host.serials)
     drive_options: dict | None = None    # DriveClient's timeout_s, max_failed_polls, rtu_retries (settings drive.*)
 
 
@@ -67,7 +68,8 @@ def read_settings(settings) -> PrintConfig:
                        auto_resume=pr.auto_resume, codec=pr.codec,
                        auto_resume_after_s=pr.auto_resume_after_s, auto_resume_max=pr.auto_resume_max,
                        drive_options={"timeout_s": drv.timeout_s, "max_failed_polls": drv.max_failed_polls,
-                                      "rtu_retries": drv.rtu_retries})
+                                      "rtu_retries": drv.rtu_retries},
+                       serial_pattern=getattr(pr, "serial_pattern", None))
 
 
 # ------------------------------------------------------------------------------------------ helpers

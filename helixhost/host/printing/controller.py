@@ -41,8 +41,8 @@ import os
 import time
 
 from ...geometry.machine import Machine
-from ..pipeline import PipelineError, RevolutionPipeline, WorkerPool
-from .. import exclusion, ledger, serials
+from ..pipeline import PipelineError, RevolutionPipeline, WorkerPool  # noqa: F401 (RevolutionPipeline: tests)
+from .. import exclusion, ledger
 from .keeper import ConnectionKeeper
 from . import drivestop
 from .base import (ACTIVE_JOB_STATES, LoopLag, PrintConfig, PrintError, StopPrint as _Stop,  # noqa: F401 (re-exported)
@@ -51,6 +51,7 @@ from .events import ControllerEvents
 from .heal import AutoResumer
 from .governor import RateMeter, SpeedGovernor
 from .pictures import LivePictures
+from .preparing import Preparing
 from .recovering import Recovering
 from .runner import SegmentRunner
 from .segment import Segment
@@ -67,7 +68,7 @@ __all__ = ["PrintController", "PrintError", "PrintConfig", "read_settings", "wir
 log = logging.getLogger("helixhost.printer")
 
 # ------------------------------------------------------------------------------------------ controller
-class PrintController(ControllerEvents, SegmentRunner, Stopping, Recovering):
+class PrintController(ControllerEvents, Preparing, SegmentRunner, Stopping, Recovering):
     """The print engine of the daemon.  See the module docstring; API per docs/CONTRACTS.md.
 
     ``settings``: daemon settings (read once by :func:`read_settings`); ``store``: a
@@ -90,7 +91,6 @@ class PrintController(ControllerEvents, SegmentRunner, Stopping, Recovering):
     def __init__(self, settings, store, machine, *, record_dir=None, worker_delay_s: float = 0.0,
                  mp_context: str = "spawn"):
         self.cfg = read_settings(settings)
-        self._serial_pattern = getattr(getattr(settings, "print", None), "serial_pattern", None)  # issue 22
         if record_dir is not None:
             self.cfg.record_dir = os.fspath(record_dir)
         self.store = store
@@ -342,23 +342,7 @@ class PrintController(ControllerEvents, SegmentRunner, Stopping, Recovering):
         t_job = time.monotonic()
         try:
             try:
-                model = self._model_of(job)
-                units = dict(job.get("options") or {}).get("units")
-                self.codec = self._resolve_codec()
-                self._pipe = RevolutionPipeline(model, self.machine, workers=self.cfg.workers, units=units,
-                                                lookahead_revs=self.cfg.lookahead_revs,
-                                                record_dir=self.cfg.record_dir, codec=self.codec,
-                                                worker_delay_s=self.worker_delay_s, mp_context=self.mp_context,
-                                                pool=self.workers)
-                self._pipe.mark_texts = await serials.mark_texts(self.store, job, self._serial_pattern, self.machine)
-                self.info = await self._pipe.start()
-                serials.driver_event(self.storeguard, self.job_id, getattr(self.link, "info", None))  # issue 22
-                # parts excluded earlier (before a pause, a crash or a restart): they stay out
-                self._pipe.exclusions = exclusion.exclusions_of(self.store.get_job(job["id"]))
-                ledger.feed_for(self.store).job(self.job_id, self._pipe)   # fired counts from here (issue 23)
-                if len(self.info.revolutions) == 0:
-                    raise PrintError(f"job {self.job_id}: the model holds no material inside the printable "
-                                     f"annulus ({self.machine.r_min_mm:.1f}..{self.machine.r_max_mm:.1f} mm)")
+                await self._prepare(job)
             except (PipelineError, PrintError) as e:
                 raise _Stop(str(e)) from e
             start_line = self.info.first_line if resume_from is None else int(resume_from)
