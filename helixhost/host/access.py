@@ -91,6 +91,7 @@ ROUTE_ROLES: dict[tuple[str, str], str] = {
     ("GET", "/api/jobs/pack/{task}"): "viewer",               # a background packing's progress / result
     ("DELETE", "/api/jobs/pack/{task}"): "operator",          # cancel it
     ("GET", "/api/history"): "viewer",
+    ("GET", "/api/notify"): "viewer",                        # delivery targets, backlog; the OPC UA server
     ("GET", "/websocket"): "viewer",
     ("POST", "/api/access/oneshot"): "viewer",
     ("GET", "/api/access/whoami"): "viewer",

@@ -884,6 +884,8 @@ class Api:
         _partmap_routes(r, self)
         from .pack_tasks import add_routes as _pack_task_routes              # issue 13: packing progress, cancel
         _pack_task_routes(r, self)
+        from .notify.routes import add_routes as _notify_routes              # issue 24: delivery targets, OPC UA
+        _notify_routes(r, self)
         r.add_get("/websocket", self.websocket)
         self.access.add_routes(app)
         from .metrics import add_routes as add_metrics_routes

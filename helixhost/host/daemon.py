@@ -191,6 +191,8 @@ async def run(settings: Settings, verbose: int = 0, engine_factory=None) -> int:
         log.info("released %d stale start claim(s) of a previous run", n)
     engine = Engine(settings, store, machine, factory=engine_factory)
     app = make_app(settings, store, key, machine=machine, engine=engine, ring=ring)
+    from .notify import PlantServices                 # issue 24: events outbox (webhooks, MQTT), OPC UA
+    plant = app["plant"] = PlantServices(settings, store, engine, machine)
     runner = web.AppRunner(app, access_log=logging.getLogger("aiohttp.access"), handle_signals=False,
                            shutdown_timeout=5.0)
     await runner.setup()
@@ -233,6 +235,7 @@ async def run(settings: Settings, verbose: int = 0, engine_factory=None) -> int:
         except (NotImplementedError, RuntimeError):
             pass
     engine_task = asyncio.ensure_future(engine.start())
+    await plant.start()
     sd_notify("READY=1\nSTATUS=listening on port %d" % port)
     try:
         await stop.wait()
@@ -246,6 +249,7 @@ async def run(settings: Settings, verbose: int = 0, engine_factory=None) -> int:
             except (asyncio.CancelledError, Exception):
                 pass
         await engine.close(timeout=max(60.0, settings.server.control_timeout_s))
+        await plant.close()
         await runner.cleanup()
         store.close()
         log.info("stopped")

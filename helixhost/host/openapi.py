@@ -239,6 +239,8 @@ from .partmap_api import openapi_paths as _partmap_paths   # noqa: E402  (issue 
 SPEC["paths"].update(_partmap_paths(_op, _err, _png, JOB_ID))
 from .pack_tasks import openapi_paths as _pack_task_paths   # noqa: E402  (issue 13)
 SPEC["paths"].update(_pack_task_paths(_op, _json, _err))
+from .notify.routes import openapi_paths as _notify_paths   # noqa: E402  (issue 24)
+SPEC["paths"].update(_notify_paths(_op, _json))
 
 
 def spec() -> dict:

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import ConfigError, Section, config_dir, load_yaml
+from .notify.config import NotifySettings, OpcUaSettings, notify_settings, opcua_settings
 
 log = logging.getLogger("helixhost.settings")
 
@@ -117,6 +118,8 @@ class Settings:
     inkjet: InkjetSettings = field(default_factory=InkjetSettings)
     drive: DriveSettings = field(default_factory=DriveSettings)
     print: PrintSettings = field(default_factory=PrintSettings)
+    notify: NotifySettings = field(default_factory=NotifySettings)     # issue 24: webhooks, MQTT (host.notify)
+    opcua: OpcUaSettings = field(default_factory=OpcUaSettings)        # issue 24: the OPC UA server
     source: str = "<defaults>"
 
     # -- loading -------------------------------------------------------------------------------
@@ -225,8 +228,11 @@ class Settings:
             auto_resume_max=pr.getint("auto_resume_max", 3, minval=0, maxval=100),
             codec=_codec(pr, "codec", "auto"))
 
+        notify = notify_settings(top, base)
+        opcua = opcua_settings(top)
         top.check_unused()
-        return cls(server=server, machine=machine, inkjet=inkjet, drive=drive, print=prt, source=source)
+        return cls(server=server, machine=machine, inkjet=inkjet, drive=drive, print=prt, notify=notify,
+                   opcua=opcua, source=source)
 
     # -- derived -------------------------------------------------------------------------------
     @property
