@@ -57,7 +57,8 @@ class Sim:
 
     def settings_dict(self, data_dir: Path, **print_kw) -> dict:
         pr = {"lookahead_revs": 3, "workers": 2, "sync_tolerance_lines": 8, "prefill_lines": 2000,
-              "accel_rps2": 2.0, "speed_margin": 0.8}
+              "accel_rps2": 2.0, "speed_margin": 0.8,
+              "build_box_interlock": False}   # tests print job after job; the interlock has its own test
         pr.update(print_kw)
         return {"server": {"port": 0, "data_dir": str(data_dir), "log_file": ""},
                 "machine": {"profile": "helix-mini"},

@@ -91,7 +91,9 @@ ROUTE_ROLES: dict[tuple[str, str], str] = {
     ("GET", "/api/jobs/pack/{task}"): "viewer",               # a background packing's progress / result
     ("DELETE", "/api/jobs/pack/{task}"): "operator",          # cancel it
     ("GET", "/api/history"): "viewer",
-    ("GET", "/api/notify"): "viewer",                        # delivery targets, backlog; the OPC UA server
+    ("GET", "/api/notify"): "viewer",
+    ("GET", "/api/printer/build_box"): "viewer",
+    ("POST", "/api/printer/build_box"): "operator",          # open (the drive goes limp first), emptied, exchanged                        # delivery targets, backlog; the OPC UA server
     ("GET", "/websocket"): "viewer",
     ("POST", "/api/access/oneshot"): "viewer",
     ("GET", "/api/access/whoami"): "viewer",

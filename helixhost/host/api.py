@@ -467,6 +467,12 @@ class Api:
         if not isinstance(options, dict):
             raise ApiError(400, "bad_request", '"options" must be a JSON object')
         options = dict(options, units=units)
+        if body.get("start_at", options.get("start_at")) is not None:      # issue 24: held until its time
+            from .buildbox import parse_start_at
+            try:
+                options["start_at"] = parse_start_at(body.get("start_at", options.get("start_at")))
+            except ValueError as e:
+                raise ApiError(400, "bad_request", str(e)) from None
         if file.startswith("builtin:"):
             path = file
         else:
@@ -886,6 +892,8 @@ class Api:
         _pack_task_routes(r, self)
         from .notify.routes import add_routes as _notify_routes              # issue 24: delivery targets, OPC UA
         _notify_routes(r, self)
+        from .buildbox_api import add_routes as _buildbox_routes             # issue 24: the build box interlock
+        _buildbox_routes(r, self)
         r.add_get("/websocket", self.websocket)
         self.access.add_routes(app)
         from .metrics import add_routes as add_metrics_routes

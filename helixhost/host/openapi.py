@@ -241,6 +241,8 @@ from .pack_tasks import openapi_paths as _pack_task_paths   # noqa: E402  (issue
 SPEC["paths"].update(_pack_task_paths(_op, _json, _err))
 from .notify.routes import openapi_paths as _notify_paths   # noqa: E402  (issue 24)
 SPEC["paths"].update(_notify_paths(_op, _json))
+from .buildbox_api import openapi_paths as _buildbox_paths   # noqa: E402  (issue 24)
+SPEC["paths"].update(_buildbox_paths(_op, _json, _err))
 
 
 def spec() -> dict:

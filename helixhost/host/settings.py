@@ -94,6 +94,7 @@ class DriveSettings:
     map: str = "generic-cia402"
     device_id: int = 1
     poll_hz: float = 50.0
+    idle_disable_s: float = 60.0        # no job this long: the drive goes to 'switch on disabled' (0 = never; issue 24)
 
 
 @dataclass(frozen=True)
@@ -109,6 +110,7 @@ class PrintSettings:
     auto_resume_after_s: float = 5.0    # a job paused by a link loss resumes once the link was healthy this long (0: off)
     auto_resume_max: int = 3            # at most this many automatic resumes per job (0: off)
     codec: str | int = "auto"           # "auto", 1 (drop levels) or 2 (coverage runs on the driver's tile)
+    build_box_interlock: bool = True    # a new job waits for the box to be confirmed empty (issue 24, host.buildbox)
 
 
 @dataclass(frozen=True)
@@ -211,7 +213,8 @@ class Settings:
         drive = DriveSettings(url=_url(d, "url", DriveSettings.url, ("tcp://", "rtu://")),
                               map=d.getstr("map", "generic-cia402"),
                               device_id=d.getint("device_id", 1, minval=0, maxval=247),
-                              poll_hz=d.getfloat("poll_hz", 50.0, minval=1.0, maxval=1000.0))
+                              poll_hz=d.getfloat("poll_hz", 50.0, minval=1.0, maxval=1000.0),
+                              idle_disable_s=d.getfloat("idle_disable_s", 60.0, minval=0.0, maxval=86400.0))
 
         # print ------------------------------------------------------------------------------
         pr = top.getsection("print", {})
@@ -226,7 +229,8 @@ class Settings:
             auto_resume=pr.getbool("auto_resume", True),
             auto_resume_after_s=pr.getfloat("auto_resume_after_s", 5.0, minval=0.0, maxval=3600.0),
             auto_resume_max=pr.getint("auto_resume_max", 3, minval=0, maxval=100),
-            codec=_codec(pr, "codec", "auto"))
+            codec=_codec(pr, "codec", "auto"),
+            build_box_interlock=pr.getbool("build_box_interlock", True))
 
         notify = notify_settings(top, base)
         opcua = opcua_settings(top)

@@ -18,6 +18,7 @@ class PlantServices:
         self.settings, self.store, self.engine, self.machine = settings, store, engine, machine
         self.outbox = None
         self.opcua = None
+        self.buildbox = None
         self.opcua_error: str | None = None
 
     def printer_state(self) -> dict:
@@ -28,6 +29,9 @@ class PlantServices:
                 "job_id": st.get("job_id")}
 
     async def start(self) -> None:
+        from ..buildbox import BuildBox               # the interlock, the idle drive, scheduled starts
+        self.buildbox = BuildBox(self.settings, self.store, self.engine)
+        await self.buildbox.start()
         ns = self.settings.notify
         sinks = []
         name = getattr(self.machine, "name", "helix")
@@ -68,3 +72,5 @@ class PlantServices:
                 log.exception("closing the OPC UA server failed")
         if self.outbox is not None:
             await self.outbox.close()
+        if self.buildbox is not None:
+            await self.buildbox.close()

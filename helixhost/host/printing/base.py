@@ -53,6 +53,7 @@ class PrintConfig:
     codec: str | int                 # auto: 2 when the driver reports it, else 1
     auto_resume_after_s: float = 5.0     # self-healing (:mod:`.heal`): link healthy this long, then resume
     auto_resume_max: int = 3             # at most this many automatic resumes per job
+    build_box_interlock: bool = True     # a new job waits for the build box to be confirmed empty (host.buildbox)
 
 
 def read_settings(settings) -> PrintConfig:
@@ -64,7 +65,8 @@ def read_settings(settings) -> PrintConfig:
                        prefill_lines=pr.prefill_lines, accel_rps2=pr.accel_rps2, speed_margin=pr.speed_margin,
                        record_dir=os.fspath(pr.record_dir) if pr.record_dir else None,
                        auto_resume=pr.auto_resume, codec=pr.codec,
-                       auto_resume_after_s=pr.auto_resume_after_s, auto_resume_max=pr.auto_resume_max)
+                       auto_resume_after_s=pr.auto_resume_after_s, auto_resume_max=pr.auto_resume_max,
+                       build_box_interlock=getattr(pr, "build_box_interlock", True))
 
 
 # ------------------------------------------------------------------------------------------ helpers

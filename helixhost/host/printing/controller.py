@@ -335,6 +335,11 @@ class PrintController:
             if job.get("state") not in ("queued", "interrupted"):
                 raise PrintError(f"job {job_id} is {job.get('state')}; only a queued or interrupted job can be "
                                  f"started (queue it again to reprint it)")
+            from .. import buildbox          # issue 24: the build box interlock, a scheduled start
+            why = await asyncio.to_thread(buildbox.start_refusal, self.store, job,
+                                          bool(getattr(self.cfg, "build_box_interlock", True)))
+            if why is not None:
+                raise PrintError(f"job {job_id} not started: {why}")
             resume_from = None
             if job.get("state") == "interrupted":
                 # an interrupted print continues from its journal (the operator decided it is safe)
