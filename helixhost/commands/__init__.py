@@ -5,4 +5,4 @@ The module's ``register`` adds its sub-parser and sets ``func=run`` where
 :mod:`helixhost.cli` so that ``helixhost --help`` stays fast.
 """
 COMMANDS = ["slice", "preview", "demo", "serve", "job", "pack", "estimate", "keys", "audit", "calibrate",
-            "check_driver", "check_drive"]
+            "check_driver", "check_drive", "box"]

@@ -89,6 +89,16 @@ class Client:
         return self.request("POST", "/api/files", b"".join(parts), f"multipart/form-data; boundary={boundary}")
 
 
+def register_client_options(parser) -> None:
+    """--url, --api-key, --config, --data-dir, --timeout: how a command finds the running daemon."""
+    parser.add_argument("--url", default=None, help="daemon URL (default: $HELIXHOST_URL or from the settings)")
+    parser.add_argument("--api-key", default=None,
+                        help="API key (default: $HELIXHOST_API_KEY, the settings, or data_dir/api_key)")
+    parser.add_argument("--config", metavar="FILE", default=None, help="settings file to find the URL and key")
+    parser.add_argument("--data-dir", metavar="DIR", default=None, help="daemon data folder (where api_key is)")
+    parser.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for each API answer")
+
+
 def register(sub) -> None:
     p = sub.add_parser("job", help="submit and control print jobs on the running daemon",
                        description="Submit and control print jobs on a running 'helixhost serve'.")
