@@ -108,6 +108,14 @@ def _with_parts_uploaded(c: Client, p: Path) -> bytes | None:
             part["file"] = c.upload(local, part.get("units"))["file"]["name"]
             print(f"uploaded part {local.name} as {part['file']}")
     return yaml.safe_dump(data, sort_keys=False).encode()
+def register_client_options(parser) -> None:
+    """--url, --api-key, --config, --data-dir, --timeout: how a command finds the running daemon."""
+    parser.add_argument("--url", default=None, help="daemon URL (default: $HELIXHOST_URL or from the settings)")
+    parser.add_argument("--api-key", default=None,
+                        help="API key (default: $HELIXHOST_API_KEY, the settings, or data_dir/api_key)")
+    parser.add_argument("--config", metavar="FILE", default=None, help="settings file to find the URL and key")
+    parser.add_argument("--data-dir", metavar="DIR", default=None, help="daemon data folder (where api_key is)")
+    parser.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for each API answer")
 
 
 def register(sub) -> None:

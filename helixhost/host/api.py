@@ -57,6 +57,8 @@ COMPONENTS = [
     ".routes.control",            # start, pause, resume, abort
     ".routes.consumables",        # materials, counters, head health, maintenance; a start check (issue 23)
     ".routes.record",             # the build record, serials, marks (issue 22)
+    ".buildbox_api",              # /api/printer/build_box: the interlock between jobs (issue 24)
+    ".notify.routes",             # /api/notify: event delivery targets, the OPC UA server (issue 24)
     ".exclusion_api",             # exclude a part mid-print (issue 13)
     ".calibration_api",           # /api/calibration (issue 14)
     ".partmap_api",               # /api/jobs/{id}/partmap.png: click a part on the disk (issue 13)

@@ -224,6 +224,8 @@ async def _run(settings: Settings, ring, engine_factory) -> int:
     engine = Engine(settings, store, machine, factory=engine_factory)
     sched = _start_scheduling(settings)
     app = make_app(settings, store, key, machine=machine, engine=engine, ring=ring, scheduling=sched)
+    from .notify import PlantServices                 # issue 24: events outbox (webhooks, MQTT), OPC UA, build box
+    plant = app["plant"] = PlantServices(settings, store, engine, machine)
     runner = web.AppRunner(app, access_log=logging.getLogger("aiohttp.access"), handle_signals=False,
                            shutdown_timeout=5.0)
     await runner.setup()
@@ -266,6 +268,7 @@ async def _run(settings: Settings, ring, engine_factory) -> int:
         except (NotImplementedError, RuntimeError):
             pass
     engine_task = asyncio.ensure_future(engine.start())
+    await plant.start()
     sd_notify("READY=1\nSTATUS=listening on port %d" % port)
     try:
         await stop.wait()
@@ -279,6 +282,7 @@ async def _run(settings: Settings, ring, engine_factory) -> int:
             except (asyncio.CancelledError, Exception):
                 pass
         await engine.close(timeout=max(60.0, settings.server.control_timeout_s))
+        await plant.close()
         await runner.cleanup()
         store.close()
         log.info("stopped")

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import ConfigError, Section, config_dir, load_yaml
+from .notify.config import NotifySettings, OpcUaSettings, notify_settings, opcua_settings
 
 log = logging.getLogger("helixhost.settings")
 
@@ -101,6 +102,7 @@ class DriveSettings:
     timeout_s: float = 0.5              # one Modbus request's response timeout (firmware_protocol/DRIVES.md)
     max_failed_polls: int = 3           # failed status polls in a row that call the drive's link lost
     rtu_retries: int = 2                # rtu://: a command without a good answer is sent again this often
+    idle_disable_s: float = 60.0        # no job this long: the drive goes to 'switch on disabled' (0 = never; issue 24)
 
 
 @dataclass(frozen=True)
@@ -117,6 +119,7 @@ class PrintSettings:
     auto_resume_max: int = 3            # at most this many automatic resumes per job (0: off)
     codec: str | int = "auto"           # "auto", 1 (drop levels) or 2 (coverage runs on the driver's tile)
     serial_pattern: str = "{machine}-{yyyymmdd}-{job}-{part:03d}"   # part serials (helixhost.host.serials)
+    build_box_interlock: bool = True    # a new job waits for the box to be confirmed empty (issue 24, host.buildbox)
 
 
 @dataclass(frozen=True)
@@ -126,6 +129,8 @@ class Settings:
     inkjet: InkjetSettings = field(default_factory=InkjetSettings)
     drive: DriveSettings = field(default_factory=DriveSettings)
     print: PrintSettings = field(default_factory=PrintSettings)
+    notify: NotifySettings = field(default_factory=NotifySettings)     # issue 24: webhooks, MQTT (host.notify)
+    opcua: OpcUaSettings = field(default_factory=OpcUaSettings)        # issue 24: the OPC UA server
     source: str = "<defaults>"
 
     # -- loading -------------------------------------------------------------------------------
@@ -225,7 +230,8 @@ class Settings:
                               timeout_s=d.getfloat("timeout_s", DriveSettings.timeout_s, minval=0.05, maxval=2.0),
                               max_failed_polls=d.getint("max_failed_polls", DriveSettings.max_failed_polls,
                                                         minval=1, maxval=20),
-                              rtu_retries=d.getint("rtu_retries", DriveSettings.rtu_retries, minval=0, maxval=5))
+                              rtu_retries=d.getint("rtu_retries", DriveSettings.rtu_retries, minval=0, maxval=5),
+                              idle_disable_s=d.getfloat("idle_disable_s", 60.0, minval=0.0, maxval=86400.0))
 
         # print ------------------------------------------------------------------------------
         pr = top.getsection("print", {})
@@ -240,10 +246,14 @@ class Settings:
             auto_resume=pr.getbool("auto_resume", True),
             auto_resume_after_s=pr.getfloat("auto_resume_after_s", 5.0, minval=0.0, maxval=3600.0),
             auto_resume_max=pr.getint("auto_resume_max", 3, minval=0, maxval=100),
-            codec=_codec(pr, "codec", "auto"), serial_pattern=_serial_pattern(pr))
+            codec=_codec(pr, "codec", "auto"), serial_pattern=_serial_pattern(pr),
+            build_box_interlock=pr.getbool("build_box_interlock", True))
 
+        notify = notify_settings(top, base)
+        opcua = opcua_settings(top)
         top.check_unused()
-        return cls(server=server, machine=machine, inkjet=inkjet, drive=drive, print=prt, source=source)
+        return cls(server=server, machine=machine, inkjet=inkjet, drive=drive, print=prt, notify=notify,
+                   opcua=opcua, source=source)
 
     # -- derived -------------------------------------------------------------------------------
     @property

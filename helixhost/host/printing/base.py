@@ -55,6 +55,7 @@ class PrintConfig:
     auto_resume_max: int = 3             # at most this many automatic resumes per job
     serial_pattern: str | None = None    # print.serial_pattern: the parts' serials (issue 22, host.serials)
     drive_options: dict | None = None    # DriveClient's timeout_s, max_failed_polls, rtu_retries (settings drive.*)
+    build_box_interlock: bool = True     # a new job waits for the build box to be confirmed empty (host.buildbox)
 
 
 def read_settings(settings) -> PrintConfig:
@@ -69,7 +70,8 @@ def read_settings(settings) -> PrintConfig:
                        auto_resume_after_s=pr.auto_resume_after_s, auto_resume_max=pr.auto_resume_max,
                        drive_options={"timeout_s": drv.timeout_s, "max_failed_polls": drv.max_failed_polls,
                                       "rtu_retries": drv.rtu_retries},
-                       serial_pattern=getattr(pr, "serial_pattern", None))
+                       serial_pattern=getattr(pr, "serial_pattern", None),
+                       build_box_interlock=getattr(pr, "build_box_interlock", True))
 
 
 # ------------------------------------------------------------------------------------------ helpers

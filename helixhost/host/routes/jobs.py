@@ -12,6 +12,7 @@ from aiohttp import web
 from ..http.errors import ApiError
 from ..http.jsonutil import query_int
 from .. import serials
+from ..buildbox import parse_start_at
 from .common import validate_model
 
 log = logging.getLogger("helixhost.api")
@@ -71,6 +72,11 @@ class Jobs:
         if not isinstance(options, dict):
             raise ApiError(400, "bad_request", '"options" must be a JSON object')
         options = dict(options, units=units)
+        if body.get("start_at", options.get("start_at")) is not None:      # issue 24: held until its time
+            try:
+                options["start_at"] = parse_start_at(body.get("start_at", options.get("start_at")))
+            except ValueError as e:
+                raise ApiError(400, "bad_request", str(e)) from None
         path = file if file.startswith("builtin:") else await ctx.call(ctx.store.file_path, file)
         await asyncio.to_thread(validate_model, ctx, path, file, units)
         job = await ctx.call(ctx.store.create_job, file, name, options,
