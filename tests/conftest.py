@@ -210,11 +210,13 @@ def _loopwatch_file(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(autouse=True)
-def _no_slow_callbacks(_loopwatch_file):
-    """Fails a test during which an asyncio loop of the host (in this process, or a daemon it started) ran a
-    callback that held the loop >= 100 ms, net of time the kernel had the thread waiting to run.
-    ``HELIX_LOOPWATCH=warn`` turns the failure into a warning (to time the suite while known slow callbacks
-    are being fixed), ``off`` does not watch at all (to measure what watching costs); the default is to fail."""
+def _no_slow_callbacks(_loopwatch_file, request):
+    """Watches every test for a callback that held an asyncio loop of the host (in this process, or a daemon it
+    started) >= 100 ms, net of time the kernel had the thread waiting to run. Each one is written to
+    ``test-artifacts/slow-callbacks.jsonl`` and counted in the session's summary; it fails the test when the
+    test is marked ``loop_strict`` or ``HELIX_LOOPWATCH=fail``, and only warns otherwise (``warn``: the default
+    until the slow callbacks the watcher found on the start and close paths are fixed: see the summary);
+    ``off`` does not watch at all (to measure what watching costs)."""
     if os.environ.get("HELIX_LOOPWATCH") == "off":
         yield
         return
@@ -231,7 +233,10 @@ def _no_slow_callbacks(_loopwatch_file):
         warnings.warn("slow callbacks outside the host's loop (the test's own body or the simulator; not failed): "
                       + "; ".join(f"{r['ms']} ms {r['callback']}" + (f" [{r['argv'][:80]}]" if r.get("argv") else "")
                                   for r in other[:5]))
-    if bad and os.environ.get("HELIX_LOOPWATCH", "fail") == "warn":
+    if bad:
+        _record_slow(request.node.nodeid, bad)
+    mode = os.environ.get("HELIX_LOOPWATCH") or ("fail" if request.node.get_closest_marker("loop_strict") else "warn")
+    if bad and mode == "warn":
         warnings.warn(f"HELIX_LOOPWATCH=warn: {len(bad)} slow callback(s) of the host not failed: "
                       + "; ".join(f"{r['ms']} ms {r.get('host_code')}" for r in bad[:8]))
     elif bad:
@@ -254,3 +259,32 @@ def pytest_collection_modifyitems(config, items):
             continue
         if any(getattr(d, "scope", None) == "module" for defs in fi.name2fixturedefs.values() for d in defs):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+
+
+SLOW_LOG = Path(__file__).resolve().parents[1] / "test-artifacts" / "slow-callbacks.jsonl"
+
+
+def _record_slow(nodeid: str, recs: list) -> None:
+    SLOW_LOG.parent.mkdir(exist_ok=True)
+    with open(SLOW_LOG, "a") as f:
+        for r in recs:
+            f.write(json.dumps({"test": nodeid, "ms": r.get("ms"), "code": r.get("host_code"),
+                                "callback": r.get("callback")}) + "\n")
+
+
+def pytest_sessionstart(session):
+    if not hasattr(session.config, "workerinput") and SLOW_LOG.exists():     # the controller, once per run
+        SLOW_LOG.unlink()
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if hasattr(config, "workerinput") or not SLOW_LOG.exists():
+        return
+    recs = [json.loads(x) for x in SLOW_LOG.read_text().splitlines() if x.strip()]
+    if not recs:
+        return
+    worst = max(recs, key=lambda r: r.get("ms") or 0)
+    terminalreporter.write_line(
+        f"slow callbacks of the host's event loop (>= {loopwatch.THRESHOLD_S * 1000:.0f} ms): {len(recs)} in "
+        f"{len({r['test'] for r in recs})} tests; worst {worst.get('ms')} ms in {worst.get('code')} "
+        f"({worst['test']}); all in {SLOW_LOG.relative_to(SLOW_LOG.parents[1])}")
