@@ -20,6 +20,8 @@ import json
 import logging
 import time
 
+from ..aiotasks import stop_task
+
 log = logging.getLogger("helixhost.buildbox")
 
 __all__ = ["BOX_SQL", "BuildBox", "box_state", "parse_start_at", "start_refusal"]
@@ -203,9 +205,4 @@ class BuildBox:
         self._task = asyncio.get_running_loop().create_task(self._run(), name="build-box")
 
     async def close(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except (asyncio.CancelledError, Exception):
-                pass
+        await stop_task(self._task)

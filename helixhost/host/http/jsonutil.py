@@ -38,13 +38,4 @@ def query_int(request, name: str, default: int, example: str = "") -> int:
     return n
 
 
-async def cancel_and_wait(task) -> None:
-    """Cancel a background task and wait until it has stopped (its own errors swallowed: it is being stopped)."""
-    import asyncio
-    if task is None:
-        return
-    task.cancel()
-    try:
-        await task
-    except (asyncio.CancelledError, Exception):
-        pass
+from ...aiotasks import stop_task as cancel_and_wait  # noqa: E402  (one home: helixhost.aiotasks)

@@ -23,6 +23,8 @@ import logging
 import re
 import time
 
+from ...aiotasks import stop_task
+
 log = logging.getLogger("helixhost.notify")
 
 __all__ = ["Outbox", "event_payload", "CURSOR_SQL"]
@@ -193,12 +195,7 @@ class _Dispatcher:
         self._task = asyncio.get_running_loop().create_task(self.run(), name=f"notify-{self.target}")
 
     async def close(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except (asyncio.CancelledError, Exception):
-                pass
+        await stop_task(self._task)
 
 
 class Outbox:

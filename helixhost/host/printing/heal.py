@@ -38,7 +38,7 @@ import asyncio
 import logging
 import math
 import time
-from .tasks import stop_tasks
+from ...aiotasks import stop_tasks
 
 from ... import wire as P
 from .base import PrintError, StopPrint, as_dict, wire_job_id

@@ -15,7 +15,7 @@ import asyncio
 import logging
 import time
 
-from .tasks import stop_task
+from ...aiotasks import stop_task
 
 log = logging.getLogger("helixhost.printer")
 

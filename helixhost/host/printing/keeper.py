@@ -18,7 +18,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from .tasks import stop_tasks
+from ...aiotasks import stop_tasks
 
 log = logging.getLogger("helixhost.printer")
 
