@@ -275,3 +275,37 @@ async def test_a_poll_rate_the_line_cannot_carry_is_clamped_with_a_warning(procs
         assert c.status()["poll_fit"]["clamped"] is False
     finally:
         await c.close()
+
+
+_NO_IMPORT_ON_LOOP = r'''
+import asyncio, json, sys, threading
+from helixhost.motion import DriveClient
+seen, loop_tid = [], []
+def hook(event, args):
+    if event == "import" and loop_tid and threading.get_ident() == loop_tid[0]:
+        seen.append(args[0])
+sys.addaudithook(hook)
+async def main():
+    c = DriveClient(sys.argv[1], "generic-cia402", poll_hz=20, auto_reconnect=False)
+    await asyncio.to_thread(int)    # the loop's thread pool, which a daemon has started long before a connect
+    loop_tid.append(threading.get_ident())
+    await c.connect()
+    await c.next_sample()
+    await c.reconnect()
+    await c.next_sample()
+    await c.close()
+    print(json.dumps({"imports": seen, "polls": c.polls}))
+asyncio.run(main())
+'''
+
+
+def test_the_drive_client_imports_nothing_on_its_event_loop(procs):
+    """The first connect imported pymodbus on the loop: on a busy PC that held the daemon's loop for 3 to 6 s
+    (the loop watch caught ``DriveClient._make_client``). Judged by the interpreter's own import audit events
+    raised on the loop's thread, in a fresh process (pymodbus not yet imported), over the RTU pty line."""
+    sim = RtuSim(procs)
+    out = subprocess.run([PYTHON, "-c", _NO_IMPORT_ON_LOOP, sim.url], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["polls"] >= 2
+    assert got["imports"] == [], f"modules imported on the event loop: {got['imports']}"

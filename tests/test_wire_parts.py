@@ -6,6 +6,8 @@ from __future__ import annotations
 import asyncio
 import socket
 
+import loopwatch
+
 import numpy as np
 import pytest
 
@@ -76,6 +78,29 @@ async def test_transport_names_the_device_while_it_cannot_reopen():
         assert "next attempt in" in text
     finally:
         await tr.close()
+
+
+async def test_transport_close_holds_no_loop_and_writes_nothing_after_it():
+    """pyserial's socket:// close sleeps 0.3 s: on the loop that was a 300 ms callback every close (the loop
+    watch, net of run-queue wait). Closed on a worker thread now; when close returns, both threads have ended
+    and a frame written after it reaches nothing (the peer sees the end of the stream, no bytes)."""
+    loop = asyncio.get_running_loop()
+    srv, port, tr, peer = await opened(lambda d: None, lambda t: None, lambda: None)
+    threads = list(tr._threads)
+    try:
+        tr.write(b"before")
+        assert await asyncio.wait_for(loop.sock_recv(peer, 100), 5) == b"before"
+        with loopwatch.watching() as w:
+            await tr.close()
+        assert threads and not any(t.is_alive() for t in threads)
+        tr.write(b"after close")
+        assert await asyncio.wait_for(loop.sock_recv(peer, 100), 5) == b""
+        held = [r for r in w.slow if "transport.py" in str(r.get("host_code"))]
+        assert not held, f"close held the loop: {held}"
+    finally:
+        await tr.close()
+        peer.close()
+        srv.close()
 
 
 def block(first, count, nbytes=100):

@@ -28,6 +28,7 @@ dict with ``type``, ``message`` and ``time`` (host monotonic seconds):
 from __future__ import annotations
 
 import asyncio
+import importlib
 import inspect
 import logging
 import os
@@ -188,6 +189,9 @@ class DriveClient(PollerMixin, SequencerMixin, RtuLineMixin):
                                        reconnect_delay_max=0, **o)
 
     async def _open(self) -> None:
+        # pymodbus is imported on first use (the CLI starts without it), on a worker thread: an import on the loop
+        # took seconds on a busy PC (the .py files read, the GIL shared with the reader and slicing threads)
+        await asyncio.to_thread(importlib.import_module, "pymodbus.client")
         if self._client is not None:
             self._client.close()
         self._client = self._make_client()

@@ -73,8 +73,15 @@ class SerialTransport:
         return self._closing.is_set()
 
     async def close(self) -> None:
-        self._closing.set()
+        """Stop both threads and close the port; once it returns nothing more is written. The port is closed and
+        the threads joined on a worker thread: pyserial's ``socket://`` close sleeps 0.3 s, a real tty's close
+        may wait for its output to drain, and a reader thread closing a failed port holds ``_lock`` meanwhile."""
+        self._closing.set()               # the writer writes nothing from here on
         self._txq.put(None)
+        await asyncio.to_thread(self._shut)
+        self.ok = False
+
+    def _shut(self) -> None:
         with self._lock:
             ser, self._ser = self._ser, None
         if ser is not None:
@@ -83,9 +90,8 @@ class SerialTransport:
             except Exception:
                 pass
         for t in self._threads:
-            await asyncio.to_thread(t.join, 2.0)
+            t.join(2.0)
         self._threads.clear()
-        self.ok = False
 
     def device_name(self) -> str:
         """The configured URL, with the device it resolves to when that differs (a symlink)."""
