@@ -7,6 +7,7 @@ since). Judged by values the test wrote to the drive itself and reads back, and 
 injected faults."""
 from __future__ import annotations
 
+import asyncio
 import json
 import subprocess
 
@@ -59,7 +60,7 @@ async def _client(sim, **kw):
 
 
 async def test_a_late_reply_is_not_taken_for_the_next_request(procs):
-    sim = RtuSim(procs)
+    sim = await asyncio.to_thread(RtuSim, procs)   # its start-up waits on a pipe: not on the loop
     c = await _client(sim)
     try:
         for _ in range(3):
@@ -83,7 +84,7 @@ async def test_reconnect_flushes_a_reply_from_before_it(procs):
     """A two-register reply (the position) that comes after the host gave up and reconnected must not answer
     the reconnect's statusword read (one register): without the settle reconnect() fails on a reply of the
     wrong size, or takes a wrong statusword."""
-    sim = RtuSim(procs)
+    sim = await asyncio.to_thread(RtuSim, procs)
     c = await _client(sim)
     events = []
     c.add_listener(events.append)
@@ -253,7 +254,7 @@ async def test_a_poll_rate_the_line_cannot_carry_is_clamped_with_a_warning(procs
     import asyncio
     import logging
     import time
-    sim = RtuSim(procs, baud=19200)
+    sim = await asyncio.to_thread(RtuSim, procs, baud=19200)
     caplog.set_level(logging.WARNING, logger="helixhost.motion")
     c = DriveClient(sim.url, "generic-cia402", poll_hz=50, timeout_s=0.5)
     await c.connect()
