@@ -55,6 +55,30 @@ def test_word_order_encoding():
     assert b.decode("position_actual", [0xFFFE, 0xFFFF]) == -2
 
 
+def test_a_map_file_is_parsed_once_per_version_and_each_load_has_its_own_dicts(tmp_path, monkeypatch):
+    """A DriveClient is made on the event loop at every reconnect: its map's YAML is parsed once per version
+    of the file (15-30 ms CPU a parse, bench/bench_loop_cpu.py), and a changed file is read again."""
+    import os
+    import yaml
+    from helixhost.motion import maps
+    parsed = []
+    real = maps.load_yaml_section
+    monkeypatch.setattr(maps, "load_yaml_section", lambda p: parsed.append(p) or real(p))   # counts, then parses
+    d = base_map()
+    path = tmp_path / "mine.yaml"
+    path.write_text(yaml.safe_dump(d))
+    a, b = DriveMap.load(path), DriveMap.load(path)
+    assert a == b and a is not b and a.registers is not b.registers and a.counts_per_rev == 131072
+    a.registers.pop("statusword")
+    assert "statusword" in b.registers and "statusword" in DriveMap.load(path).registers
+    assert len(parsed) == 1
+    d["counts_per_rev"] = 262144
+    path.write_text(yaml.safe_dump(d))
+    st = os.stat(path)
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))   # a new version even within one mtime tick
+    assert DriveMap.load(path).counts_per_rev == 262144 and len(parsed) == 2
+
+
 def base_map():
     import yaml
     from helixhost.config import resolve_profile

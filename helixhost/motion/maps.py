@@ -4,7 +4,7 @@ loaded and checked by :meth:`DriveMap.load`; raw register words <-> values."""
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from ..config import Section, load_yaml_section, resolve_profile, available_profiles
 from .cia402 import HOMING_CURRENT_POSITION
@@ -41,6 +41,9 @@ REQUIRED_REGISTERS = ("controlword", "statusword", "position_actual", "velocity_
 POSITION_UNITS = ("counts",)
 VELOCITY_UNITS = {"counts_per_s": None, "rpm": 1 / 60.0, "rps": 1.0}
 ACCEL_UNITS = {"counts_per_s2": None, "rpm_per_s": 1 / 60.0, "rps2": 1.0}
+
+
+_LOADED: dict = {}   # (real path, mtime_ns, size) -> DriveMap parsed from it (DriveMap.load)
 
 
 @dataclass(frozen=True)
@@ -104,7 +107,19 @@ class DriveMap:
         if isinstance(name_or_path, DriveMap):
             return name_or_path
         path = resolve_profile("drives", name_or_path)
-        return cls.from_section(load_yaml_section(path))
+        try:
+            st = os.stat(path)
+            key = (os.path.realpath(path), st.st_mtime_ns, st.st_size)
+        except OSError:
+            key = None                      # load_yaml_section says what is wrong with the path
+        m = _LOADED.get(key) if key else None
+        if m is None:
+            m = cls.from_section(load_yaml_section(path))
+            if key:
+                _LOADED[key] = m
+        # a DriveClient is made on the event loop (at every reconnect): the YAML is parsed once per file version
+        # (15-30 ms CPU each time before); each caller gets its own dicts (the Registers are frozen)
+        return replace(m, registers=dict(m.registers), units=dict(m.units))
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "<dict>") -> "DriveMap":
