@@ -130,9 +130,10 @@ async def test_rtu_faults_below_the_threshold_are_retried_and_the_print_is_exact
     from driver_record import assert_fired_exactly
     from test_printer_hil import small_job, wait_line, wait_state
     mini, sim, store, pc = _rtu_print_rig(procs, tmp_path, time_scale=2.0)
+    # the test's model sliced before the controller connects: on the loop, after it, it starved the drive's polls
+    job = small_job(store, tmp_path, mini, height_mm=6.0)
     await pc.start()
     try:
-        job = small_job(store, tmp_path, mini, height_mm=6.0)
         await pc.start_job(job["id"])
         await wait_line(pc, pc.info.first_line + mini.lines_per_rev // 2, 60)
         failed0 = pc.drive.status()["failed_polls"]
@@ -178,6 +179,8 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
     from driver_record import assert_fired_prefix
     from test_printer_hil import small_job, wait_line, wait_state
     mini, sim, store, pc = _rtu_print_rig(procs, tmp_path, auto_resume_max=0)
+    # the test's model sliced before the controller connects: on the loop, after it, it starved the drive's polls
+    job = small_job(store, tmp_path, mini, height_mm=3.0)
     await pc.start()
     drive_lost = asyncio.Event()
     seen: list = []              # what reached the controller, in order: "drive_lost", "underrun"
@@ -203,7 +206,6 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
             return _ctl(ev)
         pc.link._listeners[i] = relay
     try:
-        job = small_job(store, tmp_path, mini, height_mm=3.0)
         await pc.start_job(job["id"])
         await wait_line(pc, pc.info.first_line + mini.lines_per_rev // 2, 60)
         assert sim.control(op="inject", target="rtu", fault="silent", count=40)["ok"]

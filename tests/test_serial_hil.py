@@ -143,9 +143,10 @@ async def test_whole_print_over_rtu_and_inkjet_pty(procs, tmp_path):
     from helixhost.host.settings import Settings
     settings = Settings.from_dict(cfg, source="<test>", base_dir=tmp_path)
     pc = PrintController(settings, store, mini, record_dir=tmp_path / "rec")
+    # the test's model sliced before the controller connects: on the loop, after it, it starved the drive's polls
+    job = small_job(store, tmp_path, mini)
     await pc.start()
     try:
-        job = small_job(store, tmp_path, mini)
         await pc.start_job(job["id"])
         # while it prints: the inkjet pty is set to the configured speed (termios, not ignored)
         fd = os.open(sim.ready["inkjet_url"], os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
