@@ -7,6 +7,7 @@ since). Judged by values the test wrote to the drive itself and reads back, and 
 injected faults."""
 from __future__ import annotations
 
+import asyncio
 import json
 import subprocess
 
@@ -59,7 +60,7 @@ async def _client(sim, **kw):
 
 
 async def test_a_late_reply_is_not_taken_for_the_next_request(procs):
-    sim = RtuSim(procs)
+    sim = await asyncio.to_thread(RtuSim, procs)   # its start-up waits on a pipe: not on the loop
     c = await _client(sim)
     try:
         for _ in range(3):
@@ -83,7 +84,7 @@ async def test_reconnect_flushes_a_reply_from_before_it(procs):
     """A two-register reply (the position) that comes after the host gave up and reconnected must not answer
     the reconnect's statusword read (one register): without the settle reconnect() fails on a reply of the
     wrong size, or takes a wrong statusword."""
-    sim = RtuSim(procs)
+    sim = await asyncio.to_thread(RtuSim, procs)
     c = await _client(sim)
     events = []
     c.add_listener(events.append)
@@ -129,9 +130,10 @@ async def test_rtu_faults_below_the_threshold_are_retried_and_the_print_is_exact
     from driver_record import assert_fired_exactly
     from test_printer_hil import small_job, wait_line, wait_state
     mini, sim, store, pc = _rtu_print_rig(procs, tmp_path, time_scale=2.0)
+    # the test's model sliced before the controller connects: on the loop, after it, it starved the drive's polls
+    job = small_job(store, tmp_path, mini, height_mm=6.0)
     await pc.start()
     try:
-        job = small_job(store, tmp_path, mini, height_mm=6.0)
         await pc.start_job(job["id"])
         await wait_line(pc, pc.info.first_line + mini.lines_per_rev // 2, 60)
         failed0 = pc.drive.status()["failed_polls"]
@@ -177,6 +179,8 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
     from driver_record import assert_fired_prefix
     from test_printer_hil import small_job, wait_line, wait_state
     mini, sim, store, pc = _rtu_print_rig(procs, tmp_path, auto_resume_max=0)
+    # the test's model sliced before the controller connects: on the loop, after it, it starved the drive's polls
+    job = small_job(store, tmp_path, mini, height_mm=3.0)
     await pc.start()
     drive_lost = asyncio.Event()
     seen: list = []              # what reached the controller, in order: "drive_lost", "underrun"
@@ -202,7 +206,6 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
             return _ctl(ev)
         pc.link._listeners[i] = relay
     try:
-        job = small_job(store, tmp_path, mini, height_mm=3.0)
         await pc.start_job(job["id"])
         await wait_line(pc, pc.info.first_line + mini.lines_per_rev // 2, 60)
         assert sim.control(op="inject", target="rtu", fault="silent", count=40)["ok"]
@@ -253,7 +256,7 @@ async def test_a_poll_rate_the_line_cannot_carry_is_clamped_with_a_warning(procs
     import asyncio
     import logging
     import time
-    sim = RtuSim(procs, baud=19200)
+    sim = await asyncio.to_thread(RtuSim, procs, baud=19200)
     caplog.set_level(logging.WARNING, logger="helixhost.motion")
     c = DriveClient(sim.url, "generic-cia402", poll_hz=50, timeout_s=0.5)
     await c.connect()
@@ -275,3 +278,37 @@ async def test_a_poll_rate_the_line_cannot_carry_is_clamped_with_a_warning(procs
         assert c.status()["poll_fit"]["clamped"] is False
     finally:
         await c.close()
+
+
+_NO_IMPORT_ON_LOOP = r'''
+import asyncio, json, sys, threading
+from helixhost.motion import DriveClient
+seen, loop_tid = [], []
+def hook(event, args):
+    if event == "import" and loop_tid and threading.get_ident() == loop_tid[0]:
+        seen.append(args[0])
+sys.addaudithook(hook)
+async def main():
+    c = DriveClient(sys.argv[1], "generic-cia402", poll_hz=20, auto_reconnect=False)
+    await asyncio.to_thread(int)    # the loop's thread pool, which a daemon has started long before a connect
+    loop_tid.append(threading.get_ident())
+    await c.connect()
+    await c.next_sample()
+    await c.reconnect()
+    await c.next_sample()
+    await c.close()
+    print(json.dumps({"imports": seen, "polls": c.polls}))
+asyncio.run(main())
+'''
+
+
+def test_the_drive_client_imports_nothing_on_its_event_loop(procs):
+    """The first connect imported pymodbus on the loop: on a busy PC that held the daemon's loop for 3 to 6 s
+    (the loop watch caught ``DriveClient._make_client``). Judged by the interpreter's own import audit events
+    raised on the loop's thread, in a fresh process (pymodbus not yet imported), over the RTU pty line."""
+    sim = RtuSim(procs)
+    out = subprocess.run([PYTHON, "-c", _NO_IMPORT_ON_LOOP, sim.url], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["polls"] >= 2
+    assert got["imports"] == [], f"modules imported on the event loop: {got['imports']}"
