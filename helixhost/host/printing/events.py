@@ -81,11 +81,10 @@ class ControllerEvents:
     def _fault(self, source: str, message: str) -> None:
         log.warning("fault (%s): %s", source, message)
         self._publish("fault", source=source, message=message)
-        if self.job_id is not None:
-            try:
-                self.storeguard.event(self.job_id, "fault", f"{source}: {message}")
-            except Exception:
-                pass
+        try:        # with no job too: every fault is an event with an id, delivered by the outbox (issue 24)
+            self.storeguard.event(self.job_id, "fault", f"{source}: {message}")
+        except Exception:
+            pass
 
     def _on_link_event(self, ev) -> None:
         ev = ev if isinstance(ev, dict) else {"type": str(getattr(ev, "type", ev)), "message": str(ev)}
