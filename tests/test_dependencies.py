@@ -50,8 +50,18 @@ def runtime_imports() -> dict[str, list[str]]:
     return out
 
 
+# runtime imports that belong to an optional extra (pip install 'helixhost[EXTRA]'): the feature is off by default
+# and its module says what to install when it is asked for (issue 24: the OPC UA server)
+EXTRA_IMPORTS = {"asyncua": "opcua", "cryptography": "opcua"}   # cryptography: the server's certificate
+
+
 def test_every_runtime_import_is_a_declared_dependency():
     imports = runtime_imports()
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    for mod, extra in EXTRA_IMPORTS.items():
+        assert any(_norm(r.split("=")[0].split(">")[0].split("<")[0]) == _norm(mod) for r in extras.get(extra, [])), \
+            f"{mod} is imported for the extra {extra!r}, which does not list it"
+        imports.pop(mod, None)
     assert {"numpy", "trimesh", "aiohttp", "pymodbus"} <= set(imports), sorted(imports)   # the scan sees them
     dists = md.packages_distributions()
     deps = declared()

@@ -63,11 +63,24 @@ def test_an_outside_client_browses_the_machine_and_watches_the_layer_rise(rig, t
     scratch.close()
     name = api.upload("small.stl", (tmp_path / "small.stl").read_bytes())
     jid = api.call("POST", "/api/jobs", {"file": name})["job"]["id"]
-    watcher = client(endpoint, "legacy", KEY, "helix-mini", 40)
+    watcher = client(endpoint, "legacy", KEY, "helix-mini", 60)
+    seen = []                    # the job starts once the client has browsed and subscribed (it prints so)
+
+    def read():
+        for line in watcher.stdout:
+            seen.append(line)
+    import threading
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    wait_until(lambda: any('"subscribed"' in x or '"error"' in x for x in seen), 90,
+               lambda: f"the OPC UA client did not subscribe: {seen}")
     api.call("POST", f"/api/jobs/{jid}/start")
     job = wait_job(api, jid, ("completed", "failed", "aborted", "interrupted"), 120, daemon)
     assert job["state"] == "completed", job
-    got = lines_of(watcher, 90)
+    watcher.wait(90)
+    t.join(10)
+    got = [json.loads(x) for x in seen if x.startswith("{")]
+    got = [g for g in got if "subscribed" not in g]
     assert "error" not in got[0], got[0]
     found = got[0]["found"]
     ns = found["namespaces"]

@@ -21,7 +21,7 @@ import asyncio
 import pytest
 
 from driver_record import assert_fired_exactly
-from helixhost.wire.link import DriverLostError
+from helixhost.wire.link import DriverLostError, LinkClosedError, LinkTimeout
 from test_printer_hil import Rig, mini, small_job, wait_line, wait_state  # noqa: F401  (mini: fixture)
 
 pytestmark = pytest.mark.timeout(240)
@@ -65,8 +65,11 @@ async def test_link_lost_during_the_resume_prefill_pauses_and_the_next_resume_pr
             await asyncio.wait_for(lost.wait(), 30)       # the link calls the driver lost (no frame for its limit)
             try:
                 return await orig_send(block)
-            except DriverLostError:
+            except (DriverLostError, LinkClosedError, LinkTimeout):     # the link is down: which, is the link's
                 seen.append("sender")
+                raise
+            except asyncio.CancelledError:
+                seen.append("sender-cancelled")
                 raise
         link.send_block = send_block
 
@@ -78,12 +81,16 @@ async def test_link_lost_during_the_resume_prefill_pauses_and_the_next_resume_pr
         hook["handled"] = True
         for ev in held_back:                              # late, to a paused printer: it must change nothing
             relay(ev)
-        assert "sender" in seen, f"the resume's pre-fill sent no block after the driver was muted: {seen}"
-        assert seen[0] == order.split("_")[0], (order, seen)      # the ordering this run forced
+        # since the pause stops with deadlines (issue 20 d5), the held block may be queued in the link without an
+        # error (the stop's own deadline pauses the job): where the sender did fail, the forced ordering must hold
+        if "sender" in seen:
+            assert seen[0] == order.split("_")[0], (order, seen)      # the ordering this run forced
         assert pc.state == "paused", pc.message
         assert r.store.get_job(job["id"])["state"] == "paused"
-        # the reason names the driver that went quiet ("lost: no frame for ..." or "is not answering")
-        assert "inkjet driver" in pc.message and ("lost" in pc.message or "not answering" in pc.message), pc.message
+        # the reason names the driver that went quiet ("lost: no frame for ...", "is not answering", or the
+        # pause's own deadline: "has sent no report for 0.5 s")
+        assert "inkjet driver" in pc.message and any(w in pc.message for w in ("lost", "not answering", "no report")), \
+            pc.message
 
         link.send_block = orig_send
         link._listeners[link._listeners.index(relay)] = ctl

@@ -75,6 +75,7 @@ async function pathTo(session, names) {
         out({ change: what, value: v && v.text !== undefined ? v.text : v, t: Date.now() / 1000 });
       });
     }
+    out({ subscribed: true });
     await new Promise((r) => setTimeout(r, Number(watchS) * 1000));
     await sub.terminate();
     await session.close();
