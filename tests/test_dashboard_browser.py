@@ -174,7 +174,8 @@ class Stack:
             f"machine:\n  profile: {self.profile}\n"
             f"inkjet:\n  url: {inkjet_url}\n"
             f"drive:\n  url: tcp://127.0.0.1:{modbus}\n"
-            "print:\n  workers: 1\n  lookahead_revs: 2\n")
+            "print:\n  workers: 1\n  lookahead_revs: 2\n"
+            "  build_box_interlock: false\n")     # one daemon prints job after job for the browser tests
         self.cfg, self.http = cfg, http
         self.daemon_log = open(self.tmp / "daemon.log", "a")
         self.start_daemon()

@@ -225,9 +225,12 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
         for text in (j["message"], pc.message):
             # the watchdog's link_lost ("N failed polls ...; RTU line: counts") or, when a command hit the silence
             # first, that command's own error ("3 attempts; on RTU: no reply ..."): both name the line and count
-            assert "drive" in text and (("failed polls" in text and "RTU line" in text)
-                                        or ("attempts; on RTU" in text)), text
-            if order == "underrun_first":
+            # or the drive's own Modbus watchdog (fault 0x8130: no valid request for its 1 s), which a real drive on
+            # a silent line trips too when the line stays silent past it before the host's count is reached
+            watchdog = "0x8130" in text and "drive" in text
+            assert watchdog or ("drive" in text and (("failed polls" in text and "RTU line" in text)
+                                                     or ("attempts; on RTU" in text))), text
+            if order == "underrun_first" and not watchdog:
                 assert "underrun" in text and "had not answered" in text, text
         if order == "drive_lost_first":
             # the drive was called lost (by its own threshold) before any underrun reached the controller; an
