@@ -101,3 +101,34 @@ async def test_a_state_refused_by_the_store_is_dropped_not_retried_for_ever(tmp_
     assert store.get_job(jid)["state"] == "aborted" and not w.pending
     w.close()
     store.close()
+
+
+async def test_a_report_is_written_with_its_state_and_once(tmp_path):
+    """The job's end and its report are one transaction (a reader that sees "completed" sees the report: the
+    CI failure of stop 26, which read the store between the two), and a state replaced before it was written
+    still brings its report, once."""
+    store, jid = _store(tmp_path)
+    w = StoreWriter(store, lines_per_rev=100)
+    w.job_state(jid, "printing", "printing", {})
+    assert await w.settle(2.0) is True
+    other = sqlite3.connect(tmp_path / "jobs.db", isolation_level=None)
+    other.execute("BEGIN EXCLUSIVE")                   # nothing below is written until the lock goes
+    w.job_state(jid, "paused", "paused after line 9", {"last_line": 9}, (("report", '{"n": 1}'),))
+    w.job_state(jid, "paused", "paused after line 9 (kept)", {"last_line": 9})          # replaces it unwritten
+    assert await w.settle(0.3) is False
+    other.execute("ROLLBACK")
+    other.close()
+    assert await w.settle(3.0) is True
+    c = sqlite3.connect(tmp_path / "jobs.db")
+    try:
+        reps = c.execute("SELECT message FROM events WHERE job_id=? AND kind='report'", (jid,)).fetchall()
+        assert reps == [('{"n": 1}',)], reps
+        # same transaction: the report carries the time of the state change it came with
+        t_state = c.execute("SELECT time FROM events WHERE job_id=? AND kind='state' ORDER BY id DESC", (jid,)
+                            ).fetchone()[0]
+        t_rep = c.execute("SELECT time FROM events WHERE job_id=? AND kind='report'", (jid,)).fetchone()[0]
+        assert t_rep == t_state
+    finally:
+        c.close()
+    assert w.close(2.0)
+    store.close()

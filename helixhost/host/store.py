@@ -418,8 +418,11 @@ class JobStore(KeyAuditRecords, PartSerialRecords):
             vals.append(v)
         return cols, vals
 
-    def set_state(self, job_id, state: str, message: str | None = None, **fields) -> dict:
+    def set_state(self, job_id, state: str, message: str | None = None, *, events=(), **fields) -> dict:
         """Move a job to ``state`` (atomic check of the transition); returns the updated job.
+
+        ``events``: (kind, message) pairs added in the same transaction (a job's end and its report: whoever
+        sees the job completed sees its report too).
 
         Raises IllegalTransition (e.g. starting a completed job) or NotFound. Sets ``started`` on the
         first move to printing, ``finished`` on a final state, and releases any claim on a final state
@@ -452,6 +455,9 @@ class JobStore(KeyAuditRecords, PartSerialRecords):
             c.execute(f"UPDATE jobs SET {', '.join(cols2)} WHERE id=?", vals2 + [jid])
             c.execute("INSERT INTO events (job_id, time, kind, message) VALUES (?,?,?,?)",
                       (jid, now, "state", f"{cur} -> {state}" + (f": {message}" if message else "")))
+            for kind, msg in events:
+                c.execute("INSERT INTO events (job_id, time, kind, message) VALUES (?,?,?,?)",
+                          (jid, now, str(kind), str(msg)))
         return self.get_job(jid)
 
     def update_job(self, job_id, **fields) -> dict:

@@ -5,6 +5,7 @@ journal of it. A mixin of :class:`.controller.PrintController` (``self`` is the 
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import time
 
@@ -64,18 +65,14 @@ class ControllerEvents:
         a report is kept as a ``report`` event (JSON)."""
         if self.job_id is None:
             return
+        events = () if report is None else (("report", json.dumps(report, sort_keys=True)),)
         try:     # a store that cannot take it (full, locked): kept in memory, written later (.storeguard)
-            if not self.storeguard.job_state(self.job_id, state, message, fields):
+            # the report goes in the state's own transaction: whoever sees the job ended sees its report
+            if not self.storeguard.job_state(self.job_id, state, message, fields, events):
                 log.error("job %s: cannot record state %s now (kept, written when the store works): %s",
                           self.job_id, state, self.storeguard.problem)
         except Exception as e:
             log.error("job %s: cannot record state %s: %s", self.job_id, state, e)
-        if report is not None:
-            try:
-                import json
-                self.storeguard.event(self.job_id, "report", json.dumps(report, sort_keys=True))
-            except Exception:
-                log.exception("store.add_event failed")
         self._publish("job", state=state, message=message or "", **({"report": report} if report else {}))
 
     def _fault(self, source: str, message: str) -> None:

@@ -58,7 +58,7 @@ class StoreGuard:
         self.since: float | None = None       # monotonic time of the first failure of this run
         self.failures = 0                     # writes that failed (all jobs)
         self._journal: tuple | None = None    # (job_id, line) not yet written
-        self._state: tuple | None = None      # (job_id, state, message, fields) not yet written
+        self._state: tuple | None = None      # (job_id, state, message, fields, events) not yet written
         self._events: list = []               # (job_id, kind, message) not yet written (oldest first)
         self._t_try = 0.0
 
@@ -103,9 +103,17 @@ class StoreGuard:
             return False
         return self.flush()
 
-    def job_state(self, job_id, state: str, message, fields: dict) -> bool:
-        """Move the job to ``state`` (or update it) in the store, or keep it in memory; True once written."""
-        self._state = (job_id, state, message, dict(fields))
+    def _keep_state(self, job_id, state: str, message, fields: dict, events) -> None:
+        """The newest job state replaces one not yet written, and carries that one's events (a report) first."""
+        mine = tuple((job_id, k, m) for k, m in events)
+        if self._state is not None and self._state[4]:
+            mine = self._state[4] + mine
+        self._state = (job_id, state, message, dict(fields), mine)
+
+    def job_state(self, job_id, state: str, message, fields: dict, events=()) -> bool:
+        """Move the job to ``state`` (or update it) in the store, or keep it in memory; True once written.
+        ``events``: (kind, message) pairs written with the state, in its transaction (the job's report)."""
+        self._keep_state(job_id, state, message, fields, events)
         return self.flush()
 
     MAX_EVENTS = 200
@@ -139,7 +147,12 @@ class StoreGuard:
         self.problem = self.kind = self.since = None
         return True
 
-    def _put_state(self, jid, state: str, message, fields: dict) -> None:
+    def _put_state(self, jid, state: str, message, fields: dict, events=()) -> None:
+        """``events``: (job_id, kind, message); this job's go in the state's transaction."""
+        other = [e for e in events if e[0] != jid]
+        events = [(k, m) for j, k, m in events if j == jid]
+        for e in other:       # a state of another job replaced theirs before it was written
+            self.store.add_event(*e)
         cur = self.store.get_job(jid).get("state")
         if cur != state and state not in TRANSITIONS.get(cur, ()) and "printing" in \
                 TRANSITIONS.get(cur, ()) and state in TRANSITIONS["printing"]:
@@ -147,9 +160,11 @@ class StoreGuard:
             self.store.set_state(jid, "printing", None)
             cur = "printing"
         if cur != state:
-            self.store.set_state(jid, state, message, **fields)
+            self.store.set_state(jid, state, message, events=events, **fields)
         else:
             self.store.update_job(jid, message=message, **fields)
+            for kind, msg in events:
+                self.store.add_event(jid, kind, msg)
 
     def status(self) -> dict:
         return {"store_problem": self.problem, "store_pending": self.pending, "store_failures": self.failures}

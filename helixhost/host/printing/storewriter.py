@@ -68,9 +68,9 @@ class StoreWriter(StoreGuard):
             self._hand()
         return self.problem is None
 
-    def job_state(self, job_id, state: str, message, fields: dict) -> bool:
+    def job_state(self, job_id, state: str, message, fields: dict, events=()) -> bool:
         with self._cv:
-            self._state = (job_id, state, message, dict(fields))
+            self._keep_state(job_id, state, message, fields, events)
             self._hand()
         return self.problem is None
 
@@ -176,6 +176,9 @@ class StoreWriter(StoreGuard):
             with self._cv:
                 if self._state is state:
                     self._state = None
+                elif self._state is not None and state[4] and self._state[4][:len(state[4])] == state[4]:
+                    # replaced while being written: the newer one carried these events, now written
+                    self._state = self._state[:4] + (self._state[4][len(state[4]):],)
         if journal is not None:
             if not self._timed(lambda: ledger.journal_write(self.store, *journal)):   # + fired counts (issue 23)
                 return False
