@@ -174,9 +174,11 @@ def test_locked_database_never_freezes_the_api(procs, tmp_path, request):
             posted = timed(api, "POST", "/api/jobs", {"file": "small.stl"})
         time.sleep(0.05)
     locker.wait(10)
-    assert worst < 0.5, f"GET /api/printer took {worst:.2f} s with the database locked ({n} requests)"
+    # a GET that waited on the lock would take the store's whole busy bound (or the lock's 3 s); how fast it
+    # answers under no lock contention is bench/'s (timing claims live in benchmarks, issue 20)
+    assert worst < API_BUSY_MS / 1000, f"GET /api/printer took {worst:.2f} s with the database locked ({n} requests)"
     dt, code, out = posted
-    assert code == 503 and dt < API_BUSY_MS / 1000 + 0.9, (dt, code, out)     # its bound (+ the audit's 0.2 s)
+    assert code == 503, (dt, code, out)     # answered while the lock held (2.5 s more of it): it did not wait it out
     msg = out["error"]["message"]
     assert "locked" in msg and str(db) in msg, msg
     # once the lock is gone the same request goes through
