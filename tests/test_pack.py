@@ -72,10 +72,11 @@ def test_pack_keeps_gap_fits_and_is_removable(tmp_path, shapes, rotate):
 
 def test_pack_stacks_when_the_floor_is_full(tmp_path):
     m = Machine.load("helix-mini")
-    res = pack([PartSpec("builtin:propeller", copies=24)], m, gap_mm=2.0, rotate="z")
+    # 8 fill the floor (6 fit one layer): 2 layers prove the stacking as 24 did, with 28 pairs to check, not 276
+    res = pack([PartSpec("builtin:propeller", copies=8)], m, gap_mm=2.0, rotate="z")
     assert not res.unplaced
     zs = sorted({round(p.translate_mm[2], 3) for p in res.placements})
-    assert len(zs) >= 2, "24 propellers do not fit one layer of helix-mini; some must be stacked"
+    assert len(zs) >= 2, "8 propellers do not fit one layer of helix-mini; some must be stacked"
     check_build(write_job(res, tmp_path / "job.yaml"), m, 2.0)
 
 
