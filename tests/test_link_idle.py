@@ -153,3 +153,29 @@ async def test_a_frame_after_a_long_idle_goes_out_at_once_and_a_lost_one_is_rese
     assert sent[0] - t0 < 0.05, f"the frame left {sent[0] - t0:.3f} s after the call"
     # this driver never NAKs: the fast ticker's RTO (1 s initial) resends it, not an idle tick later
     assert dt < 1.5, dt
+
+
+def _raw_frame(typ: int, payload: bytes = b"", flags: int = 0) -> bytes:
+    """A frame built here from PROTOCOL.md section 2 (not the host's encoder): intact CRCs, any content."""
+    import struct
+    import zlib
+    head = struct.pack("<BBHHH", typ, flags, 0, 0, len(payload))
+    body = head + struct.pack("<H", zlib.crc32(head) & 0xFFFF) + payload
+    return P.SYNC + body + struct.pack("<I", zlib.crc32(body))
+
+
+async def test_a_bad_message_from_the_driver_is_logged_once_per_period_and_ignored(driver_and_link, caplog):
+    drv, link = await driver_and_link()
+    await asyncio.sleep(0.2)
+    caplog.set_level("WARNING", logger="helixhost.link")
+    drv.writer.write(_raw_frame(0x7E, b"\x01\x02") * 5)      # an unknown type, five times in a row
+    await drv.writer.drain()
+    for _ in range(200):
+        if link.stats.get("bad_messages", 0) >= 5:
+            break
+        await asyncio.sleep(0.01)
+    assert link.stats["bad_messages"] == 5, link.stats
+    said = [r.getMessage() for r in caplog.records if "bad message" in r.getMessage()]
+    assert len(said) == 1, said                               # once per period, not once per frame
+    assert "0x7e" in said[0] and "unknown message type" in said[0] and link.url in said[0], said[0]
+    assert link.connected                                    # ignored: the link goes on

@@ -360,6 +360,9 @@ class InkjetLink(ReopenMixin, KeepaliveMixin, TileUploadMixin):
         if not self._connected and self._opened and self.info is not None:
             self._connected = True
             self._emit({"type": "driver_back", "message": f"inkjet driver at {self.url} answers again"})
+        if isinstance(m, P.BadMessage):
+            self._on_bad_message(m, now)
+            return
         if isinstance(m, P.HelloReply):
             w = self._hello_waiter
             if w is not None and w[0] == m.nonce and not w[1].done():
@@ -382,6 +385,23 @@ class InkjetLink(ReopenMixin, KeepaliveMixin, TileUploadMixin):
                         f.set_exception(DriverRefusedError(text))
             self._emit({"type": "driver_error", "code": m.code_name, "message": text})
             return
+
+    BAD_LOG_S = 10.0         # a driver that keeps sending bad messages is logged at most this often
+
+    def _on_bad_message(self, m, now: float) -> None:
+        """An intact frame from the driver that is no valid message (unknown type, wrong length or flags): the
+        host ignores it (PROTOCOL.md section 2) but says so, with what was wrong, once per BAD_LOG_S."""
+        self._stats["bad_messages"] = self._stats.get("bad_messages", 0) + 1
+        quiet = self._stats.get("bad_messages_unlogged", 0)
+        if now - getattr(self, "_bad_logged_t", -1e9) >= self.BAD_LOG_S:
+            self._bad_logged_t = now
+            self._stats["bad_messages_unlogged"] = 0
+            log.warning("inkjet driver at %s sent a bad message (ignored): type 0x%02x seq %d flags 0x%02x: %s%s; "
+                        "a driver of another protocol version, or a firmware bug: check its version (helixhost "
+                        "check-driver)", self.url, m.type_id, m.seq, m.flags, m.reason,
+                        f" ({quiet} more since the last report)" if quiet else "")
+        else:
+            self._stats["bad_messages_unlogged"] = quiet + 1
 
     def _on_status(self, s: P.Status, now: float):
         old = self._status
