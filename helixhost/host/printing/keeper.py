@@ -174,15 +174,18 @@ class ConnectionKeeper:
             self._lost.set()
 
     async def _drop(self) -> None:
-        """Close both devices (the listeners go with them)."""
+        """Close both devices (the listeners go with them). They leave the controller first, before any await:
+        closing takes a while (a ``socket://`` port's close sleeps 0.3 s, on a worker thread), and a job started
+        meanwhile must find the controller not connected, not begin on a link being closed (its frames were
+        never sent, and its paused task kept this keeper from ever reconnecting)."""
         ctl = self.ctl
-        for dev in (ctl.link, ctl.drive):
+        devs, ctl.link, ctl.drive = (ctl.link, ctl.drive), None, None
+        for dev in devs:
             if dev is not None:
                 try:
                     await asyncio.wait_for(dev.close(), 10)
                 except Exception as e:
                     log.warning("machine keeper: closing %s failed: %s", type(dev).__name__, e)
-        ctl.link = ctl.drive = None
 
     def _connected(self) -> bool:
         return self.ctl.link is not None and self.ctl.drive is not None
@@ -233,7 +236,7 @@ class ConnectionKeeper:
                     continue
             why = self._lost_why
             log.warning("lost the machine while idle (%s): closing both links and reconnecting", why)
+            ctl._set_state("disconnected", f"lost the machine while idle: {why}; reconnecting")   # not idle meanwhile
             async with self.lock:
                 await self._drop()
             lost_before = True
-            ctl._set_state("disconnected", f"lost the machine while idle: {why}; reconnecting")
