@@ -311,3 +311,23 @@ async def test_driver_refusal_raises(rig):
     await link.open()
     with pytest.raises(DriverRefusedError, match="BAD_CONFIG.*nozzles 500"):
         await link.configure(1, 500, 2, L, 0, 10)
+
+
+async def test_a_frame_asked_for_while_the_link_closes_fails_at_once(rig):
+    """close() takes a while (the port is closed on a worker thread: a socket's close sleeps 0.3 s). A sequenced
+    frame asked for meanwhile raises LinkClosedError at once: queued then, nothing would ever send it or fail it
+    (a tile upload raced with the keeper's drop of a lost machine waited '0% sent' until its deadline)."""
+    from helixhost.link import LinkClosedError
+    clock, enc, make_sim, make_link, _ = rig
+    sim, port = await make_sim()
+    link = make_link(port)
+    await link.open()
+    closing = asyncio.ensure_future(link.close())
+    t_end = asyncio.get_running_loop().time() + 5
+    while link._tick_task is not None:       # close() is past its ticker, closing the port on its worker thread
+        assert asyncio.get_running_loop().time() < t_end and not closing.done(), "close() did not get that far"
+        await asyncio.sleep(0)
+    assert not closing.done()
+    with pytest.raises(LinkClosedError):
+        await asyncio.wait_for(link.stop_at(100), 5)
+    await closing

@@ -239,6 +239,9 @@ class InkjetLink(ReopenMixin, KeepaliveMixin, TileUploadMixin):
 
     async def close(self) -> None:
         self.port._closing.set()          # first: the reader thread reopens nothing from here
+        # closed for callers from here, before the awaits below (the port closes on a worker thread): a frame
+        # queued meanwhile would never be sent nor failed (fail_* below already ran), its caller waiting for good
+        self._opened = False
         if self._rehello_task is not None:
             self._rehello_task.cancel()
         await self._stop_ticker()
@@ -246,7 +249,6 @@ class InkjetLink(ReopenMixin, KeepaliveMixin, TileUploadMixin):
         self.window.fail_pending(exc)
         self.window.fail_unacked(exc, keep=False)
         await self.port.close()
-        self._opened = False
         self._connected = False
 
     # ------------------------------------------------------------------ loop side
