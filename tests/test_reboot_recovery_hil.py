@@ -51,10 +51,7 @@ def _printer(api: Api) -> dict:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("moment", ["idle", pytest.param("tile", marks=pytest.mark.xfail(strict=False, reason=(
-    "KNOWN REGRESSION of this release (session 5, to fix first): a driver reboot during the restarted daemon's "
-    "tile upload: the re-upload never starts (StepTimeout 'the drop tile upload ... 0% sent'), the start answers "
-    "503 machine_unreachable; it fails alone on a quiet machine too")))])
+@pytest.mark.parametrize("moment", ["idle", "tile"])
 def test_driver_reboot_while_the_restarted_daemon_recovers_fires_every_line_once(procs, tmp_path, request, moment):
     """``idle``: the reboot strikes as soon as the new daemon is up, before its recovery stops the machine
     (its ABORT then reached the rebooted driver); ``tile``: that, and a second reboot while the recovery
