@@ -34,6 +34,7 @@ import concurrent.futures
 import logging
 import multiprocessing
 import os
+import threading
 from pathlib import Path
 
 from ..geometry.machine import Machine
@@ -49,6 +50,39 @@ def _came_back(fut) -> bool:
     return fut.done() and not fut.cancelled() and fut.exception() is None
 
 
+_SPAWNER: concurrent.futures.ThreadPoolExecutor | None = None
+_spawner_lock = threading.Lock()
+
+
+def _spawner() -> concurrent.futures.ThreadPoolExecutor:
+    """The one thread that spawns slicing workers and hands them their first calls (issue 20: a spawn is a
+    fork-exec and a pickle written to a child that imports numpy before it reads it all: seconds under load,
+    never on the event loop). It lives as long as the process, as PR_SET_PDEATHSIG needs of the thread that
+    spawned a worker (:func:`_watch_parent`); normal scheduling (its workers too), not the loop's elevated one."""
+    global _SPAWNER
+    with _spawner_lock:
+        if _SPAWNER is None:
+            from .scheduling import worker_priority
+            _SPAWNER = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="helixhost-spawner",
+                                                             initializer=worker_priority)
+        return _SPAWNER
+
+
+def _chain(inner, outer) -> None:
+    """``outer`` ends as ``inner`` did; ``outer`` cancelled cancels ``inner``."""
+    def done(f):
+        try:
+            if f.cancelled():
+                outer.cancel()
+            elif f.exception() is not None:
+                outer.set_exception(f.exception())
+            else:
+                outer.set_result(f.result())
+        except concurrent.futures.InvalidStateError:     # outer cancelled meanwhile
+            pass
+    outer.add_done_callback(lambda o: o.cancelled() and inner.cancel())
+    inner.add_done_callback(done)
+
 
 class WorkerPool:
     """Slicing worker processes kept from the daemon's start, warm (imports, the machine's firing planner,
@@ -56,56 +90,132 @@ class WorkerPool:
     sets itself up for a job on its first call of it (the model and its slicer: a cheap call; see
     :func:`_job_call`). A pipeline given ``pool=`` uses it instead of spawning its own; a worker that dies
     breaks the pool, and :meth:`replace` starts a fresh one (the pipeline's restart, as with its own pool).
-    Spawned from the event loop's thread (submit), which lives as long as the daemon: the workers die
-    with it (PR_SET_PDEATHSIG, :func:`_watch_parent`)."""
 
-    def __init__(self, machine: Machine, workers: int = 2, mp_context: str = "spawn"):
+    Nothing here blocks the event loop (issue 20): the processes are spawned on the spawner thread
+    (:func:`_spawner`, which lives as long as the process: the workers die with it, PR_SET_PDEATHSIG,
+    :func:`_watch_parent`); :meth:`submit` made before the spawn is done is handed to the pool by that thread
+    once it is (the caller gets a future at once: a job started while the pool warms waits without blocking).
+    ``initializer``/``initargs``: a pipeline's own per-job pool (:func:`_worker_init` with the job)."""
+
+    def __init__(self, machine: Machine, workers: int = 2, mp_context: str = "spawn", *,
+                 initializer=_worker_warm, initargs: tuple | None = None):
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.machine, self.workers = machine, int(workers)
         self._ctx = multiprocessing.get_context(mp_context)
-        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self._init = initializer
+        self._initargs = (machine.to_dict(),) if initargs is None else tuple(initargs)
+        self._lock = threading.Lock()
+        self._gen: concurrent.futures.Future | None = None   # the current pool's spawn (its result: the pool)
+        self._pool: concurrent.futures.ProcessPoolExecutor | None = None   # that pool, once it exists
         self.spawned = 0                 # pools started (1 + restarts after a worker died)
         self._warming: list = []         # the warm-up calls of the current pool
 
     def start(self) -> None:
-        """Spawn the workers now (they warm up by themselves; nothing waits for them)."""
-        self.executor()
+        """Spawn the workers now, on the spawner thread (returns at once; they warm up by themselves)."""
+        self.current()
+
+    def current(self) -> concurrent.futures.Future:
+        """The current pool's spawn (a spawn started if there is none): a token for :meth:`replace`."""
+        with self._lock:
+            if self._gen is None:
+                self.spawned += 1
+                self._gen = _spawner().submit(self._spawn, self.spawned)
+            return self._gen
+
+    def _spawn(self, n: int) -> concurrent.futures.ProcessPoolExecutor:
+        """On the spawner thread: pool ``n`` with every worker spawned and warming (the initializer) now; none
+        spawned where it was replaced or closed before its turn."""
+        pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=self._ctx, initializer=self._init, initargs=self._initargs)
+        warming: list = []
+        with self._lock:
+            if self._gen is None or self.spawned != n:
+                return pool
+            self._pool, self._warming = pool, warming
+        # with spawn, each submit while no worker is idle spawns one: ``workers`` calls spawn them all, here
+        try:
+            for _ in range(self.workers):
+                warming.append(pool.submit(_worker_cpu))
+        except OSError as e:             # the child died while it was handed its start (a kill): a broken pool
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise concurrent.futures.process.BrokenProcessPool(f"a slicing worker died while it was spawned: "
+                                                               f"{type(e).__name__}: {e}") from e
+        return pool
+
+    def submit(self, fn, *args) -> concurrent.futures.Future:
+        """``fn(*args)`` on a worker; never blocks on the spawn (see the class). Raises BrokenProcessPool at
+        once where the pool is spawned and broken (a worker died), as ``ProcessPoolExecutor.submit``."""
+        gen = self.current()
+        if gen.done() and gen.exception() is None:
+            return gen.result().submit(fn, *args)
+        outer: concurrent.futures.Future = concurrent.futures.Future()
+
+        def hand_over(g):                # on the spawner thread, right after the spawn (or here, if it ended)
+            if outer.cancelled():
+                return
+            try:
+                _chain(g.result().submit(fn, *args), outer)
+            except BaseException as e:   # the spawn failed, or the pool broke meanwhile
+                try:
+                    outer.set_exception(e)
+                except concurrent.futures.InvalidStateError:
+                    pass
+        gen.add_done_callback(hand_over)
+        return outer
 
     def executor(self) -> concurrent.futures.ProcessPoolExecutor:
-        if self._pool is None:
-            self._pool = concurrent.futures.ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=self._ctx, initializer=_worker_warm,
-                initargs=(self.machine.to_dict(),))
-            self.spawned += 1
-            # every worker spawned and warming now (the initializer), not at the first job
-            self._warming = [self._pool.submit(_worker_cpu) for _ in range(self.workers)]
-        return self._pool
+        """The current pool, spawned (waits for its spawn: not for the event loop before :meth:`status` says
+        its workers are warm)."""
+        return self.current().result()
+
+    def pids(self) -> list[int]:
+        """The current pool's worker processes spawned so far."""
+        procs = getattr(self._pool, "_processes", None) or {}
+        return list(procs)
 
     def status(self) -> dict:
         """``{"workers", "warm", "pools"}``: processes, how many are warm (their warm-up call came back), pools
         started."""
-        warm = sum(1 for f in self._warming if f.done() and not f.cancelled() and f.exception() is None)
+        warm = sum(1 for f in list(self._warming) if f.done() and not f.cancelled() and f.exception() is None)
         return {"workers": self.workers, "warm": warm, "pools": self.spawned}
 
-    def replace(self, broken=None) -> concurrent.futures.ProcessPoolExecutor:
-        """A fresh pool for ``broken`` (a worker died); the current one if it was replaced already."""
-        if broken is None or self._pool is broken:
-            old, self._pool = self._pool, None
-            if old is not None:
-                old.shutdown(wait=False, cancel_futures=True)
-        return self.executor()
+    def _shut(self, gen, wait: bool = False) -> None:
+        """Shut a generation's pool down without waiting on the loop: at once if spawned (cheap with
+        ``wait=False``), else on the spawner thread once it is (its spawn holds the pool's lock)."""
+        def shut(g):
+            if g.exception() is None:
+                g.result().shutdown(wait=wait, cancel_futures=True)
+        gen.add_done_callback(shut)
+
+    def replace(self, broken=None) -> concurrent.futures.Future:
+        """A fresh pool for ``broken`` (a token of :meth:`current`: its worker died); the current one if it was
+        replaced already. Returns the new token; never blocks."""
+        with self._lock:
+            old = None
+            if broken is None or self._gen is broken:
+                old, self._gen, self._pool, self._warming = self._gen, None, None, []
+        if old is not None:
+            self._shut(old)
+        return self.current()
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
+        with self._lock:
+            old, self._gen, self._pool = self._gen, None, None
+        if old is not None:
+            self._shut(old)
 
     async def aclose(self) -> None:
-        pool, self._pool = self._pool, None
-        if pool is not None:
-            pool.shutdown(wait=False, cancel_futures=True)
-            await asyncio.get_running_loop().run_in_executor(None, pool.shutdown, True)
+        with self._lock:
+            old, self._gen, self._pool = self._gen, None, None
+        if old is None:
+            return
+        try:
+            pool = await asyncio.wrap_future(old)
+        except Exception:                # the spawn failed: nothing to wait for
+            return
+        pool.shutdown(wait=False, cancel_futures=True)
+        await asyncio.get_running_loop().run_in_executor(None, pool.shutdown, True)
 
 
 _JOB_KEYS = iter(range(1, 1 << 62))
@@ -148,8 +258,9 @@ class RevolutionPipeline:
         self.worker_delay_s = float(worker_delay_s)
         self.units = units
         self.codec = int(codec)
-        self._ctx = multiprocessing.get_context(mp_context)
-        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self._mp_context = mp_context
+        self._pool = None               # the token of the pool submitted to (WorkerPool.current), once started
+        self._workers: WorkerPool | None = None     # that pool: the daemon's warm one, or this job's own
         self.info: JobInfo | None = None
         self._queue: collections.deque = collections.deque()   # (n, from_line, future)
         self._next_rev = 0
@@ -173,22 +284,18 @@ class RevolutionPipeline:
 
     def _submit(self, n: int, fl):
         if self._warm is not None:
-            return self._pool.submit(_job_call, self._key, self._jargs, "produce", n, fl, tuple(self.exclusions))
-        return self._pool.submit(_worker_produce, n, fl, tuple(self.exclusions))
+            return self._workers.submit(_job_call, self._key, self._jargs, "produce", n, fl, tuple(self.exclusions))
+        return self._workers.submit(_worker_produce, n, fl, tuple(self.exclusions))
 
-    def _new_pool(self, broken=None) -> concurrent.futures.ProcessPoolExecutor:
-        if self._warm is not None:
-            return self._warm.replace(broken) if broken is not None else self._warm.executor()
-        return concurrent.futures.ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=self._ctx, initializer=_worker_init,
-            initargs=self._args())
+    def _new_pool(self, broken=None):
+        """The token of a fresh pool for ``broken`` (a worker died), else of the current one; never blocks:
+        the spawn runs on the spawner thread and submits made meanwhile wait for it (:class:`WorkerPool`)."""
+        return self._workers.replace(broken) if broken is not None else self._workers.current()
 
     def _restart_pool(self, n: int, err) -> None:
         """The pool broke preparing revolution ``n``: start a fresh one and submit again every revolution
         in flight (same lines, same exclusions).  Raises PipelineBroken after MAX_BROKEN_IN_ROW in a row."""
-        old, self._pool = self._pool, self._new_pool(broken=self._pool)
-        if old is not None and self._warm is None:
-            old.shutdown(wait=False, cancel_futures=True)
+        self._pool = self._new_pool(broken=self._pool)
         self.pool_restarts += 1
         self._broken_in_row += 1
         self._queue = collections.deque((m, fl, self._submit(m, fl)) for m, fl, _ in self._queue)
@@ -205,19 +312,24 @@ class RevolutionPipeline:
         """Start the workers (once per job) and learn the job's revolutions."""
         if self.record_dir:
             Path(self.record_dir, "sliced").mkdir(parents=True, exist_ok=True)
-        loop = asyncio.get_running_loop()
         self._jargs = self._args()
+        if self._warm is not None:
+            self._workers = self._warm
+        else:                                    # this job's own pool, its workers set up with the job
+            if self._workers is not None:
+                self._workers.close()
+            self._workers = WorkerPool(self.machine, self.workers, self._mp_context, initializer=_worker_init,
+                                       initargs=self._jargs)
+        call = self._workers.submit
         for attempt in range(1, self.MAX_BROKEN_IN_ROW + 1):
-            old, self._pool = self._pool, self._new_pool(broken=self._pool if attempt > 1 else None)
-            if old is not None and self._warm is None:
-                old.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._new_pool(broken=self._pool if attempt > 1 else None)
             try:
                 if self._warm is not None:       # warm workers: set up for this job by its first call
-                    self.info = await loop.run_in_executor(self._pool, _job_call, self._key, self._jargs, "info")
+                    self.info = await asyncio.wrap_future(call(_job_call, self._key, self._jargs, "info"))
                     return self.info
-                self.info = await loop.run_in_executor(self._pool, _worker_info)
+                self.info = await asyncio.wrap_future(call(_worker_info))
                 # warm the other workers (imports, slicer set-up) before the clock starts
-                await asyncio.gather(*(loop.run_in_executor(self._pool, _worker_cpu) for _ in range(self.workers)))
+                await asyncio.gather(*(asyncio.wrap_future(call(_worker_cpu)) for _ in range(self.workers)))
                 return self.info
             except concurrent.futures.process.BrokenProcessPool as e:
                 # a worker killed while the pool starts (nothing is in flight yet): a fresh pool, as mid-job
@@ -354,8 +466,7 @@ class RevolutionPipeline:
         raise PipelineError(f"preparing revolution {n} failed")
 
     def worker_pids(self) -> list[int]:
-        procs = getattr(self._pool, "_processes", None) or {}
-        return list(procs)
+        return self._workers.pids() if self._workers is not None and self._pool is not None else []
 
     def close(self) -> None:
         """Stop the workers; pending revolutions are dropped."""
@@ -364,12 +475,13 @@ class RevolutionPipeline:
         self._queue.clear()
         if self._pool is not None:
             if self._warm is None:               # a daemon's warm pool stays for the next job
-                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._workers.close()
             self._pool = None
 
     async def aclose(self) -> None:
         """Stop the workers and wait for them to exit (off the event loop)."""
-        pool = self._pool if self._warm is None else None
+        own = self._workers if self._warm is None and self._pool is not None else None
+        self._pool = None
         self.close()
-        if pool is not None:
-            await asyncio.get_running_loop().run_in_executor(None, pool.shutdown, True)
+        if own is not None:
+            await own.aclose()
