@@ -8,6 +8,7 @@ model named ``builtin:propeller`` is built in the workers; a killed worker gives
 from __future__ import annotations
 
 import asyncio
+import threading
 
 import pytest
 
@@ -85,4 +86,31 @@ async def test_an_unknown_builtin_model_is_refused_by_name(mini):
         assert "builtin:teapot" in str(ei.value) and "builtin:propeller" in str(ei.value)
         await pipe.aclose()
     finally:
+        await pool.aclose()
+
+
+@pytest.mark.loop_strict
+async def test_a_job_started_while_the_warm_pool_spawns_waits_for_it_without_blocking_the_loop(mini):
+    """Issue 20: the pool is spawned on the spawner thread; a job's first call made before the spawn is done is
+    handed over by that thread once it is. The spawner is held here until the job has asked, so the order is
+    forced: the job's start must be waiting (the loop free) while no worker exists yet, then start."""
+    from helixhost.host import pipeline
+    want = await one_rev(RevolutionPipeline("builtin:propeller", mini, workers=1, lookahead_revs=1, codec=2), 3)
+    gate = threading.Event()
+    held = pipeline._spawner().submit(gate.wait, 60)      # the spawner busy: the pool's spawn queues behind it
+    pool = WorkerPool(mini, workers=1)
+    try:
+        pool.start()
+        pipe = RevolutionPipeline("builtin:propeller", mini, workers=1, lookahead_revs=1, codec=2, pool=pool)
+        task = asyncio.get_running_loop().create_task(one_rev(pipe, 3))
+        for _ in range(20):
+            await asyncio.sleep(0)                       # the job runs up to its first call and waits there
+        assert not task.done() and pool.pids() == [] and not pool.current().done()
+        gate.set()
+        got = await task
+        assert pool.status()["pools"] == 1 and len(pool.pids()) == 1
+        assert blocks_bytes(got) == blocks_bytes(want)
+    finally:
+        gate.set()
+        held.result(60)
         await pool.aclose()
