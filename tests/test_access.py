@@ -9,6 +9,7 @@ import json
 import logging
 import sqlite3
 import subprocess
+import threading
 import time
 
 import aiohttp
@@ -35,7 +36,8 @@ def concrete(path: str) -> str:
 async def ha(tmp_path):
     """API with the stand-in engine, plus one key per role."""
     hh, ring = await _harness(tmp_path, factory=SlowStartController)
-    hh.keys = {role: add_key(hh.store, f"k-{role}", role)[0] for role in ROLES}
+    hh.keys = {role: (await asyncio.to_thread(add_key, hh.store, f"k-{role}", role))[0]    # scrypt: not on the loop
+               for role in ROLES}
     yield hh
     await hh.api.engine.close()
     await hh.server.close()
@@ -205,6 +207,31 @@ async def test_legacy_key_is_admin_and_revocation_is_immediate(ha):
         async with s.get("/api/access/keys", headers={"X-Api-Key": KEY}) as r:
             keys = {k["name"]: k for k in (await r.json())["keys"]}
         assert keys["k-operator"]["revoked"] and keys["legacy"]["legacy"] and "hash" not in keys["legacy"]
+
+
+async def test_the_legacy_key_is_imported_at_start_up_on_a_thread_before_the_first_request(tmp_path, monkeypatch):
+    """Issue 20: importing the key of earlier versions hashes it (scrypt, slow on purpose): on a thread of the app's
+    start-up, never the event loop's, and done before the server answers (the key works at the first request)."""
+    from helixhost.host import access
+    threads = []
+
+    def spy(store, secret):
+        threads.append(threading.get_ident())
+        return real(store, secret)
+    real = access.import_legacy_key
+    monkeypatch.setattr(access, "import_legacy_key", spy)
+    hh, ring = await _harness(tmp_path, factory=SlowStartController)
+    try:
+        assert threads and threading.get_ident() not in threads, "the legacy key was hashed on the event loop"
+        assert hh.api.access.legacy == "imported"
+        async with aiohttp.ClientSession(hh.url) as s:
+            async with s.get("/api/access/whoami", headers={"X-Api-Key": KEY}) as r:
+                assert (await r.json())["name"] == "legacy"
+    finally:
+        await hh.api.engine.close()
+        await hh.server.close()
+        hh.store.close()
+        logging.getLogger("helixhost").removeHandler(ring)
 
 
 # -- one-shot tokens -----------------------------------------------------------------------------

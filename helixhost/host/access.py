@@ -414,9 +414,16 @@ class Access:
         self.allow_key_in_url = bool(getattr(srv, "allow_key_in_url", False))
         tok = getattr(srv, "metrics_token", None)
         self.metrics_token = tok.strip().encode() if tok else None
-        self.legacy = import_legacy_key(self.store, legacy_key)
+        self._legacy_key = legacy_key
+        self.legacy: str | None = None           # what import_legacy_key did, once started (start())
         self._watched: dict = {}                 # open WebSocket -> Principal (closed when its key is revoked)
         self._watch_task: asyncio.Task | None = None
+
+    async def start(self) -> str:
+        """The key of earlier versions imported (:func:`import_legacy_key`), before the server takes a request
+        (the app's start-up): on a thread, since it hashes or checks the key (scrypt: deliberately slow)."""
+        self.legacy = await asyncio.to_thread(import_legacy_key, self.store, self._legacy_key)
+        return self.legacy
 
     # -- who is asking, may they ----------------------------------------------------------------
     @staticmethod

@@ -207,6 +207,7 @@ class Api:
     # -- the application -----------------------------------------------------------------------------
     async def on_startup(self, app):
         self.loop_monitor.start()
+        await self.access.start()            # the key of earlier versions, before the first request
 
     async def on_cleanup(self, app):
         await self.loop_monitor.stop()
