@@ -72,17 +72,17 @@ class Engine:
         try:
             factory = self._factory
             if factory is None:
-                try:
-                    from .printing import PrintController as factory
+                try:                         # imported on a thread where preload() did not (run in a test)
+                    factory = await asyncio.to_thread(_print_controller)
                 except Exception as e:       # ImportError, or a bug in the module
                     self.error = (f"the print engine (helixhost.printer) cannot be loaded: {type(e).__name__}: {e}; "
                                   f"files, jobs and history still work, printing does not")
                     self.state = "unavailable"
                     log.error("%s", self.error)
                     return
-            if self.machine is None:
+            if self.machine is None:         # a profile file read and checked: off the loop
                 from ..geometry.machine import Machine
-                self.machine = Machine.load(self.settings.machine.profile)
+                self.machine = await asyncio.to_thread(Machine.load, self.settings.machine.profile)
             try:
                 ctl = factory(self.settings, self.store, self.machine)
             except Exception as e:
@@ -141,6 +141,11 @@ class Engine:
 
 
 
+def _print_controller():
+    from .printing import PrintController
+    return PrintController
+
+
 def sd_notify(state: str) -> bool:
     """Tell systemd (Type=notify) our state; a no-op without $NOTIFY_SOCKET."""
     addr = os.environ.get("NOTIFY_SOCKET")
@@ -156,6 +161,22 @@ def sd_notify(state: str) -> bool:
     except OSError as e:
         log.warning("cannot notify systemd (%s): %s", addr, e)
         return False
+
+
+def preload() -> None:
+    """The daemon's heavy imports (issue 20: nothing heavy on the loop): the machine profiles (numpy, trimesh),
+    the print engine (wire, motion, pipeline), the plant's network and every route component of the API.
+    :func:`serve` runs it before the loop starts; :func:`run` again on a thread (a no-op then). An import that
+    fails is left to the part that needs it: it says what failed there (the engine, for one, is then
+    unavailable and the API still serves)."""
+    import importlib
+    from .api import COMPONENTS
+    for name in ("..geometry.machine", ".printing", ".printing.controller", ".printing.idleguard", "..wire.link",
+                 "..motion", "..geometry.builtin", ".buildbox", ".notify", *COMPONENTS):
+        try:
+            importlib.import_module(name, __package__)
+        except Exception:
+            log.debug("preloading %s failed (it fails again where it is used)", name, exc_info=True)
 
 
 async def run(settings: Settings, verbose: int = 0, engine_factory=None) -> int:
@@ -193,6 +214,7 @@ def _start_scheduling(settings) -> dict:
 
 
 async def _run(settings: Settings, ring, engine_factory) -> int:
+    sched = _start_scheduling(settings)              # first: the loop's executor runs the start-up's threads
     try:
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         key, generated = settings.ensure_api_key()
@@ -206,23 +228,23 @@ async def _run(settings: Settings, ring, engine_factory) -> int:
     if generated:
         log.warning("generated a new API key: %s  (stored in %s, mode 0600; clients send it as X-Api-Key)",
                     key, settings.data_dir / API_KEY_FILE)
+    await asyncio.to_thread(preload)                 # done before the loop by serve(): then a no-op
     try:
         from ..geometry.machine import Machine
-        machine = Machine.load(settings.machine.profile)
+        machine = await asyncio.to_thread(Machine.load, settings.machine.profile)
     except ConfigError as e:
         print(f"helixhost: configuration error: machine.profile: {e}", file=sys.stderr, flush=True)
         return 2
     log.info("machine %s", machine.summary())
-    try:
-        store = JobStore(settings.data_dir / "helixhost.db")
+    try:                                             # open and migrate: SQLite, on a thread
+        store = await asyncio.to_thread(JobStore, settings.data_dir / "helixhost.db")
     except StoreError as e:
         print(f"helixhost: {e}", file=sys.stderr, flush=True)
         return 2
-    n = store.release_stale_claims()
+    n = await asyncio.to_thread(store.release_stale_claims)
     if n:
         log.info("released %d stale start claim(s) of a previous run", n)
     engine = Engine(settings, store, machine, factory=engine_factory)
-    sched = _start_scheduling(settings)
     app = make_app(settings, store, key, machine=machine, engine=engine, ring=ring, scheduling=sched)
     from .notify import PlantServices                 # issue 24: events outbox (webhooks, MQTT), OPC UA, build box
     plant = app["plant"] = PlantServices(settings, store, engine, machine)
@@ -284,13 +306,14 @@ async def _run(settings: Settings, ring, engine_factory) -> int:
         await engine.close(timeout=max(60.0, settings.server.control_timeout_s))
         await plant.close()
         await runner.cleanup()
-        store.close()
+        await asyncio.to_thread(store.close)        # the last connection's close checkpoints the WAL
         log.info("stopped")
     return 0
 
 
 def serve(settings: Settings, verbose: int = 0) -> int:
     """Blocking entry point of ``helixhost serve``."""
+    preload()                        # imports before the loop runs: none of them holds it (issue 20)
     try:
         return asyncio.run(run(settings, verbose))
     except KeyboardInterrupt:
