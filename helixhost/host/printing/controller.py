@@ -157,12 +157,13 @@ class PrintController(ControllerEvents, Preparing, SegmentRunner, Stopping, Reco
 
     async def _after_connect(self) -> None:
         """Once connected: recover a print the daemon left behind."""
-        active = self.store.list_jobs(states=list(ACTIVE_JOB_STATES))
+        # store calls on a thread: the loop never waits on SQLite (its first call here would open its connection)
+        active = await asyncio.to_thread(self.store.list_jobs, states=list(ACTIVE_JOB_STATES))
         if active:
             job = active[0]
             for other in active[1:]:
-                self.store.set_state(other["id"], "interrupted",
-                                     "another print was active at the same time; restart it by hand")
+                await asyncio.to_thread(self.store.set_state, other["id"], "interrupted",
+                                        "another print was active at the same time; restart it by hand")
             await self._recover(job)
         if self._task is None or self._task.done():     # idle: the drop tile now, so the first job need not wait
             self.tiles.preload(self.link, self.cfg.codec, self.cfg.inkjet_url)
@@ -230,7 +231,7 @@ class PrintController(ControllerEvents, Preparing, SegmentRunner, Stopping, Reco
                                  + (f"; {self.message}" if self.message else ""))
             if self._task is not None and not self._task.done():
                 raise PrintError(f"job {self.job_id} is {self.state}: pause or abort it first")
-            job = self.store.get_job(job_id)
+            job = await asyncio.to_thread(self.store.get_job, job_id)     # the loop never waits on SQLite
             if job is None:
                 raise PrintError(f"no job {job_id!r}")
             if job.get("state") not in ("queued", "interrupted"):
@@ -244,7 +245,7 @@ class PrintController(ControllerEvents, Preparing, SegmentRunner, Stopping, Reco
             resume_from = None
             if job.get("state") == "interrupted":
                 # an interrupted print continues from its journal (the operator decided it is safe)
-                j = self.store.journal_read(job["id"])
+                j = await asyncio.to_thread(self.store.journal_read, job["id"])
                 resume_from = None if j is None else j + 1
             self._resolve_codec()            # print.codec 2 on a driver without it: refused, the job stays queued
             keeper = getattr(self, "keeper", None)
