@@ -186,6 +186,7 @@ def drain(q) -> list:
 
 
 # ---------------------------------------------------------------------------- tests
+@pytest.mark.loop_strict
 @pytest.mark.parametrize("codec", [1, "auto"])
 async def test_whole_print_bit_identical(procs, tmp_path, mini, codec):
     """codec 1 (forced) and auto (= codec 2 on the 1.1 simulator: tile upload, coverage runs)."""
@@ -193,6 +194,7 @@ async def test_whole_print_bit_identical(procs, tmp_path, mini, codec):
     store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
     pc = PrintController(sim.settings(tmp_path, codec=codec), store, mini, record_dir=tmp_path / "rec")
     q = pc.subscribe()
+    await asyncio.sleep(0)         # the test's set-up ends this callback (see Rig.__aenter__)
     await pc.start()
     try:
         job = small_job(store, tmp_path, mini)
@@ -255,7 +257,8 @@ class Rig:
         self.watcher = RecordWatcher(tmp_path / "rec")
 
     async def __aenter__(self):
-        await self.pc.start()
+        await asyncio.sleep(0)     # the rig's own set-up (the simulator's start) ends this callback: the slow-
+        await self.pc.start()      # callback watch times the controller's start by itself (tests/loopwatch.py)
         return self
 
     async def __aexit__(self, *exc):
@@ -278,6 +281,7 @@ async def wait_line(pc: PrintController, line: int, timeout: float = 30.0) -> No
         await asyncio.sleep(0.01)
 
 
+@pytest.mark.loop_strict
 @pytest.mark.parametrize("codec", ["auto", 1])
 async def test_pause_resume_nothing_twice_nothing_skipped(procs, tmp_path, mini, codec):
     async with Rig(procs, tmp_path, mini, time_scale=5.0, codec=codec) as r:
@@ -310,6 +314,7 @@ async def test_pause_resume_nothing_twice_nothing_skipped(procs, tmp_path, mini,
         assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
 
 
+@pytest.mark.loop_strict
 async def test_abort_stops_at_once(procs, tmp_path, mini):
     async with Rig(procs, tmp_path, mini, time_scale=5.0) as r:
         job = small_job(r.store, tmp_path, mini, height_mm=3.0)
@@ -411,6 +416,7 @@ async def test_starved_host_slows_the_arm_instead_of_underrunning(procs, tmp_pat
         assert all(eq.values())
 
 
+@pytest.mark.loop_strict
 async def test_abort_while_paused_and_commands_in_wrong_states(procs, tmp_path, mini):
     async with Rig(procs, tmp_path, mini, time_scale=5.0) as r:
         with pytest.raises(PrintError, match="nothing to pause"):

@@ -188,6 +188,7 @@ async def test_unsafe_recovery_stops_and_says_why(procs, tmp_path):
         store.close()
 
 
+@pytest.mark.loop_strict
 async def test_restart_while_paused_stays_paused_then_resumes_exactly(procs, tmp_path):
     """The daemon stops (close) while a job is paused; a new controller finds it paused, keeps it
     paused, and a resume finishes it with printed == sliced."""
@@ -198,6 +199,7 @@ async def test_restart_while_paused_stays_paused_then_resumes_exactly(procs, tmp
     store = JobStore(tmp_path / "jobs.db", files_dir=tmp_path / "files")
     job = small_job(store, tmp_path, mini, height_mm=3.0)
     pc = PrintController(sim.settings(tmp_path), store, mini, record_dir=rec)
+    await asyncio.sleep(0)         # the test's set-up ends this callback (see test_printer_hil.Rig.__aenter__)
     await pc.start()
     try:
         await pc.start_job(job["id"])
@@ -212,6 +214,7 @@ async def test_restart_while_paused_stays_paused_then_resumes_exactly(procs, tmp
     assert store.get_job(job["id"])["state"] == "paused"
     assert assert_fired_prefix(sim, first, job_id=job["id"]) == last
     pc2 = PrintController(sim.settings(tmp_path), store, mini, record_dir=rec)
+    await asyncio.sleep(0)
     await pc2.start()
     try:
         assert pc2.state == "paused" and pc2.job_id == job["id"], pc2.message
