@@ -114,6 +114,8 @@ def tree_path(src: str | None, tmp: Path) -> dict:
             (d / "helixhost").symlink_to(Path(src) / "helixhost")
             (d / "helixsim").symlink_to(Path(src) / "sim")
         env["PYTHONPATH"] = str(d) + os.pathsep + env.get("PYTHONPATH", "")
+        # its own profiles: an editable install maps helixhost.profiles to this tree's config/ whatever is imported
+        env["HELIXHOST_CONFIG_DIR"] = str(Path(src) / "config")
     else:
         env["PYTHONPATH"] = str(HERE) + os.pathsep + env.get("PYTHONPATH", "")
     return env
@@ -143,7 +145,10 @@ def run_tree(src: str | None, profile: str, repeats: int, tmp: Path, link: str =
     sim = subprocess.Popen([sys.executable, "-m", "helixsim", *links, "--control-port", str(control)],
                            stdout=subprocess.PIPE, text=True, env=env, cwd=data, start_new_session=True)
     ready = json.loads(sim.stdout.readline() or "{}")
-    cfg.write_text(json.dumps({
+    tree = Path(src) if src else HERE
+    # job after job into one build box: a tree with the interlock between jobs (issue 24) has it off, as the tests
+    extra = {"print": {"build_box_interlock": False}} if (tree / "helixhost/host/buildbox.py").exists() else {}
+    cfg.write_text(json.dumps({**extra,
         "server": {"host": "127.0.0.1", "port": http, "data_dir": str(data), "api_key": KEY,
                    "log_file": str(log_file)},
         "machine": {"profile": profile},
