@@ -155,6 +155,49 @@ async def test_window_retransmits_on_a_nak_and_backs_off_on_the_timer():
     assert len(sent) == 7
 
 
+async def test_window_paces_its_nak_retransmits_to_what_the_link_carries(monkeypatch):
+    """A frame lost for good (the pause test's proxy swallows every STOP_AT): each copy of the frames after it
+    that reaches the driver shows it the gap again, and each heartbeat probe too, so NAKs keep coming. Those that
+    come while the last retransmission is still on the wire (its own wire time) answer copies sent before it:
+    no new loss. Retransmitting on each queued copies faster than the link carries them (4.4 MB in a 16 s pause,
+    the resume's CONFIGURE behind them, > 10 s under load); and while the same frame stays lost (the ack does
+    not move) each further retransmission waits twice as long as the last, up to rto_max_s."""
+    from helixhost.wire import reliable
+    clock = [1000.0]
+    monkeypatch.setattr(reliable, "time", type("T", (), {"monotonic": staticmethod(lambda: clock[0])}))
+    loop = asyncio.get_running_loop()
+    sent = []
+    win = SendWindow(sent.append, baudrate=3_000_000, rto_max_s=2.0)
+    for i in range(6):
+        queued(win, block(i * 10, 10, nbytes=4000), loop)
+    win.pump(status(0))
+    clock[0] += win.wire_s(win.unacked[0]) + 0.001
+    win.take_status(status(1), clock[0])                     # frame 0 acked: srtt ~1 ms
+    assert win.srtt and win.srtt < 0.01
+    wire = sum(win.wire_s(t) for t in win.unacked.values())  # ~67 ms: 5 frames of 4 kB at 3 Mbaud
+    naks = []
+
+    def nak(dt, ack=1):                                      # a NAK dt s later: did it retransmit?
+        clock[0] += dt
+        n = win.stats["retransmit_events"]
+        win.take_status(status(ack, flags=P.Status.FLAG_NAK), clock[0])
+        if win.stats["retransmit_events"] > n:
+            naks.append(clock[0])
+            return True
+        return False
+    assert nak(0.001) and win.stats["retransmits"] == 5      # frame 1 lost: the window again, at once
+    assert not any([nak(wire / 10) for _ in range(9)]), win.retx_log    # copies still on their way
+    while clock[0] - naks[0] < 30.0:                         # frame 1 stays lost: a NAK every 5 ms for 30 s
+        nak(0.005)
+    d = [b - a for a, b in zip(naks, naks[1:])]
+    assert d and min(d) > wire, d                            # never faster than the link carries the window
+    assert all(b > a - 0.006 for a, b in zip(d, d[1:])), d   # backing off (to a NAK) while the ack does not move
+    assert max(d) <= 2.0 + 0.006 and len(naks) < 30, d       # ... to rto_max_s (the timer's own pace)
+    clock[0] += 0.005
+    win.take_status(status(2), clock[0])                     # frame 1 got through: the next loss is a new one
+    assert nak(wire + 0.005, ack=2)
+
+
 async def test_window_sees_a_driver_that_restarted():
     loop = asyncio.get_running_loop()
     win = SendWindow(lambda f: None)

@@ -8,6 +8,12 @@
   seq shows it lost the last frame: tail-loss probe), when the driver reports a damaged frame, or when the
   retransmission timer expires (RFC 6298: restarted on every ack of new data, RTO from RTT samples without
   queueing and wire time, Karn's rule, exponential backoff, floor ``rto_min_s``).
+* A NAK or a damaged-frame report retransmits again only once the last retransmission has had its own wire
+  time to arrive (plus half an RTT): the NAKs that come sooner answer copies sent before it, still on their way,
+  not a new loss. While the same frame stays lost (the ack does not move) each further one waits twice as long
+  as the last, up to ``rto_max_s``. Unpaced, a frame lost for good (a STOP_AT nobody acknowledges) drew a
+  retransmission of the whole window on every NAK its copies raised: faster than the link carries them, so
+  megabytes of stale copies queued up and every new frame (the resume's CONFIGURE) waited behind them.
 
 It never touches a port: frames go out through ``send_raw(frame)``, and the session
 (:class:`helixhost.wire.link.InkjetLink`) feeds it the driver's STATUS reports, so it is tested with a fake
@@ -70,6 +76,9 @@ class SendWindow:
         self.unacked: collections.OrderedDict[int, Tx] = collections.OrderedDict()
         self.pending: collections.deque[Tx] = collections.deque()
         self.last_retx = 0.0
+        self.retx_wire_s = 0.0            # wire time of the last retransmission (its copies take that long)
+        self._fast_ack: int | None = None   # the driver's ack at the last NAK / frame-error retransmission
+        self._fast_repeats = 0            # those retransmissions since, at that same ack (the frame lost again)
         # retransmission timer (RFC 6298 5.1/5.3): started when a frame goes out into an empty window,
         # restarted on every ack of new data and on every retransmission
         self.timer_t0 = 0.0
@@ -133,6 +142,7 @@ class SendWindow:
         self.retx_log.append({"why": why, "frames": len(self.unacked), "waited_s": round(now - self.timer_t0, 4),
                               "rto_s": round(self.rto, 4), "srtt_s": self.srtt and round(self.srtt, 4)})
         self.last_retx = now
+        self.retx_wire_s = sum(self.wire_s(tx) for tx in self.unacked.values())
         self.timer_t0 = now
         self.stats["retransmit_events"] += 1
         for tx in self.unacked.values():
@@ -170,6 +180,7 @@ class SendWindow:
                 tx.acked_fut.set_exception(exc)
         self.unacked.clear()
         self.seq = ack
+        self._fast_ack = None
 
     def take_status(self, s: P.Status, now: float) -> None:
         """A STATUS within the window: its ack frees frames (one RTT sample per ack of new data), its NAK flag or
@@ -193,16 +204,25 @@ class SendWindow:
         errs, self.peer_errors = self.peer_errors, s.crc_errors
         if s.flags & P.Status.FLAG_NAK and self.unacked:
             self.stats["naks"] += 1
-            if now - self.last_retx > (self.srtt or self.rto) * 0.5:
-                self.retransmit("nak")
+            self._fast_retransmit(s.ack, now, "nak")
         elif errs is not None and s.crc_errors != errs and self.unacked:
             # the driver threw away a damaged frame since its last report: if it was the last one we sent,
             # no later frame reveals the gap (no NAK), so resend now instead of waiting for the RTO
             self.stats["error_retransmits"] += 1
-            if now - self.last_retx > (self.srtt or self.rto) * 0.5:
-                self.retransmit("driver frame error")
+            self._fast_retransmit(s.ack, now, "driver frame error")
         if newest is not None:
             self.rto = min(self.rto, self.rto_max_s)
+
+    def _fast_retransmit(self, ack: int, now: float, why: str) -> None:
+        """Retransmit on a NAK / damaged-frame report, paced (see the module docstring): not before the last
+        retransmission's copies had their wire time to arrive, plus half an RTT; at the same ack, twice as long
+        each time, up to ``rto_max_s``."""
+        if ack != self._fast_ack:                 # the driver took something since: a new loss
+            self._fast_ack, self._fast_repeats = ack, 0
+        wait = ((self.srtt or self.rto) * 0.5 + self.retx_wire_s) * (1 << min(self._fast_repeats, 16))
+        if now - self.last_retx > min(wait, self.rto_max_s):
+            self.retransmit(why)
+            self._fast_repeats += 1
 
     def check_timer(self, now: float, last_status_t: float) -> None:
         """The retransmission timer, judged on a tick that was not itself late: it expires RTO + the oldest
