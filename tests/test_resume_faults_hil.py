@@ -48,6 +48,7 @@ def _proxy_class():
             super().__init__(target_port)
             self.swallow: frozenset = frozenset()
             self.swallowed = 0
+            self.swallowed_bytes = 0
             self._burst = ["parse", 1 << 60]      # parse the host's frames always (the base only does in a burst)
 
         _dup = 0                                  # the next N sequenced host frames are sent twice
@@ -56,6 +57,7 @@ def _proxy_class():
         def _mangle(self, frame: bytes, sequenced: int, held_ref: list) -> bytes:
             if frame[2] in self.swallow:
                 self.swallowed += 1
+                self.swallowed_bytes += len(frame)
                 return b""
             with self._lock:
                 if sequenced and self._dup > 0:
