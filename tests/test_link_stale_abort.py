@@ -79,3 +79,40 @@ async def test_abort_while_the_driver_reboots_does_not_swallow_the_next_frames(w
     finally:
         await link.close()
         await sim.close()
+
+
+async def test_a_second_reboot_before_the_new_boot_acked_a_frame_is_not_the_same_driver(caplog):
+    """After a reboot the host numbers from the new boot's 0. A second reboot before that boot acked a frame (the
+    restarted daemon's recovery had just begun its tile upload) answers the next HELLO with next_seq 0, which lies
+    in the host's window [0..its seq] as a driver that kept its state would: the link called it "its state kept".
+    The board said it resets (its reset notice, STATUS flag RESET, before it leaves the connection): the link
+    must call it restarted, and what follows must take effect on the new boot (its own status)."""
+    clock = SimClock(1.0)
+    enc = Enc(clock)
+    L, N = 500, 40
+    sim = InkjetSim(clock, enc, keep_levels=True)
+    port = await sim.serve_tcp("127.0.0.1", 0)
+    link = InkjetLink(f"socket://127.0.0.1:{port}")
+    events = []
+    link.add_listener(events.append)
+    caplog.set_level(logging.INFO, logger="helixhost.link")
+    try:
+        await link.open()
+        await link.configure(9, N, 2, L, 0, 999)
+        for b in P.encode_line_blocks(0, np.ones((200, N), np.uint8), 2, max_lines=20):
+            await link.send_block(b)
+        await link.drain()
+        sim.reboot()
+        await wait_until(lambda: sum(e["type"] == "reconnected" for e in events) == 1, 10)
+        await wait_until(lambda: link._seq == 0 and link.status is not None and link.status["state"] == "IDLE", 5)
+        sim.reboot()                              # again, with nothing of ours sent to the first new boot
+        await wait_until(lambda: sum(e["type"] == "reconnected" for e in events) == 2, 10)
+        back = [e for e in events if e["type"] == "reconnected"]
+        assert [e["same_driver"] for e in back] == [False, False], back
+        reopened = [r.getMessage() for r in caplog.records if "reopened" in r.getMessage()]
+        assert not any("its state kept" in m for m in reopened), reopened
+        await link.configure(9, N, 2, L, 100, 999)
+        assert sim.status()["job"] == 9 and sim.status()["boot_id"] == sim.boot_id, sim.status()
+    finally:
+        await link.close()
+        await sim.close()

@@ -388,6 +388,10 @@ class InkjetLink(ReopenMixin, KeepaliveMixin, TileUploadMixin):
     def _on_status(self, s: P.Status, now: float):
         old = self._status
         w = self.window
+        if s.flags & P.Status.FLAG_RESET:
+            # the board's reset notice (PROTOCOL.md 3, Reboot): whoever answers the next HELLO is a new boot, even
+            # when its next_seq 0 falls in our window (a second reboot before the new boot acked a frame of ours)
+            self._seq_reset = True
         if not w.ack_in_window(s.ack):
             self._emit({"type": "desync", "message": f"inkjet driver at {self.url} acks seq {s.ack}, outside the "
                                                      f"window {w.window_text()}: it restarted; the job must be "

@@ -88,10 +88,12 @@ class ReopenMixin:
         else:
             # a desync before this HELLO already moved our seq to the rebooted driver's 0, so its next_seq 0
             # falls in our window: restarted all the same (it said so first; finding A's "state kept")
-            same = (rep.next_seq - lo) % (1 << 16) <= (w.seq - lo) % (1 << 16) and \
-                not getattr(self, "_seq_reset", False)
-            what = (f"the driver answers HELLO ({rep.firmware or 'firmware ?'}, next seq {rep.next_seq}"
-                    f"{', its state kept: the stream goes on' if same else ', outside our window: it restarted'})")
+            # (or its reset notice came before it: a second reboot before the new boot acked a frame of ours)
+            in_window = (rep.next_seq - lo) % (1 << 16) <= (w.seq - lo) % (1 << 16)
+            same = in_window and not getattr(self, "_seq_reset", False)
+            verdict = ("its state kept: the stream goes on" if same else "it restarted (it said so first)" if in_window
+                       else "outside our window: it restarted")
+            what = f"the driver answers HELLO ({rep.firmware or 'firmware ?'}, next seq {rep.next_seq}, {verdict})"
             self._seq_reset = False          # reported once; from here the stream is this boot's
         msg = f"inkjet port {self._device_name()} reopened: {what}"
         (log.info if same else log.warning)(msg)
