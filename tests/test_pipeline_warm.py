@@ -114,3 +114,25 @@ async def test_a_job_started_while_the_warm_pool_spawns_waits_for_it_without_blo
         gate.set()
         held.result(60)
         await pool.aclose()
+
+
+async def test_a_spawn_that_failed_is_tried_again_by_the_next_call(mini, monkeypatch):
+    """A pool that could not be created (here: the first ProcessPoolExecutor refused, as with no file descriptors
+    left) fails the calls made on it, naming why; the next call spawns again, as a pool created on demand did."""
+    from helixhost.host import pipeline
+    real, calls = pipeline.concurrent.futures.ProcessPoolExecutor, []
+
+    def once_refused(*a, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            raise OSError(24, "Too many open files")
+        return real(*a, **kw)
+    monkeypatch.setattr(pipeline.concurrent.futures, "ProcessPoolExecutor", once_refused)
+    pool = WorkerPool(mini, workers=1)
+    try:
+        with pytest.raises(OSError, match="Too many open files"):
+            await asyncio.wrap_future(pool.submit(pipeline._worker_cpu))
+        assert await asyncio.wrap_future(pool.submit(pipeline._worker_cpu)) >= 0
+        assert len(calls) == 2 and pool.status()["pools"] == 2
+    finally:
+        await pool.aclose()

@@ -116,9 +116,11 @@ class WorkerPool:
         self.current()
 
     def current(self) -> concurrent.futures.Future:
-        """The current pool's spawn (a spawn started if there is none): a token for :meth:`replace`."""
+        """The current pool's spawn (a spawn started if there is none, or if the last one failed: the next call
+        tries again, as a pool created on demand did): a token for :meth:`replace`."""
         with self._lock:
-            if self._gen is None:
+            gen = self._gen
+            if gen is None or (gen.done() and gen.exception() is not None):
                 self.spawned += 1
                 self._gen = _spawner().submit(self._spawn, self.spawned)
             return self._gen

@@ -197,7 +197,8 @@ def _job_call(key, args: tuple, what: str, *a):
 def _watch_parent() -> None:
     """Exit when the host process dies (kill -9 leaves no orphaned workers behind): on Linux the kernel
     SIGKILLs the worker when its parent dies (prctl PR_SET_PDEATHSIG; the workers are spawned by the pool's
-    submit() on the daemon's event-loop thread, which lives as long as the daemon); elsewhere, and as a
+    submit() on the host's spawner thread, :func:`helixhost.host.pipeline._spawner`, which lives as long as the
+    process); elsewhere, and as a
     second guard, a thread that polls the parent pid."""
     import threading
     # the pid the pool spawned us from (not getppid(): a host killed while this worker was still starting
