@@ -47,6 +47,7 @@ def main(argv=None) -> int:
         parser.print_help()
         return 2
     from .config import ConfigError
+    from .extras import MissingExtra
     import warnings
     try:   # model warnings reach the operator through logging and the repair report; once is enough
         from .geometry.mesh_warning import MeshWarning     # not .model: no trimesh/scipy for every command
@@ -58,6 +59,9 @@ def main(argv=None) -> int:
     except ConfigError as e:
         print(f"helixhost: configuration error: {e}", file=sys.stderr)
         return 2
+    except MissingExtra as e:        # a feature of an optional extra on a plain install: what to install
+        print(f"helixhost: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("helixhost: interrupted", file=sys.stderr)
         return 130

@@ -50,17 +50,81 @@ def runtime_imports() -> dict[str, list[str]]:
     return out
 
 
-# runtime imports that belong to an optional extra (pip install 'helixhost[EXTRA]'): the feature is off by default
-# and its module says what to install when it is asked for (issue 24: the OPC UA server)
-EXTRA_IMPORTS = {"asyncua": "opcua", "cryptography": "opcua"}   # cryptography: the server's certificate
+# runtime imports that belong to an optional extra (pip install 'helixhost[EXTRA]'): the feature is off by default,
+# imports its package where it is used (helixhost.extras.need, or an import inside a function) and says what to
+# install when it is asked for: {top-level module: (extra, distribution)}
+EXTRA_IMPORTS = {
+    "asyncua": ("opcua", "asyncua"), "cryptography": ("opcua", "cryptography"),   # issue 24: the OPC UA server
+    "reportlab": ("record", "reportlab"),                    # issue 22: the build record's PDF
+    "zxingcpp": ("record", "zxing-cpp"),                     # the parts' Data Matrix marks (writer)
+    "pylibdmtx": ("record", "pylibdmtx"),                    # ... read back (over the system's libdmtx)
+    "paho": ("plant", "paho-mqtt"),                          # issue 24: events to the plant's MQTT broker
+}
+
+
+def _req_name(r: str) -> str:
+    return _norm(re.match(r"[A-Za-z0-9_.\-]+", r).group(0))
+
+
+def extras_declared() -> dict[str, set[str]]:
+    """{extra: {normalised distribution names}} of [project.optional-dependencies]."""
+    opt = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    return {k: {_req_name(r) for r in v} for k, v in opt.items()}
+
+
+def extra_uses() -> list[tuple[str, str | None, str, bool]]:
+    """Every use of an extra's module in helixhost/ and sim/: (top-level module, extra named by a
+    helixhost.extras.need("module", "extra", ...) call or None for a plain import, where, at module level?)."""
+    out = []
+    for folder in ("helixhost", "sim"):
+        for p in sorted((ROOT / folder).rglob("*.py")):
+            tree = ast.parse(p.read_text(), str(p))
+            top = set()
+            for node in tree.body:           # module level, also inside a top-level try/if/with
+                top.update(id(n) for n in ast.walk(node) if not isinstance(node, (ast.FunctionDef,
+                                                                                  ast.AsyncFunctionDef, ast.ClassDef)))
+            for node in ast.walk(tree):
+                where = f"{p.relative_to(ROOT)}:{getattr(node, 'lineno', 0)}"
+                if isinstance(node, ast.Import):
+                    mods = [(a.name, None) for a in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    mods = [(node.module, None)]
+                elif isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) == \
+                        "need" and len(node.args) >= 2 and all(isinstance(a, ast.Constant) and isinstance(a.value, str) for a in node.args[:2]):
+                    mods = [(node.args[0].value, node.args[1].value)]
+                else:
+                    continue
+                for m, extra in mods:
+                    if m.split(".")[0] in EXTRA_IMPORTS:
+                        out.append((m.split(".")[0], extra, where, id(node) in top))
+    return out
+
+
+def test_extras_are_imported_where_used_and_declared():
+    """A plain install (the README's first command) has no extra: none of their modules may be imported at
+    a module's top (that module, and whatever imports it, would fail), each belongs to the extra that names
+    it, helixhost.extras.EXTRAS says the same as pyproject, and [test] holds every extra (the suite tests them)."""
+    from helixhost.extras import EXTRAS
+    extras = extras_declared()
+    for mod, (extra, dist) in EXTRA_IMPORTS.items():
+        assert _norm(dist) in extras.get(extra, set()), f"{mod} is imported for the extra {extra!r}, which does " \
+                                                        f"not list {dist}"
+        assert _norm(dist) not in declared(), f"{dist} is in [project].dependencies and in the extra {extra!r}"
+    uses = extra_uses()
+    assert {u[0] for u in uses} >= {"reportlab", "zxingcpp", "pylibdmtx", "paho", "asyncua"}, uses   # the scan sees them
+    problems = [f"{where}: {mod} imported at module level (a plain install fails importing it)"
+                for mod, _, where, top in uses if top]
+    problems += [f"{where}: need({mod!r}, {extra!r}) but {mod} belongs to the extra {EXTRA_IMPORTS[mod][0]!r}"
+                 for mod, extra, where, _ in uses if extra is not None and extra != EXTRA_IMPORTS[mod][0]]
+    assert not problems, "\n".join(problems)
+    assert {k: {_norm(d) for d in v} for k, v in EXTRAS.items()} == {k: v for k, v in extras.items() if k != "test"}
+    for extra, dists in extras.items():
+        assert dists <= extras["test"], f"[test] lacks {sorted(dists - extras['test'])} of the extra {extra!r}"
 
 
 def test_every_runtime_import_is_a_declared_dependency():
     imports = runtime_imports()
-    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
-    for mod, extra in EXTRA_IMPORTS.items():
-        assert any(_norm(r.split("=")[0].split(">")[0].split("<")[0]) == _norm(mod) for r in extras.get(extra, [])), \
-            f"{mod} is imported for the extra {extra!r}, which does not list it"
+    for mod in EXTRA_IMPORTS:
         imports.pop(mod, None)
     assert {"numpy", "trimesh", "aiohttp", "pymodbus"} <= set(imports), sorted(imports)   # the scan sees them
     dists = md.packages_distributions()

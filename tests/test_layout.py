@@ -24,6 +24,7 @@ SIM = ROOT / "sim"
 # stage of each package, down the flow: a module may import its own stage and earlier ones, never later ones
 STAGES = {
     "helixhost": 0, "helixhost.config": 0, "helixhost.aiotasks": 0,   # aiotasks: stopping a background task
+    "helixhost.extras": 0,           # an optional extra's package imported where a feature needs it
     "helixhost.geometry": 1,
     "helixhost.datapath": 2,
     "helixhost.planning": 2,         # build planning: packing and estimates over geometry and the firing planner

@@ -90,8 +90,10 @@ def _write(args, store, jid, machine, settings) -> int:
 def _verify(args, store, jid, machine, settings) -> int:
     from pathlib import Path
 
+    from ..geometry import marks
     from ..host.record import model_path
     from ..host.record.verify import printed_source, verify_marks
+    marks.encoder(), marks.reader()      # MissingExtra (helixhost[record]) before any work
     job = store.get_job(jid)
     ser = store.serials_get(jid)
     if ser is None or not any(p.get("mark") for p in ser["parts"]):

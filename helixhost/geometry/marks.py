@@ -81,10 +81,29 @@ def parse_mark(sec) -> MarkSpec:
     return MarkSpec(code, face, module, depth, angle, tuple(at), quiet, shape)
 
 
+def encoder():
+    """zxing-cpp (the marks' Data Matrix writer; the extra ``helixhost[record]``), or MissingExtra."""
+    from ..extras import need
+    return need("zxingcpp", "record", "the parts' Data Matrix marks", "zxing-cpp")
+
+
+def reader():
+    """pylibdmtx over the system's libdmtx (reads the marks back; the extra ``helixhost[record]``), or
+    MissingExtra."""
+    from ..extras import need
+    return need("pylibdmtx.pylibdmtx", "record", "reading the Data Matrix marks back", "pylibdmtx",
+                " and the system library libdmtx (Debian: apt-get install libdmtx0b)")
+
+
 def symbol(text: str, shape: str = "square") -> np.ndarray:
     """The Data Matrix (ECC 200) of ``text``: bool (H, W), True = dark module, no quiet zone.
-    Encoder: zxing-cpp's writer (verify-marks reads back with libdmtx, another code base)."""
-    import zxingcpp
+    Encoder: zxing-cpp's writer (verify-marks reads back with libdmtx, another code base): the extra
+    ``helixhost[record]``; without it, MarkError saying so."""
+    from ..extras import MissingExtra
+    try:
+        zxingcpp = encoder()
+    except MissingExtra as e:
+        raise MarkError(str(e)) from None
     b = zxingcpp.create_barcode(text, zxingcpp.BarcodeFormat.DataMatrix, force_square=(shape == "square"))
     return np.asarray(b.to_image(scale=1, add_quiet_zones=False)) < 128
 
@@ -172,6 +191,8 @@ def plan_mark(part: int, label: str, mesh, spec: MarkSpec, text: str, machine) -
         raise MarkError(f"{who}: mark code {spec.code!r} is not known; use code: datamatrix")
     try:
         mods = symbol(text, spec.shape)
+    except MarkError as e:          # the encoder is not installed (the extra helixhost[record])
+        raise MarkError(f"{who}: {e}") from None
     except Exception as e:          # the encoder refuses (text too long for any symbol)
         raise MarkError(f"{who}: cannot encode {text!r} as a Data Matrix: {e}") from None
     b = np.asarray(mesh.bounds, dtype=float)
@@ -432,10 +453,10 @@ def decode_face(face: np.ndarray, plan: MarkPlan, px_per_module: int = 10, borde
     im = Image.fromarray(g).resize(size, Image.NEAREST)
     b = border_modules * px_per_module
     arr = np.pad(np.asarray(im), b, constant_values=255)
+    from ..extras import MissingExtra
     try:
-        from pylibdmtx import pylibdmtx
-    except ImportError as e:
-        raise MarkError(f"the Data Matrix reader (pylibdmtx over libdmtx) is not available: {e}; install "
-                        f"the system library (Debian: apt-get install libdmtx0b) and pip install pylibdmtx") from None
+        pylibdmtx = reader()
+    except MissingExtra as e:
+        raise MarkError(str(e)) from None
     found = pylibdmtx.decode(Image.fromarray(arr), timeout=5000, max_count=1)
     return found[0].data.decode("utf-8", "replace") if found else None

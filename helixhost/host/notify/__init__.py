@@ -20,6 +20,7 @@ class PlantServices:
         self.opcua = None
         self.buildbox = None
         self.opcua_error: str | None = None
+        self.unavailable: list[dict] = []   # targets configured whose extra is not installed: {"target", "error"}
 
     def printer_state(self) -> dict:
         """What the retained MQTT status and OPC UA show of the printer (cheap, on the loop)."""
@@ -39,8 +40,16 @@ class PlantServices:
             from .webhook import WebhookSink
             sinks.append(WebhookSink(h))
         if ns.mqtt is not None:
-            from .mqtt import MqttSink
-            sinks.append(MqttSink(ns.mqtt, name, status_fn=self.printer_state))
+            from ...extras import MissingExtra, need
+            try:        # paho-mqtt: the extra helixhost[plant]; without it the daemon runs on, saying so
+                need("paho.mqtt.client", "plant", "notify.mqtt (events to the plant's MQTT broker)", "paho-mqtt")
+            except MissingExtra as e:
+                self.unavailable.append({"target": ns.mqtt.target, "error": str(e), "backlog": None,
+                                         "last_ok": None, "delivered": 0})
+                log.error("notify: %s", e)
+            else:
+                from .mqtt import MqttSink
+                sinks.append(MqttSink(ns.mqtt, name, status_fn=self.printer_state))
         if sinks:
             from .outbox import Outbox
             self.outbox = Outbox(self.store, sinks, source=name, max_backlog=ns.max_backlog)
@@ -60,7 +69,7 @@ class PlantServices:
                 log.exception("%s", self.opcua_error)
 
     def status(self) -> dict:
-        return {"targets": self.outbox.status() if self.outbox is not None else [],
+        return {"targets": (self.outbox.status() if self.outbox is not None else []) + list(self.unavailable),
                 "opcua": (self.opcua.status() if self.opcua is not None else
                           {"enabled": bool(self.settings.opcua.enabled), "error": self.opcua_error})}
 

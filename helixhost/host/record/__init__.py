@@ -80,7 +80,8 @@ def write(store, job_id: int, machine, out_dir, pattern: str | None = None, cach
           who: str | None = None, role: str | None = None, remote: str | None = None) -> dict:
     """Write ``record.json`` and ``record.pdf`` into ``out_dir``; their sha256 into the audit trail.
     Returns ``{"json": path, "pdf": path, "sha256": {...}, "reproducible": bool, "record": dict}``."""
-    from .pdf import render_pdf
+    from .pdf import render_pdf, require
+    require()                        # before the work: the PDF needs the extra helixhost[record]
     rec = build(store, job_id, machine, pattern, cache_dir)
     jb, pb = json_bytes(rec), render_pdf(rec)
     out = Path(out_dir)

@@ -11,7 +11,13 @@ from __future__ import annotations
 import io
 import math
 
-__all__ = ["render_pdf"]
+__all__ = ["render_pdf", "require"]
+
+
+def require() -> None:
+    """reportlab is there (the extra ``helixhost[record]``), or MissingExtra saying how to install it."""
+    from ...extras import need
+    need("reportlab.pdfgen.canvas", "record", "the build record's PDF", "reportlab")
 
 W, H = 595.28, 841.89          # A4, points
 M = 40.0
@@ -308,6 +314,7 @@ def _fidelity(d: _Doc):
 
 
 def render_pdf(rec: dict) -> bytes:
+    require()
     d = _Doc(rec)
     _page1(d)
     _timeline(d)

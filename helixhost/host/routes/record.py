@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 
+from ...extras import MissingExtra
 from ..http.errors import ApiError
 
 
@@ -39,6 +40,8 @@ def add_routes(router, ctx) -> None:
                                       getattr(p, "role", None), request.remote)
             except ApiError:
                 raise
+            except MissingExtra as e:        # a plain install: the PDF needs helixhost[record]
+                raise ApiError(501, "extra_missing", f"job {jid}: the build record cannot be made here: {e}") from None
             except (ValueError, OSError) as e:
                 raise ApiError(422, "record_failed", f"job {jid}: the build record cannot be made: {e}") from None
 
@@ -82,10 +85,12 @@ def openapi_paths(_op, _json, _err, job_id) -> dict:
             "The job's build record (serials, machine and profile sha256, driver, operator, events with line and "
             "reason, binder per part fired vs estimate, fidelity, checks, material lots); writes record.json and "
             "record.pdf under data_dir/records/job_<id>/ and puts their sha256 into the audit trail", {
-                "200": _json("the record"), "404": _err("no such job"), "422": _err("the record cannot be made")},
+                "200": _json("the record"), "404": _err("no such job"), "422": _err("the record cannot be made"),
+                "501": _err("this install lacks the PDF's reportlab (pip install 'helixhost[record]')")},
             tag="jobs", params=[job_id])},
         "/api/jobs/{id}/record.pdf": {"get": _op("The job's build record as PDF (written as for GET .../record)", {
-            "200": pdf, "404": _err("no such job"), "422": _err("the record cannot be made")}, tag="jobs",
+            "200": pdf, "404": _err("no such job"), "422": _err("the record cannot be made"),
+            "501": _err("this install lacks the PDF's reportlab (pip install 'helixhost[record]')")}, tag="jobs",
             params=[job_id])},
         "/api/jobs/{id}/parts": {"get": _op("The job's build UUID and each part's serial and UUID", {
             "200": _json("serials"), "404": _err("no such job"), "422": _err("the job's model cannot be placed")},
