@@ -9,25 +9,44 @@ reassociation, no fused multiply-add), so the crossings are bit-identical to the
 ``tests/test_slicer_sweep.py`` compares the three run for run.
 
 :func:`available` says whether the compiled path can be used (``HELIXHOST_NO_JIT=1`` turns it off).
+Compiling takes seconds (~5 s of one core on a 2-core machine, once: numba's on-disk cache keeps the result);
+a slicing worker does it beside its jobs (:func:`compile_in_background`), one process at a time, and slices
+with the numpy sweep (the same runs) until it is done, so no job waits for it (issue 20). Where the package
+folder cannot hold numba's cache and neither can the user's home (a read-only install, a service user
+without a home), the cache goes to a folder of the system's temp dir instead of failing the import.
 """
 from __future__ import annotations
 
+import logging
 import os
+import threading
 
 import numpy as np
 
+log = logging.getLogger("helixhost.slicer")
+
 _JIT = None
+_BG: threading.Thread | None = None      # compiling in the background (compile_in_background)
+_DEFER = False                           # defer(): the kernels are left to compile_in_background
 # faces whose own angular sector spans at most this many lines use it as their filter (a few more
 # pairs, no arc tangents); wider ones get the hull of the band's slice of them (fewer pairs)
 FACE_LINES = 48.0
 
 
+def _off() -> bool:
+    return os.environ.get("HELIXHOST_NO_JIT", "") not in ("", "0")
+
+
 def available() -> bool:
-    """True when numba imports (and HELIXHOST_NO_JIT is not set); compiles on first use."""
+    """True when numba imports (and HELIXHOST_NO_JIT is not set); compiles on first use. False while
+    :func:`compile_in_background` has not finished, or after :func:`defer` (the caller takes the numpy sweep
+    meanwhile)."""
     global _JIT
     if _JIT is None:
-        if os.environ.get("HELIXHOST_NO_JIT", "") not in ("", "0"):
+        if _off():
             _JIT = False
+        elif _BG is not None or _DEFER:
+            return False
         else:
             try:
                 _build()
@@ -37,6 +56,99 @@ def available() -> bool:
     return _JIT
 
 
+def defer() -> bool:
+    """From now on this process does not compile the kernels on first use: :func:`available` is False until
+    :func:`compile_in_background` has done it. False when that is decided already (compiled, or no numba)."""
+    global _DEFER
+    if _JIT is not None or _off():
+        return False
+    _DEFER = True
+    return True
+
+
+def undefer() -> None:
+    """Back to compiling on first use (after :func:`defer` with nothing to hand :func:`compile_in_background`)."""
+    global _DEFER
+    _DEFER = False
+
+
+def compile_in_background(slicer, n: int) -> threading.Thread | None:
+    """Compile the kernels (or load them from numba's cache) in a thread, by sweeping revolution ``n`` of
+    ``slicer`` (a slicer the caller no longer uses: the signatures a slicer calls them with), one process of
+    this user at a time (a lock file: a second worker then loads what the first compiled). Until it is done,
+    :func:`available` is False and slicers take the numpy sweep: the same runs (no face labels, which only
+    the estimate uses; it compiles at once through :func:`available`). None when there is nothing to do."""
+    global _BG
+    if _JIT is not None or _BG is not None or _off():
+        return None
+
+    def run():
+        global _JIT
+        ok = False
+        try:
+            with _compile_lock():
+                _build()
+                for g in slicer._groups:
+                    group_runs(slicer, g, n)
+            ok = True
+        except ImportError:
+            pass
+        except Exception as e:          # the numpy sweep stays (the same runs); say why
+            log.warning("the slicer's compiled sweep did not compile (%s: %s): slicing with numpy",
+                        type(e).__name__, e)
+        _JIT = ok
+    _BG = threading.Thread(target=run, name="sweep-jit", daemon=True)
+    _BG.start()
+    return _BG
+
+
+def _uid() -> int:
+    return os.getuid() if hasattr(os, "getuid") else 0
+
+
+class _compile_lock:
+    """An exclusive lock file per kernel source (in the temp dir): one compile at a time across processes."""
+
+    def __enter__(self):
+        import fcntl
+        import hashlib
+        import tempfile
+        tag = hashlib.sha1(os.path.abspath(__file__).encode()).hexdigest()[:12]
+        path = os.path.join(tempfile.gettempdir(), f"helixhost-jit-{_uid()}-{tag}.lock")
+        try:
+            self.f = open(path, "a")
+            fcntl.flock(self.f, fcntl.LOCK_EX)
+        except OSError:                 # no lock to be had: compile anyway (only slower with company)
+            self.f = None
+        return self
+
+    def __exit__(self, *exc):
+        if self.f is not None:
+            self.f.close()              # releases the lock
+
+
+def import_kernels(name: str):
+    """Import the numba kernel module ``name`` (``helixhost.geometry._sweep_kernels``, ...). Its functions
+    are cached (``cache=True``): where neither the package folder nor the user's home can hold numba's
+    cache, numba refuses at import ("no locator available"); then the cache goes to the temp dir."""
+    import importlib
+    import sys
+    try:
+        return importlib.import_module(name)
+    except RuntimeError as e:
+        if "no locator available" not in str(e):
+            raise
+        import tempfile
+        import numba.core.config as nc
+        d = os.path.join(tempfile.gettempdir(), f"helixhost-numba-cache-{_uid()}")
+        os.makedirs(d, exist_ok=True)
+        log.info("numba cannot cache beside %s (%s): its cache goes to %s", name, e, d)
+        os.environ["NUMBA_CACHE_DIR"] = d
+        nc.reload_config()
+        sys.modules.pop(name, None)
+        return importlib.import_module(name)
+
+
 _runs = None
 _rev_keys = None
 _sort_keys = None
@@ -44,7 +156,7 @@ _sort_keys = None
 
 def _build():
     global _runs, _rev_keys, _sort_keys
-    from . import _sweep_kernels as kn
+    kn = import_kernels(__package__ + "._sweep_kernels")
     _runs, _rev_keys, _sort_keys = kn.runs, kn.rev_keys, kn.sort_keys
 
 

@@ -169,8 +169,14 @@ def builtin_model(spec: str, machine: Machine):
 
 def _worker_warm(machine_dict: dict) -> None:
     """Initializer of a warm pool (:class:`WorkerPool`): the imports, the machine's firing planner and one
-    revolution of the built-in propeller (numba JIT), before any job needs them."""
+    revolution of the built-in propeller, before any job needs them. The slicer's compiled sweep (numba)
+    compiles, or loads from numba's cache, in a thread beside the jobs (``sweep_jit.compile_in_background``:
+    seconds on a fresh install, which a first job, e.g. ``helixhost demo``'s, need not wait for; its
+    revolutions meanwhile take the numpy sweep, the same runs)."""
     _watch_parent()
+    from ..geometry import sweep_jit
+    bg = sweep_jit.defer()                  # not compiled yet: no slicing here compiles, the thread below does
+    s = n = None
     try:
         machine = Machine.from_dict(machine_dict, source=machine_dict.get("name", "<machine>"))
         _setup_job("builtin:propeller", machine_dict, None, 2048, 0.0, None, 2)
@@ -182,6 +188,11 @@ def _worker_warm(machine_dict: dict) -> None:
             encode_run_blocks(n * machine.lines_per_rev, runs, machine.num_nozzles, machine.bits_per_pixel)
     except Exception as e:                        # a job's own set-up reports what is wrong with it
         log.warning("warming a slicing worker failed: %s: %s", type(e).__name__, e)
+    if bg:
+        if n is not None:
+            sweep_jit.compile_in_background(s, n)     # s is the thread's from here
+        else:
+            sweep_jit.undefer()                       # nothing to compile it on: the first job compiles it
     _W.clear()
 
 

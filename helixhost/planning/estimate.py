@@ -260,8 +260,7 @@ def _kernel():
     from ..geometry import sweep_jit
     if not sweep_jit.available():
         return None
-    from . import _estimate_kernels
-    return _estimate_kernels.rev_figures
+    return sweep_jit.import_kernels(__package__ + "._estimate_kernels").rev_figures
 
 
 def _face_part(slicer, meshes):

@@ -1,0 +1,71 @@
+"""The slicer's compiled sweep compiles beside the jobs (issue 20: ``helixhost demo`` on a fresh install must not
+wait seconds for numba): a warm worker defers it, slices with the numpy sweep (the same runs) and switches once a
+thread has compiled the kernels or loaded them from numba's cache; and a read-only install whose user has no
+writable home caches them in the temp dir instead of failing the import. Each case runs in its own process (the
+compiled state is per process)."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("numba")
+
+_BACKGROUND = """
+import numpy as np
+from helixhost.geometry import sweep_jit
+from helixhost.geometry.builtin import propeller
+from helixhost.geometry.machine import Machine
+from helixhost.geometry.slicer import HelixSlicer
+m = Machine.load("helix-mini")
+assert sweep_jit.defer() is True
+job = HelixSlicer(propeller(m), m)
+revs = list(job.revolutions)                 # slices: on numpy, nothing compiles on the way
+assert sweep_jit._JIT is None and not sweep_jit.available()
+plain = [job._runs_raw(n) for n in revs]
+assert job.last_faces is None                # the numpy sweep has no face labels
+t = sweep_jit.compile_in_background(HelixSlicer(propeller(m), m), revs[0])
+assert t is not None and not sweep_jit.available()
+t.join(600)
+assert sweep_jit.available() is True and job.runs_faces(revs[3]) is not None
+for n, p in zip(revs, plain):
+    assert all(np.array_equal(a, b) for a, b in zip(job._runs_raw(n), p)), n
+assert sweep_jit.defer() is False            # decided: nothing to defer
+print("OK", len(revs))
+"""
+
+
+def test_deferred_sweep_slices_on_numpy_then_switches_to_the_same_runs():
+    r = subprocess.run([sys.executable, "-c", _BACKGROUND], capture_output=True, text=True, timeout=660)
+    assert r.returncode == 0 and r.stdout.startswith("OK"), r.stdout[-2000:] + r.stderr[-3000:]
+
+
+_NO_LOCATOR = """
+import os, sys, tempfile
+import numba.core.caching as nc
+# neither the package folder nor the home can hold the cache (root writes anywhere: play it)
+nc.CacheImpl._locator_classes = [c for c in nc.CacheImpl._locator_classes
+                                 if c.__name__ not in ("InTreeCacheLocator", "UserWideCacheLocator")]
+os.environ.pop("NUMBA_CACHE_DIR", None)
+tempfile.tempdir = sys.argv[1]
+try:
+    import helixhost.geometry._sweep_kernels
+except RuntimeError as e:
+    assert "no locator available" in str(e), e
+else:
+    sys.exit("numba found a cache locator: the case is not played")
+sys.modules.pop("helixhost.geometry._sweep_kernels", None)
+from helixhost.geometry import sweep_jit
+assert sweep_jit.available() is True
+from helixhost.planning import estimate
+assert estimate._kernel() is not None
+print("OK", os.environ["NUMBA_CACHE_DIR"])
+"""
+
+
+def test_kernels_cache_in_the_temp_dir_where_no_locator_can(tmp_path):
+    r = subprocess.run([sys.executable, "-c", _NO_LOCATOR, str(tmp_path)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0 and r.stdout.startswith("OK"), r.stdout[-2000:] + r.stderr[-3000:]
+    assert r.stdout.split()[1].startswith(str(tmp_path / "helixhost-numba-cache-"))
