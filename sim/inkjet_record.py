@@ -192,7 +192,7 @@ class FiringRecord:
                     img[:, k0:k0 + lv.shape[0]] = grey.T[::-1]
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_suffix(".tmp.png")
-                Image.fromarray(img, mode="L").save(tmp)
+                Image.fromarray(img, mode="L").save(tmp, compress_level=1)   # as the host's sliced/ (half the CPU of 6)
                 os.replace(tmp, path)
                 ok[0] = True
                 return str(path)

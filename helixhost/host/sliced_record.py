@@ -17,6 +17,9 @@ from pathlib import Path
 import numpy as np
 
 KEY = "helixhost-exclusions"
+#: zlib level of the record pictures: 1 writes a revolution in ~half the CPU of the default 6 (the same pixels;
+#: ~50 kB instead of ~20 kB for a helix-mini revolution): a worker writes one per revolution while it prints
+PNG_LEVEL = 1
 
 
 def generation(exclusions, n: int, lines_per_rev: int) -> int:
@@ -51,7 +54,7 @@ def write_sliced(path: Path, image: np.ndarray, gen: int = 0) -> bool:
     info = PngInfo()
     if gen:
         info.add_text(KEY, str(int(gen)))
-    Image.fromarray(image, mode="L").save(tmp, pnginfo=info)
+    Image.fromarray(image, mode="L").save(tmp, pnginfo=info, compress_level=PNG_LEVEL)
     with open(path.parent / ".sliced.lock", "a") as lk:
         fcntl.flock(lk, fcntl.LOCK_EX)
         try:
