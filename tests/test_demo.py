@@ -41,6 +41,10 @@ def test_demo_prints_the_propeller_bit_identical(tmp_path):
     n0 = int(sliced[0].stem.split("_")[1])
     L = mini.lines_per_rev
     assert_fired_exactly(out / "driver.json", n0 * L, (n0 + rep["revolutions"]) * L - 1, job_id=rep["job_id"])
+    # the steps' wall seconds (the README's first command's budget, BENCHMARKS.md)
+    assert list(rep["phases_s"]) == ["model", "sim_start", "daemon_start", "upload", "job_start", "print", "stop",
+                                     "compare", "iou", "picture"], rep["phases_s"]
+    assert sum(rep["phases_s"].values()) == pytest.approx(rep["total_s"], abs=0.2)
     assert Image.open(out / "printed.png").size[0] >= 400
     m = trimesh.load(out / "model.stl", force="mesh")
     assert m.is_watertight and m.bounds[0][2] >= mini.z0_mm - 1e-6
@@ -72,11 +76,26 @@ def test_iou_and_compare_detect_differences(tmp_path):
     Image.fromarray(img, "L").save(tmp_path / "sliced" / "rev_00000.png")
     Image.fromarray(img, "L").save(tmp_path / "printed" / "rev_00000.png")
     assert R.compare_revolutions(tmp_path / "sliced", tmp_path / "printed")["identical"]
+
+    def both():          # the one-pass comparison the demo uses answers as the two functions do
+        c, fired = R.compare_and_fired(tmp_path / "sliced", tmp_path / "printed", mini)
+        assert c == R.compare_revolutions(tmp_path / "sliced", tmp_path / "printed")
+        want = R.fired_drops(tmp_path / "printed", mini)
+        assert all(np.array_equal(a, b) for a, b in zip(fired, want))
+        return c
+    assert both()["identical"]
+    # the same pixels written with other settings (other bytes): still identical, pixel for pixel
+    Image.fromarray(img, "L").save(tmp_path / "printed" / "rev_00000.png", compress_level=9)
+    assert both()["identical"]
     img2 = img.copy()
     img2[150, 1200] = 255
     Image.fromarray(img2, "L").save(tmp_path / "printed" / "rev_00000.png")
     c = R.compare_revolutions(tmp_path / "sliced", tmp_path / "printed")
     assert not c["identical"] and c["differing"] == [0] and c["pixels_differing"] == 1
+    assert both() == c
+    Image.fromarray(img, "L").save(tmp_path / "printed" / "rev_00001.png")        # a revolution never sliced
+    assert both()["extra"] == [1]
+    (tmp_path / "printed" / "rev_00001.png").unlink()
     drops = R.drop_positions(tmp_path / "printed", mini)
     assert len(drops) == 100 * 500 - 1
     r = np.hypot(drops[:, 0], drops[:, 1])

@@ -13,7 +13,9 @@ error), and writes into DIR:
 - ``driver.json``: the simulated driver's own status as it stopped (its ``record``: which lines it fired, how often);
 - ``report.json``: revolutions, lines_sent, lines_fired, underruns, retransmits, printed_identical,
   iou (0.5 mm voxels, printed and model by the same sub-sample rule: ``report.volume_iou``; the
-  method and the earlier any-drop figure in ``iou_detail``), duration_s, time_scale, ...
+  method and the earlier any-drop figure in ``iou_detail``), duration_s, time_scale, ``phases_s`` (wall seconds
+  of each step: model, sim_start, daemon_start, upload, job_start, print, stop, compare, iou, picture) and
+  ``total_s``, ...
 """
 from __future__ import annotations
 
@@ -161,16 +163,24 @@ def run(args) -> int:
     print(f"helixhost demo: {report['revolutions']} revolutions, {report['lines_fired']} lines fired, "
           f"{report['underruns']} underruns, printed identical to sliced: {report['printed_identical']}, "
           f"IoU {report['iou']:.3f}, {report['duration_s']:.1f} s at time scale {report['time_scale']:g}")
+    print(f"helixhost demo: {report['total_s']:.1f} s in all: "
+          + ", ".join(f"{k} {v:.1f}" for k, v in report["phases_s"].items()))
     print(f"helixhost demo: wrote {out}/ (model.stl, machine.yaml, sliced/, printed/, printed.png, report.json)")
     return 0 if ok else 1
 
 
 def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
-    from ..geometry.builtin import propeller
     from ..geometry.machine import Machine
-    from ..host import report as R
 
     t0 = time.monotonic()
+    phases: dict[str, float] = {}          # wall seconds of each step, in order (report.json "phases_s")
+    t_mark = [t0]
+
+    def phase(name: str) -> None:
+        now = time.monotonic()
+        phases[name] = round(now - t_mark[0], 2)
+        t_mark[0] = now
+
     machine = Machine.load(args.machine)
     out.mkdir(parents=True, exist_ok=True)
     for sub in ("sliced", "printed"):
@@ -178,20 +188,23 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
     for f in ("model.stl", "printed.png", "report.json", "driver.json"):
         (out / f).unlink(missing_ok=True)
     (out / "machine.yaml").write_text(machine.to_yaml())
-    model = propeller(machine)
-    stl = work / "propeller.stl"
-    model.export(stl)
 
-    # the simulated machine
+    # the simulated machine (it starts while this process builds the model)
     mb, ink, ctl = _free_port(), _free_port(), _free_port()
     sim_log = work / "sim.log"
     sim = procs.start([sys.executable, "-m", "helixsim", "--modbus-port", str(mb), "--inkjet-port", str(ink),
                        "--control-port", str(ctl), "--time-scale", str(args.time_scale), "--record", str(out)],
                       stdout=subprocess.PIPE, stderr=open(sim_log, "wb"), text=True)
+    from ..geometry.builtin import propeller
+    model = propeller(machine)
+    stl = work / "propeller.stl"
+    model.export(stl)
+    phase("model")
     line = sim.stdout.readline()
     if not line:
         raise DemoError(f"the simulator exited ({sim.wait()}):\n{sim_log.read_text(errors='replace')[-2000:]}")
     ready = json.loads(line)
+    phase("sim_start")
 
     # the daemon
     port = _free_port()
@@ -210,12 +223,18 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
                          stdout=open(dlog, "wb"), stderr=subprocess.STDOUT)
     _wait_port(port, daemon, "the daemon (helixhost serve)", dlog)
     api = _Api(port, key)
+    phase("daemon_start")
 
     # the job
     name = api.upload("propeller.stl", stl.read_bytes())
     job = api.call("POST", "/api/jobs", {"file": name, "name": "built-in propeller"})["job"]
     jid = job["id"]
-    api.call("POST", f"/api/jobs/{jid}/start")
+    phase("upload")
+    # answers once the arm is on its way (the job set up on the slicing workers, the driver pre-filled), or 202
+    started = api.call("POST", f"/api/jobs/{jid}/start").get("job") or {}
+    printing = started.get("state") not in ("queued", "starting")
+    if printing:
+        phase("job_start")
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
@@ -243,10 +262,16 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
                                 f"{dlog.read_text(errors='replace')[-2000:]}")
             if time.monotonic() > t_end:
                 raise DemoError(f"the print did not finish within {args.timeout:g} s (job {jid} {job['state']})")
-            if bar is not None:
+            try:
+                pr = api.call("GET", "/api/printer", timeout=5)
+                st = pr.get("printer") or pr.get("status") or pr
+            except (DemoError, OSError, ValueError):
+                st = None
+            if not printing and st is not None and st.get("state") == "printing" and st.get("job_id") == jid:
+                printing = True
+                phase("job_start")
+            if bar is not None and st is not None:
                 try:
-                    pr = api.call("GET", "/api/printer", timeout=5)
-                    st = pr.get("printer") or pr.get("status") or pr
                     prog = float(st.get("progress") or job.get("progress") or 0)
                     bar.n = int(prog * 1000)
                     bar.set_postfix_str(f"rev {st.get('revolution', '?')}/{st.get('revolutions_total', '?')} "
@@ -264,7 +289,9 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
     if job["state"] != "completed":
         raise DemoError(f"job {jid} ended {job['state']}: {job.get('message')}")
     duration = time.monotonic() - t0
+    phase("print")
     procs.stop_all()                 # the simulator writes its last records as it stops
+    phase("stop")
 
     # the print's own report (kept by the print engine as a job event)
     from ..host.store import JobStore
@@ -273,16 +300,20 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
         rep = next((json.loads(e["message"]) for e in store.events(jid, limit=1000) if e["kind"] == "report"), {})
     finally:
         store.close()
-    cmp = R.compare_revolutions(out / "sliced", out / "printed")
+    from ..host import report as R
+    # every printed picture decoded once, for both the comparison and the drops
+    cmp, fired = R.compare_and_fired(out / "sliced", out / "printed", machine)
+    phase("compare")
     import trimesh
     printed_model = trimesh.load(out / "model.stl", force="mesh") if (out / "model.stl").exists() else model
     if not (out / "model.stl").exists():
         model.export(out / "model.stl")
-    fired = R.fired_drops(out / "printed", machine)
     drops = R.drop_xyz(fired, machine)
     iou = R.volume_iou(fired, printed_model, machine, 0.5)
+    phase("iou")
     (out / "printed.png").write_bytes(R.render_drops(
         drops, title=f"helixhost demo: built-in propeller on {machine.name}, {len(drops):,} drops"))
+    phase("picture")
     report = {"revolutions": rep.get("revolutions", cmp["revolutions"]), "lines_sent": rep.get("lines_sent"),
               "lines_fired": rep.get("lines_fired"), "lines_total": rep.get("lines_total"),
               "underruns": rep.get("underruns"), "retransmits": rep.get("retransmits"),
@@ -291,6 +322,7 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
               "print_duration_s": rep.get("duration_s"), "time_scale": args.time_scale,
               "machine": machine.name, "loop_lag_ms": rep.get("loop_lag_ms"),
               "speed_changes": rep.get("speed_changes"), "min_speed_factor": rep.get("min_speed_factor"),
-              "job_id": jid, "interruptions": resumes}
+              "job_id": jid, "interruptions": resumes, "phases_s": phases,
+              "total_s": round(time.monotonic() - t0, 2)}
     (out / "report.json").write_text(json.dumps(report, indent=2))
     return report

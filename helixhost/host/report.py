@@ -6,6 +6,7 @@ x = line k, y = 0 at the outermost nozzle (row N-1-j), mode "L", level 0 white, 
 
 - :func:`compare_revolutions` -> per revolution: identical pixel for pixel, or why not;
 - :func:`fired_drops` -> (nozzle, absolute line) of every fired drop; :func:`drop_xyz` -> their positions;
+  :func:`compare_and_fired` -> both of the above, each picture decoded once;
 - :func:`drop_positions` -> float64 (D, 3) machine coordinates (mm) of every fired drop;
 - :func:`volume_iou` -> IoU of the printed volume against the model, both sides by the same rule on the
   same sub-sample points (a point is printed when it lies in a fired drop's cell, model when inside the mesh);
@@ -64,6 +65,67 @@ def compare_revolutions(sliced_dir: Path, printed_dir: Path) -> dict:
     extra = sorted(set(p) - set(s))
     return {"identical": bool(s) and not differing and not missing and not extra, "revolutions": len(s),
             "differing": differing, "missing": missing, "extra": extra, "pixels_differing": px}
+
+
+def _png(path: Path) -> np.ndarray:
+    with Image.open(path) as im:
+        return np.asarray(im)
+
+
+def _png_pixel_chunks(path: Path) -> bytes | None:
+    """The chunks of a PNG file that fix its pixels (IHDR, PLTE, IDAT; not text or time), or None when it is
+    not a PNG. Two files with the same are the same picture, pixel for pixel, without decoding either."""
+    import struct
+    data = Path(path).read_bytes()
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        return None
+    out, i = [], 8
+    while i + 8 <= len(data):
+        n, kind = struct.unpack(">I4s", data[i:i + 8])
+        if kind in (b"IHDR", b"PLTE", b"IDAT"):
+            out.append(kind + data[i + 8:i + 8 + n])
+        i += 12 + n
+    return b"".join(out)
+
+
+def compare_and_fired(sliced_dir: Path, printed_dir: Path, machine: Machine, threads: int = 2) -> tuple[dict, tuple]:
+    """:func:`compare_revolutions` and :func:`fired_drops` of the printed folder in one pass, ``threads``
+    pictures at a time: each printed picture decoded once; a sliced one only when its compressed pixel data
+    differs from the printed one's (the host and the simulator write them with the same encoder and settings,
+    so the same pixels give the same bytes; other bytes are compared pixel for pixel). Returns (the
+    comparison, (nozzle j, absolute line t) of every fired drop), both equal to what the two functions answer."""
+    from concurrent.futures import ThreadPoolExecutor
+    m = machine
+    L, N = m.lines_per_rev, m.num_nozzles
+    s, p = revolution_files(sliced_dir), revolution_files(printed_dir)
+
+    def one(n):
+        b = _png(p[n])
+        if b.shape != (N, L):
+            raise ReportError(f"{p[n]}: image is {b.shape[1]} x {b.shape[0]} pixels, the machine "
+                              f"{m.name} makes {L} lines x {N} nozzles; was it printed on another machine?")
+        y, k = np.nonzero(b < 255)
+        if n not in s:
+            return None, (N - 1 - y, n * L + k)
+        same = _png_pixel_chunks(s[n])
+        if same is not None and same == _png_pixel_chunks(p[n]):
+            return 0, (N - 1 - y, n * L + k)
+        a = _png(s[n])
+        if a.shape != b.shape:
+            return max(a.size, b.size), (N - 1 - y, n * L + k)
+        return int(np.count_nonzero(a != b)), (N - 1 - y, n * L + k)
+    with ThreadPoolExecutor(max(1, int(threads))) as ex:
+        res = dict(zip(p, ex.map(one, p)))
+    differing = [n for n in s if n in res and res[n][0]]
+    missing = [n for n in s if n not in p]
+    extra = sorted(set(p) - set(s))
+    cmp = {"identical": bool(s) and not differing and not missing and not extra, "revolutions": len(s),
+           "differing": differing, "missing": missing, "extra": extra,
+           "pixels_differing": sum(res[n][0] for n in differing)}
+    if not res:
+        return cmp, (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    return cmp, (np.concatenate([r[1][0] for r in res.values()]).astype(np.int64),
+                 np.concatenate([r[1][1] for r in res.values()]).astype(np.int64))
 
 
 def fired_drops(printed_dir: Path, machine: Machine) -> tuple[np.ndarray, np.ndarray]:
