@@ -170,6 +170,8 @@ class FiringRecord:
 
         def work():
             from PIL import Image
+
+            from helixhost.wire.recpng import write_grey_png
             try:
                 img = None
                 if prev is not None:
@@ -192,7 +194,7 @@ class FiringRecord:
                     img[:, k0:k0 + lv.shape[0]] = grey.T[::-1]
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_suffix(".tmp.png")
-                Image.fromarray(img, mode="L").save(tmp, compress_level=1)   # as the host's sliced/ (half the CPU of 6)
+                write_grey_png(tmp, img)            # the host's writer of sliced/ (the same pixels, the same bytes)
                 os.replace(tmp, path)
                 ok[0] = True
                 return str(path)

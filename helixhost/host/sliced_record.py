@@ -17,9 +17,6 @@ from pathlib import Path
 import numpy as np
 
 KEY = "helixhost-exclusions"
-#: zlib level of the record pictures: 1 writes a revolution in ~half the CPU of the default 6 (the same pixels;
-#: ~50 kB instead of ~20 kB for a helix-mini revolution): a worker writes one per revolution while it prints
-PNG_LEVEL = 1
 
 
 def generation(exclusions, n: int, lines_per_rev: int) -> int:
@@ -41,8 +38,7 @@ def generation_of(path: Path) -> int:
 def write_sliced(path: Path, image: np.ndarray, gen: int = 0) -> bool:
     """Write ``image`` (uint8 greyscale) to ``path`` unless a picture of the same or a later generation is
     there; True when written."""
-    from PIL import Image
-    from PIL.PngImagePlugin import PngInfo
+    from ..wire.recpng import write_grey_png
     path = Path(path)
 
     def stale() -> bool:
@@ -51,10 +47,7 @@ def write_sliced(path: Path, image: np.ndarray, gen: int = 0) -> bool:
         return False
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.png")
-    info = PngInfo()
-    if gen:
-        info.add_text(KEY, str(int(gen)))
-    Image.fromarray(image, mode="L").save(tmp, pnginfo=info, compress_level=PNG_LEVEL)
+    write_grey_png(tmp, image, {KEY: str(int(gen))} if gen else None)
     with open(path.parent / ".sliced.lock", "a") as lk:
         fcntl.flock(lk, fcntl.LOCK_EX)
         try:
