@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -25,8 +26,13 @@ revs = list(job.revolutions)                 # slices: on numpy, nothing compile
 assert sweep_jit._JIT is None and not sweep_jit.available()
 plain = [job._runs_raw(n) for n in revs]
 assert job.last_faces is None                # the numpy sweep has no face labels
-t = sweep_jit.compile_in_background(HelixSlicer(propeller(m), m), revs[0])
-assert t is not None and not sweep_jit.available()
+import threading, time
+go = threading.Event()       # a worker's "idle": the thread waits for it before it compiles
+t = sweep_jit.compile_in_background(HelixSlicer(propeller(m), m), revs[0], when=go.is_set, max_wait_s=600)
+assert t is not None
+time.sleep(1.0)
+assert t.is_alive() and not sweep_jit.available() and sweep_jit._runs is None     # not even started
+go.set()
 t.join(600)
 assert sweep_jit.available() is True and job.runs_faces(revs[3]) is not None
 for n, p in zip(revs, plain):
@@ -34,6 +40,20 @@ for n, p in zip(revs, plain):
 assert sweep_jit.defer() is False            # decided: nothing to defer
 print("OK", len(revs))
 """
+
+
+def test_a_warm_worker_compiles_once_idle():
+    from helixhost.host import pipeline_worker as pw
+    saved = dict(pw._CALLS)
+    try:
+        pw._CALLS.update(busy=0, last=time.monotonic())
+        assert not pw._idle()                                   # just called
+        pw._CALLS["last"] -= pw.JIT_IDLE_S + 0.1
+        assert pw._idle()
+        pw._CALLS["busy"] = 1                                   # a call running
+        assert not pw._idle()
+    finally:
+        pw._CALLS.update(saved)
 
 
 def test_deferred_sweep_slices_on_numpy_then_switches_to_the_same_runs():

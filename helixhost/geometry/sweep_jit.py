@@ -10,8 +10,8 @@ reassociation, no fused multiply-add), so the crossings are bit-identical to the
 
 :func:`available` says whether the compiled path can be used (``HELIXHOST_NO_JIT=1`` turns it off).
 Compiling takes seconds (~5 s of one core on a 2-core machine, once: numba's on-disk cache keeps the result);
-a slicing worker does it beside its jobs (:func:`compile_in_background`), one process at a time, and slices
-with the numpy sweep (the same runs) until it is done, so no job waits for it (issue 20). Where the package
+a slicing worker does it in a thread once it is idle (:func:`compile_in_background`), one process at a time,
+and slices with the numpy sweep (the same runs) until it is done, so no job waits for it (issue 20). Where the package
 folder cannot hold numba's cache and neither can the user's home (a read-only install, a service user
 without a home), the cache goes to a folder of the system's temp dir instead of failing the import.
 """
@@ -72,18 +72,24 @@ def undefer() -> None:
     _DEFER = False
 
 
-def compile_in_background(slicer, n: int) -> threading.Thread | None:
+def compile_in_background(slicer, n: int, when=None, max_wait_s: float = 60.0) -> threading.Thread | None:
     """Compile the kernels (or load them from numba's cache) in a thread, by sweeping revolution ``n`` of
     ``slicer`` (a slicer the caller no longer uses: the signatures a slicer calls them with), one process of
-    this user at a time (a lock file: a second worker then loads what the first compiled). Until it is done,
-    :func:`available` is False and slicers take the numpy sweep: the same runs (no face labels, which only
-    the estimate uses; it compiles at once through :func:`available`). None when there is nothing to do."""
+    this user at a time (a lock file: a second worker then loads what the first compiled). ``when``: a
+    callable; the thread starts once it answers True (e.g. the worker is idle: a compile holds the GIL and a
+    core for seconds) or ``max_wait_s`` have passed. Until it is done, :func:`available` is False and slicers
+    take the numpy sweep: the same runs (no face labels, which only the estimate uses; it compiles at once
+    through :func:`available`). None when there is nothing to do."""
     global _BG
     if _JIT is not None or _BG is not None or _off():
         return None
 
     def run():
         global _JIT
+        import time
+        t_end = time.monotonic() + max_wait_s
+        while when is not None and time.monotonic() < t_end and not when():
+            time.sleep(0.25)
         ok = False
         try:
             with _compile_lock():

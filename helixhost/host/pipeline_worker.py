@@ -167,12 +167,24 @@ def builtin_model(spec: str, machine: Machine):
     return fn(machine)
 
 
+#: a warm worker compiles the slicer's compiled sweep once no job has called it for this long (a first job
+#: right after the daemon's start, e.g. helixhost demo's, is not slowed by seconds of compiling on its cores),
+#: or at the latest this long after its warm-up (a long job started at once gets it mid-job)
+JIT_IDLE_S = 5.0
+JIT_MAX_WAIT_S = 60.0
+_CALLS = {"busy": 0, "last": 0.0}           # job calls running in this worker, and when the last one ended
+
+
+def _idle() -> bool:
+    return not _CALLS["busy"] and time.monotonic() - _CALLS["last"] >= JIT_IDLE_S
+
+
 def _worker_warm(machine_dict: dict) -> None:
     """Initializer of a warm pool (:class:`WorkerPool`): the imports, the machine's firing planner and one
     revolution of the built-in propeller, before any job needs them. The slicer's compiled sweep (numba)
-    compiles, or loads from numba's cache, in a thread beside the jobs (``sweep_jit.compile_in_background``:
-    seconds on a fresh install, which a first job, e.g. ``helixhost demo``'s, need not wait for; its
-    revolutions meanwhile take the numpy sweep, the same runs)."""
+    compiles, or loads from numba's cache, in a thread once the worker is idle (``JIT_IDLE_S``; seconds of a
+    core on a fresh install, which a first job, e.g. ``helixhost demo``'s, neither waits for nor shares its
+    cores with; its revolutions take the numpy sweep meanwhile, the same runs)."""
     _watch_parent()
     from ..geometry import sweep_jit
     bg = sweep_jit.defer()                  # not compiled yet: no slicing here compiles, the thread below does
@@ -189,20 +201,27 @@ def _worker_warm(machine_dict: dict) -> None:
     except Exception as e:                        # a job's own set-up reports what is wrong with it
         log.warning("warming a slicing worker failed: %s: %s", type(e).__name__, e)
     if bg:
-        if n is not None:
-            sweep_jit.compile_in_background(s, n)     # s is the thread's from here
+        if n is not None:         # s is the thread's from here; it waits for the worker to be idle
+            _CALLS["last"] = time.monotonic()
+            sweep_jit.compile_in_background(s, n, when=_idle, max_wait_s=JIT_MAX_WAIT_S)
         else:
             sweep_jit.undefer()                       # nothing to compile it on: the first job compiles it
     _W.clear()
 
 
+
 def _job_call(key, args: tuple, what: str, *a):
     """In a warm worker: set up for job ``key`` (``args`` of :func:`_setup_job`) unless this worker already is,
     then run ``what`` (``info`` or ``produce``)."""
-    if _W.get("job_key") != key:
-        _setup_job(*args)
-        _W["job_key"] = key
-    return _worker_info() if what == "info" else _worker_produce(*a)
+    _CALLS["busy"] += 1
+    try:
+        if _W.get("job_key") != key:
+            _setup_job(*args)
+            _W["job_key"] = key
+        return _worker_info() if what == "info" else _worker_produce(*a)
+    finally:
+        _CALLS["busy"] -= 1
+        _CALLS["last"] = time.monotonic()
 
 
 def _watch_parent() -> None:
