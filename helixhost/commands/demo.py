@@ -309,7 +309,7 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
     if not (out / "model.stl").exists():
         model.export(out / "model.stl")
     drops = R.drop_xyz(fired, machine)
-    iou = R.volume_iou(fired, printed_model, machine, 0.5)
+    iou = R.volume_iou(fired, printed_model, machine, 0.5, drops=drops)
     phase("iou")
     (out / "printed.png").write_bytes(R.render_drops(
         drops, title=f"helixhost demo: built-in propeller on {machine.name}, {len(drops):,} drops"))

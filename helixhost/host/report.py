@@ -68,8 +68,36 @@ def compare_revolutions(sliced_dir: Path, printed_dir: Path) -> dict:
 
 
 def _png(path: Path) -> np.ndarray:
-    with Image.open(path) as im:
+    """The pixels of a record picture: the record writer's own form (8-bit grey, one IDAT, rows unfiltered:
+    helixhost.wire.recpng) straight from zlib, anything else through PIL."""
+    import struct
+    import zlib
+    data = Path(path).read_bytes()
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
+        w, h, depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", data[16:29])
+        idat, i = [], 8
+        while i + 8 <= len(data):
+            n, kind = struct.unpack(">I4s", data[i:i + 8])
+            if kind == b"IDAT":
+                idat.append(data[i + 8:i + 8 + n])
+            i += 12 + n
+        if (depth, colour, interlace) == (8, 0, 0) and len(idat) == 1:
+            try:
+                raw = np.frombuffer(zlib.decompress(idat[0]), dtype=np.uint8)
+            except zlib.error:
+                raw = None
+            if raw is not None and raw.size == h * (w + 1):
+                raw = raw.reshape(h, w + 1)
+                if not raw[:, 0].any():          # every row unfiltered: the bytes are the pixels
+                    return raw[:, 1:]
+    with Image.open(io.BytesIO(data)) as im:
         return np.asarray(im)
+
+
+def _fired_at(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row, column) of every pixel below 255 (a fired drop), row by row: ``np.nonzero(img < 255)``, ~5x faster
+    on a revolution's picture (one flat pass, then the division)."""
+    return np.divmod(np.flatnonzero((img != 255).ravel()), img.shape[1])
 
 
 def _png_pixel_chunks(path: Path) -> bytes | None:
@@ -104,7 +132,7 @@ def compare_and_fired(sliced_dir: Path, printed_dir: Path, machine: Machine, thr
         if b.shape != (N, L):
             raise ReportError(f"{p[n]}: image is {b.shape[1]} x {b.shape[0]} pixels, the machine "
                               f"{m.name} makes {L} lines x {N} nozzles; was it printed on another machine?")
-        y, k = np.nonzero(b < 255)
+        y, k = _fired_at(b)
         if n not in s:
             return None, (N - 1 - y, n * L + k)
         same = _png_pixel_chunks(s[n])
@@ -138,7 +166,7 @@ def fired_drops(printed_dir: Path, machine: Machine) -> tuple[np.ndarray, np.nda
         if img.shape != (N, L):
             raise ReportError(f"{path}: image is {img.shape[1]} x {img.shape[0]} pixels, the machine "
                               f"{m.name} makes {L} lines x {N} nozzles; was it printed on another machine?")
-        y, k = np.nonzero(img < 255)
+        y, k = _fired_at(img)
         js.append(N - 1 - y)
         ts.append(n * L + k)
     if not js:
@@ -224,7 +252,7 @@ def _covered(points: np.ndarray, machine: Machine, keys: np.ndarray, T: int, hal
 
 
 def volume_iou(fired, mesh, machine: Machine, voxel_mm: float = 0.5, voxel_z_mm: float | None = None,
-               sub: int = 3) -> dict:
+               sub: int = 3, drops: np.ndarray | None = None) -> dict:
     """IoU of the printed volume against the model on a voxel grid, both sides by the same rule.
 
     ``fired`` = (nozzle j, absolute line t) of every fired drop (:func:`fired_drops`). Voxels are
@@ -240,6 +268,8 @@ def volume_iou(fired, mesh, machine: Machine, voxel_mm: float = 0.5, voxel_z_mm:
 
     ``iou_any_drop_vs_centre`` (and ``any_drop_vs_centre``) keep the earlier, lopsided figure for comparison:
     printed = a voxel holds at least one drop, model = its centre is inside the mesh.
+
+    ``drops``: :func:`drop_xyz` of ``fired`` where the caller has it already (the demo draws them too).
 
     Returns {iou, method, voxel_mm, voxel_z_mm, subsamples, printed_voxels, model_voxels, intersection,
     union, drop_cell_mm, iou_any_drop_vs_centre, any_drop_vs_centre}."""
@@ -258,7 +288,9 @@ def volume_iou(fired, mesh, machine: Machine, voxel_mm: float = 0.5, voxel_z_mm:
     j, t = (np.asarray(a, dtype=np.int64).ravel() for a in fired)
     if j.shape != t.shape:
         raise ReportError(f"fired drops: {len(j)} nozzles but {len(t)} lines")
-    drops = drop_xyz((j, t), m)
+    drops = drop_xyz((j, t), m) if drops is None else np.asarray(drops, dtype=np.float64)
+    if len(drops) != len(j):
+        raise ReportError(f"drops: {len(drops)} positions for {len(j)} fired drops")
     step = np.array([vx, vx, vz])
     lo = np.floor(np.minimum(mesh.bounds[0], drops.min(axis=0) if len(drops) else mesh.bounds[0]) / step) - 1
     hi = np.ceil(np.maximum(mesh.bounds[1], drops.max(axis=0) if len(drops) else mesh.bounds[1]) / step) + 1
