@@ -72,6 +72,22 @@ def _wait_port(port: int, proc: subprocess.Popen, what: str, log: Path | None, t
     raise DemoError(f"{what} does not listen on 127.0.0.1:{port} after {timeout:g} s")
 
 
+def _wait_connected(api: "_Api", daemon: subprocess.Popen, log: Path, timeout: float = 60.0) -> None:
+    """Until the daemon has connected to the simulated machine (the printer is idle)."""
+    t_end = time.monotonic() + timeout
+    while True:
+        pr = api.call("GET", "/api/printer")
+        st = pr.get("printer") or pr.get("status") or pr
+        if st.get("state") == "idle":
+            return
+        if daemon.poll() is not None:
+            raise DemoError(f"the daemon died (status {daemon.returncode}):\n{log.read_text(errors='replace')[-2000:]}")
+        if time.monotonic() > t_end:
+            raise DemoError(f"the daemon did not connect to the simulated machine in {timeout:g} s: the printer "
+                            f"is {st.get('state')} ({st.get('message')})")
+        time.sleep(0.05)
+
+
 class _Api:
     def __init__(self, port: int, key: str):
         self.base, self.key = f"http://127.0.0.1:{port}", key
@@ -189,12 +205,28 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
         (out / f).unlink(missing_ok=True)
     (out / "machine.yaml").write_text(machine.to_yaml())
 
-    # the simulated machine (it starts while this process builds the model)
-    mb, ink, ctl = _free_port(), _free_port(), _free_port()
+    # the simulated machine and the daemon start side by side (on ports chosen here) while this process builds
+    # the model; the daemon's first connection waits for the simulator if it is not listening yet
+    mb, ink, ctl, port = _free_port(), _free_port(), _free_port(), _free_port()
+    inkjet_url, drive_map = f"socket://127.0.0.1:{ink}", "generic-cia402"
     sim_log = work / "sim.log"
     sim = procs.start([sys.executable, "-m", "helixsim", "--modbus-port", str(mb), "--inkjet-port", str(ink),
-                       "--control-port", str(ctl), "--time-scale", str(args.time_scale), "--record", str(out)],
+                       "--control-port", str(ctl), "--time-scale", str(args.time_scale), "--record", str(out),
+                       "--drive-map", drive_map],
                       stdout=subprocess.PIPE, stderr=open(sim_log, "wb"), text=True)
+    key = secrets.token_urlsafe(18)
+    settings = {"server": {"host": "127.0.0.1", "port": port, "api_key": key, "data_dir": str(work / "data"),
+                           "log_file": "helixhost.log"},
+                "machine": {"profile": machine.source or args.machine},
+                "inkjet": {"url": inkjet_url},
+                "drive": {"url": f"tcp://127.0.0.1:{mb}", "map": drive_map},
+                "print": {"record_dir": str(out), "accel_rps2": 2.0}}
+    import yaml
+    cfg = work / "helixhost.yaml"
+    cfg.write_text(yaml.safe_dump(settings))
+    dlog = work / "daemon.log"
+    daemon = procs.start([sys.executable, "-m", "helixhost.cli", "serve", "--config", str(cfg)],
+                         stdout=open(dlog, "wb"), stderr=subprocess.STDOUT)
     from ..geometry.builtin import propeller
     model = propeller(machine)
     stl = work / "propeller.stl"
@@ -204,23 +236,10 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
     if not line:
         raise DemoError(f"the simulator exited ({sim.wait()}):\n{sim_log.read_text(errors='replace')[-2000:]}")
     ready = json.loads(line)
+    if ready.get("inkjet_url") != inkjet_url or ready.get("modbus_port") != mb:
+        raise DemoError(f"the simulator listens elsewhere than the daemon was told ({inkjet_url}, Modbus port "
+                        f"{mb}): its ready line is {line.strip()}")
     phase("sim_start")
-
-    # the daemon
-    port = _free_port()
-    key = secrets.token_urlsafe(18)
-    settings = {"server": {"host": "127.0.0.1", "port": port, "api_key": key, "data_dir": str(work / "data"),
-                           "log_file": "helixhost.log"},
-                "machine": {"profile": machine.source or args.machine},
-                "inkjet": {"url": ready["inkjet_url"]},
-                "drive": {"url": f"tcp://127.0.0.1:{mb}", "map": ready.get("drive_map", "generic-cia402")},
-                "print": {"record_dir": str(out), "accel_rps2": 2.0}}
-    import yaml
-    cfg = work / "helixhost.yaml"
-    cfg.write_text(yaml.safe_dump(settings))
-    dlog = work / "daemon.log"
-    daemon = procs.start([sys.executable, "-m", "helixhost.cli", "serve", "--config", str(cfg)],
-                         stdout=open(dlog, "wb"), stderr=subprocess.STDOUT)
     _wait_port(port, daemon, "the daemon (helixhost serve)", dlog)
     api = _Api(port, key)
     phase("daemon_start")
@@ -230,6 +249,7 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
     job = api.call("POST", "/api/jobs", {"file": name, "name": "built-in propeller"})["job"]
     jid = job["id"]
     phase("upload")
+    _wait_connected(api, daemon, dlog)
     # answers once the arm is on its way (the job set up on the slicing workers, the driver pre-filled), or 202
     started = api.call("POST", f"/api/jobs/{jid}/start").get("job") or {}
     printing = started.get("state") not in ("queued", "starting")
