@@ -38,8 +38,7 @@ def generation_of(path: Path) -> int:
 def write_sliced(path: Path, image: np.ndarray, gen: int = 0) -> bool:
     """Write ``image`` (uint8 greyscale) to ``path`` unless a picture of the same or a later generation is
     there; True when written."""
-    from PIL import Image
-    from PIL.PngImagePlugin import PngInfo
+    from ..wire.recpng import write_grey_png
     path = Path(path)
 
     def stale() -> bool:
@@ -48,10 +47,7 @@ def write_sliced(path: Path, image: np.ndarray, gen: int = 0) -> bool:
         return False
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.png")
-    info = PngInfo()
-    if gen:
-        info.add_text(KEY, str(int(gen)))
-    Image.fromarray(image, mode="L").save(tmp, pnginfo=info)
+    write_grey_png(tmp, image, {KEY: str(int(gen))} if gen else None)
     with open(path.parent / ".sliced.lock", "a") as lk:
         fcntl.flock(lk, fcntl.LOCK_EX)
         try:
