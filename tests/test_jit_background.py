@@ -84,8 +84,17 @@ print("OK", os.environ["NUMBA_CACHE_DIR"])
 """
 
 
-def test_kernels_cache_in_the_temp_dir_where_no_locator_can(tmp_path):
+@pytest.mark.parametrize("planted", [False, True])
+def test_kernels_cache_in_the_temp_dir_where_no_locator_can(tmp_path, planted):
+    import os
+    mine = tmp_path / f"helixhost-numba-cache-{os.getuid()}"
+    if planted:              # a folder others may write (numba loads code from it): not used, a private one is
+        mine.mkdir()
+        mine.chmod(0o777)
     r = subprocess.run([sys.executable, "-c", _NO_LOCATOR, str(tmp_path)], capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0 and r.stdout.startswith("OK"), r.stdout[-2000:] + r.stderr[-3000:]
-    assert r.stdout.split()[1].startswith(str(tmp_path / "helixhost-numba-cache-"))
+    used = r.stdout.split()[1]
+    assert used.startswith(str(tmp_path / "helixhost-numba-cache-"))
+    assert (used != str(mine)) == planted, used
+    assert not os.stat(used).st_mode & 0o077                  # this user's alone

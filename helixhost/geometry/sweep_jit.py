@@ -144,15 +144,29 @@ def import_kernels(name: str):
     except RuntimeError as e:
         if "no locator available" not in str(e):
             raise
-        import tempfile
         import numba.core.config as nc
-        d = os.path.join(tempfile.gettempdir(), f"helixhost-numba-cache-{_uid()}")
-        os.makedirs(d, exist_ok=True)
+        d = _private_cache_dir()
         log.info("numba cannot cache beside %s (%s): its cache goes to %s", name, e, d)
         os.environ["NUMBA_CACHE_DIR"] = d
         nc.reload_config()
         sys.modules.pop(name, None)
         return importlib.import_module(name)
+
+
+def _private_cache_dir() -> str:
+    """``<tmp>/helixhost-numba-cache-<uid>``, this user's alone (numba loads compiled code from it: a folder
+    someone else made or can write is not used; a fresh private one is made instead)."""
+    import stat
+    import tempfile
+    d = os.path.join(tempfile.gettempdir(), f"helixhost-numba-cache-{_uid()}")
+    try:
+        os.makedirs(d, mode=0o700, exist_ok=True)
+        st = os.lstat(d)
+        if stat.S_ISDIR(st.st_mode) and st.st_uid == _uid() and not st.st_mode & 0o022:
+            return d
+    except OSError:
+        pass
+    return tempfile.mkdtemp(prefix="helixhost-numba-cache-")
 
 
 _runs = None
