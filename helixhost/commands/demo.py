@@ -309,6 +309,8 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
     if job["state"] != "completed":
         raise DemoError(f"job {jid} ended {job['state']}: {job.get('message')}")
     duration = time.monotonic() - t0
+    if not printing:                 # over between two looks: its start and print are one figure
+        phase("job_start")
     phase("print")
     procs.stop_all()                 # the simulator writes its last records as it stops
     phase("stop")
