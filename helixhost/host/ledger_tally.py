@@ -205,6 +205,10 @@ _D: dict = {}
 
 
 def derive_init(model, machine_dict: dict, units, mark_texts=None) -> None:
+    # a daemon killed during a derive must not leave this process behind (found orphaned after test runs);
+    # the poll alone: the pool may be spawned from a to_thread worker, which the kernel's death signal follows
+    from .parentwatch import _watch_parent
+    _watch_parent(deathsig=False)
     from ..datapath import FiringPlanner
     from ..geometry.machine import Machine
     from ..geometry.slicer import HelixSlicer

@@ -10,7 +10,6 @@ encoded blocks, a preview, counts and (with a record dir) ``sliced/rev_NNNNN.png
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import os
 import time
 from dataclasses import dataclass, field
@@ -20,6 +19,7 @@ import numpy as np
 
 from ..geometry.machine import Machine
 from .ledger_tally import tally_runs, worker_tally   # what each revolution fires (issue 23)
+from .parentwatch import _die_with_parent, _watch_parent  # noqa: F401  (the workers' guard)
 
 #: preview size (nozzle rows, line columns) of the live picture; max-pooled levels
 PREVIEW_ROWS = 128
@@ -222,44 +222,6 @@ def _job_call(key, args: tuple, what: str, *a):
     finally:
         _CALLS["busy"] -= 1
         _CALLS["last"] = time.monotonic()
-
-
-def _watch_parent() -> None:
-    """Exit when the host process dies (kill -9 leaves no orphaned workers behind): on Linux the kernel
-    SIGKILLs the worker when its parent dies (prctl PR_SET_PDEATHSIG; the workers are spawned by the pool's
-    submit() on the host's spawner thread, :func:`helixhost.host.pipeline._spawner`, which lives as long as the
-    process); elsewhere, and as a
-    second guard, a thread that polls the parent pid."""
-    import threading
-    # the pid the pool spawned us from (not getppid(): a host killed while this worker was still starting
-    # has already left it to init, and the watch would then wait for init to die)
-    parent = getattr(multiprocessing.parent_process(), "pid", None) or os.getppid()
-    _die_with_parent(parent)
-
-    def run():
-        while True:
-            time.sleep(0.5)
-            if os.getppid() != parent:
-                os._exit(0)
-    threading.Thread(target=run, name="parent-watch", daemon=True).start()
-
-
-def _die_with_parent(parent: int) -> bool:
-    """PR_SET_PDEATHSIG = SIGKILL for this process (Linux; False elsewhere or when it cannot be set)."""
-    import sys
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        import ctypes
-        import signal
-        libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) != 0:         # 1 = PR_SET_PDEATHSIG
-            return False
-    except (OSError, AttributeError):
-        return False
-    if os.getppid() != parent:              # the parent died before the call: the signal will not come
-        os._exit(0)
-    return True
 
 
 def _slicer():
