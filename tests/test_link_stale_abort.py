@@ -20,6 +20,19 @@ from helixsim.clock import SimClock
 from helixsim.inkjet import InkjetSim
 from test_sim_reboot import Enc, wait_until
 
+
+async def _sim_and_link(caplog):
+    """A simulated driver (real clock, keeping the levels it fired) on TCP and a host link to it, its events
+    listed; the link's log at INFO for the test to read."""
+    clock = SimClock(1.0)
+    sim = InkjetSim(clock, Enc(clock), keep_levels=True)
+    port = await sim.serve_tcp("127.0.0.1", 0)
+    link = InkjetLink(f"socket://127.0.0.1:{port}")
+    events: list = []
+    link.add_listener(events.append)
+    caplog.set_level(logging.INFO, logger="helixhost.link")
+    return clock, sim, link, events
+
 pytestmark = pytest.mark.timeout(120)
 
 
@@ -29,15 +42,8 @@ async def test_abort_while_the_driver_reboots_does_not_swallow_the_next_frames(w
     the new boot's first report shows the host the sequence reset, so the new boot gets the old boot's
     through_seq (before the fix it swallowed the next 50-odd frames: the tile was never confirmed).
     ``at_once``: right after the reboot, on the dead connection (dropped; a regression check only)."""
-    clock = SimClock(1.0)
-    enc = Enc(clock)
     L, N = 500, 40
-    sim = InkjetSim(clock, enc, keep_levels=True)
-    port = await sim.serve_tcp("127.0.0.1", 0)
-    link = InkjetLink(f"socket://127.0.0.1:{port}")
-    events = []
-    link.add_listener(events.append)
-    caplog.set_level(logging.INFO, logger="helixhost.link")
+    clock, sim, link, events = await _sim_and_link(caplog)
     aborts = []
     try:
         await link.open()
@@ -87,15 +93,8 @@ async def test_a_second_reboot_before_the_new_boot_acked_a_frame_is_not_the_same
     in the host's window [0..its seq] as a driver that kept its state would: the link called it "its state kept".
     The board said it resets (its reset notice, STATUS flag RESET, before it leaves the connection): the link
     must call it restarted, and what follows must take effect on the new boot (its own status)."""
-    clock = SimClock(1.0)
-    enc = Enc(clock)
     L, N = 500, 40
-    sim = InkjetSim(clock, enc, keep_levels=True)
-    port = await sim.serve_tcp("127.0.0.1", 0)
-    link = InkjetLink(f"socket://127.0.0.1:{port}")
-    events = []
-    link.add_listener(events.append)
-    caplog.set_level(logging.INFO, logger="helixhost.link")
+    clock, sim, link, events = await _sim_and_link(caplog)
     try:
         await link.open()
         await link.configure(9, N, 2, L, 0, 999)

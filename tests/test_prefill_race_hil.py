@@ -27,8 +27,8 @@ from test_printer_hil import Rig, mini, small_job, wait_line, wait_state  # noqa
 pytestmark = pytest.mark.timeout(240)
 
 
-@pytest.mark.xfail(strict=False, reason="intermittent since the merges of session 6 (the CI of a clean clone, and 2 of "
-                   "7 runs alone on main; 6 of 6 passed on each branch alone): the pause after the link loss in the "
+@pytest.mark.xfail(strict=False, reason="intermittent since the merges of session 6 (failed in a clean clone's CI and "
+                   "in 1 of 2 runs alone on main; passed in every run on each branch alone): the pause after the link loss in the "
                    "resume's prefill sometimes carries no reason ('paused after line N'), so the operator is not told "
                    "which device went quiet; the pause itself and the resumed print are right. To take apart first")
 @pytest.mark.parametrize("order", ["event_first", "sender_first"])
