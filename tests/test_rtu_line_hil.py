@@ -103,6 +103,28 @@ async def test_reconnect_flushes_a_reply_from_before_it(procs):
         await c.close()
 
 
+async def test_a_new_client_is_not_answered_by_the_last_ones_reply(procs):
+    """A client that closed with a request in flight (a daemon stopped mid-poll, a test's client closed):
+    its reply, two registers, comes after a new client opened the line. The new client's connect (one
+    register, the statusword) must not take it: on CI it did, "asked for 1 registers at 24641, got 2"."""
+    sim = await asyncio.to_thread(RtuSim, procs)
+    a = await _client(sim)
+    try:
+        assert sim.control(op="inject", target="rtu", fault="late_reply", count=1, delay_s=0.3)["ok"]
+        with pytest.raises(DriveCommError, match="no answer"):
+            await _read_once(a, "position_actual")           # its reply is still on its way
+    finally:
+        await a.close()
+    b = DriveClient(sim.url, "generic-cia402", poll_hz=0.1, timeout_s=0.1, auto_reconnect=False)
+    await b.connect()                                        # the reply lands during this connect's settle
+    try:
+        assert b.state.state == "switch on disabled" and b.status()["rtu_settles"] >= 1
+        assert await b._read_reg("profile_deceleration") == 0x0567     # written by the first client
+        assert sim.injected("late_reply") == 1
+    finally:
+        await b.close()
+
+
 # ------------------------------------------------------------------ whole prints over RTU with line faults
 def _rtu_print_rig(procs, tmp_path, time_scale=5.0, **print_kw):
     from test_serial_hil import SerialSim

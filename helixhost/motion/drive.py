@@ -203,6 +203,9 @@ class DriveClient(PollerMixin, SequencerMixin, RtuLineMixin):
             self._client.close()
             raise DriveCommError(f"cannot connect to the drive at {self.url}: nothing answers; check the address, "
                                  f"the cable and that the drive (or helixhost-sim) is running")
+        # rtu: the port may hold a reply to a request sent before it was opened (by this client before a drop,
+        # or by the daemon that had the line before this one); the first request settles the line first
+        self._rtu_dirty = self.kind == "rtu"
         # a real exchange proves the drive (not just a gateway or a socket) is there
         sw = await self._read_reg("statusword")
         self._fault_seen = bool(sw & SW_FAULT)
@@ -223,8 +226,7 @@ class DriveClient(PollerMixin, SequencerMixin, RtuLineMixin):
 
     async def reconnect(self) -> None:
         """Re-open a dropped link now and report it (``reconnected`` event)."""
-        self._rtu_dirty = self.kind == "rtu"       # a reply to a request before the drop may still come
-        await self._open()
+        await self._open()                         # settles first on rtu: a reply from before the drop may come
         was = self.connected
         self.connected = True
         self._consecutive_fail = 0
@@ -277,14 +279,15 @@ class DriveClient(PollerMixin, SequencerMixin, RtuLineMixin):
         if c is None:
             raise DriveCommError(f"drive {self.url}: not connected; call connect()")
         fn = c.read_holding_registers if table == "holding" else c.read_input_registers
+        # an answer of the wrong size answers another request (rtu has no transaction id): the line is out of
+        # step; it is settled and the read sent again like one with no answer
         rr = await self._exchange(lambda: fn(address, count=count, device_id=self.device_id),
-                                  f"reading {regs[0].describe()}", retries)
+                                  f"reading {regs[0].describe()}", retries,
+                                  check=lambda rr: rr.isError() or len(rr.registers) == count,
+                                  wrong=lambda rr: f"asked for {count} registers at {address}, got "
+                                                   f"{len(rr.registers)}")
         if rr.isError():
             raise self._exc_error("reading", regs, getattr(rr, "exception_code", 0))
-        if len(rr.registers) != count:
-            self._rtu_dirty = self.kind == "rtu"       # an answer to another request: the line is out of step
-            raise DriveCommError(f"drive {self.url}: asked for {count} registers at {address}, got "
-                                 f"{len(rr.registers)}")
         return list(rr.registers)
 
     async def _read_reg(self, name: str) -> int:

@@ -99,24 +99,31 @@ class RtuLineMixin:
         return (f"; RTU line: {self.failed_polls} failed polls, {self.rtu_retries} commands retried, "
                 f"{self.rtu_settles} settles since connect")
 
-    async def _exchange(self, make, what: str, retries: int | None = None):
+    async def _exchange(self, make, what: str, retries: int | None = None, check=None, wrong=None):
         """One request (``make()`` -> its coroutine), settled first on rtu; on rtu a request without a good
         answer is sent again up to ``retries`` times (default ``rtu_retries``; the status poll passes 0: the
-        next poll is its retry), each counted in ``status()["rtu_retries"]``."""
+        next poll is its retry), each counted in ``status()["rtu_retries"]``. ``check(reply)`` false means the
+        reply answers another request (``wrong(reply)`` says how): on rtu the line settles and the request
+        goes again, as after no answer."""
         from pymodbus.exceptions import ModbusException
         n = (self.rtu_retry_limit if retries is None else int(retries)) if self.kind == "rtu" else 0
         for attempt in range(n + 1):
             await self._rtu_settle()
             try:
-                return await asyncio.wait_for(make(), timeout=self.timeout_s + 0.5)
+                rr = await asyncio.wait_for(make(), timeout=self.timeout_s + 0.5)
             except (ModbusException, asyncio.TimeoutError, OSError, AttributeError) as e:
-                self._rtu_dirty = self.kind == "rtu"
-                if attempt < n and self._client is not None:
-                    self.rtu_retries += 1
-                    continue
-                how = (f" ({attempt + 1} attempt{'s' if attempt else ''}; on RTU: no reply, or a reply with a bad "
-                       f"CRC that was dropped)") if self.kind == "rtu" else ""
-                raise DriveCommError(f"drive {self.url}: no answer {what}{how}: {type(e).__name__}: {e}") from None
+                problem = f"no answer {what}", f"{type(e).__name__}: {e}"
+            else:
+                if check is None or check(rr):
+                    return rr
+                problem = f"a wrong answer {what}", wrong(rr) if wrong else repr(rr)
+            self._rtu_dirty = self.kind == "rtu"
+            if attempt < n and self._client is not None:
+                self.rtu_retries += 1
+                continue
+            how = (f" ({attempt + 1} attempt{'s' if attempt else ''}; on RTU: no reply, a reply with a bad "
+                   f"CRC that was dropped, or a late reply to an earlier request)") if self.kind == "rtu" else ""
+            raise DriveCommError(f"drive {self.url}: {problem[0]}{how}: {problem[1]}")
 
     async def _rtu_settle(self) -> None:
         """rtu, after a failed request or a reopen: let a late reply come unasked, flush (:func:`rtuline.settle`)."""
