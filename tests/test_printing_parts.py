@@ -13,6 +13,7 @@ import pytest
 from PIL import Image
 
 from helixhost.host.printing.base import PrintError
+from helixhost.motion.poller import DriveState
 from helixhost.host.printing.governor import RateMeter, SpeedGovernor, production_rate
 from helixhost.host.printing.pictures import LivePictures
 from helixhost.host.printing.recovery import decide
@@ -123,6 +124,35 @@ def test_rate_meter_and_production_rate():
     pipe = SimpleNamespace(revs_done=4, worker_wall_s=2.0)
     assert production_rate(pipe, workers=2, lines_per_rev=L) == pytest.approx(2 * L / 0.5)
     assert production_rate(SimpleNamespace(revs_done=0, worker_wall_s=0.0), 2, L) == 0.0
+
+
+def test_a_position_jump_is_no_travel_for_the_rate_meter():
+    """An encoder glitch of one turn between two samples: taken as travel, the rate read 10-40 times too high
+    and the sync window grew wider than the turn it should catch (CI, stop 26). The drive client's own
+    judgement of the step (its velocity does not explain it) makes the meter keep its rate."""
+    from helixhost.motion.drive import DriveClient
+    drive = DriveClient("tcp://127.0.0.1:1", "generic-cia402")       # never connected: only its judgement
+    for gap in (0.05, 0.1, 0.2):                                       # the meter's sample gap at the jump
+        m = RateMeter(L)
+        S = lambda t, turns: DriveState(turns=turns, velocity_rps=0.5, statusword=0x637, state="operation enabled",
+                                        fault=False, t_host=t)      # noqa: E731
+        t, turns = 0.0, 0.0
+        for _ in range(10):                                            # 0.5 turn/s: 1800 lines/s
+            m.observe(S(t, turns), drive.unexplained_turns)
+            t, turns = t + gap, turns + 0.5 * gap
+        assert m.value == pytest.approx(1800.0)
+        m.observe(S(t, turns + 1.0), drive.unexplained_turns)         # the glitch: one turn more, same speed
+        assert m.value == pytest.approx(1800.0) and m.jumps == 1, gap
+        for _ in range(5):                                             # shifted for good: the rate is still 1800
+            t, turns = t + gap, turns + 0.5 * gap
+            m.observe(S(t, turns + 1.0), drive.unexplained_turns)
+        assert m.value == pytest.approx(1800.0) and m.jumps == 1
+        # ... and with the judgement, a real speed change still moves it (ramps are explained by velocity)
+        m2 = RateMeter(L)
+        m2.observe(S(0.0, 0.0), drive.unexplained_turns)
+        m2.observe(DriveState(turns=0.1, velocity_rps=1.5, statusword=0x637, state="operation enabled",
+                              fault=False, t_host=0.1), drive.unexplained_turns)   # 0.5 -> 1.5 turn/s
+        assert m2.value == pytest.approx(3600.0) and m2.jumps == 0
 
 
 # ---------------------------------------------------------------------------- sync checker

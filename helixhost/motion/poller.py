@@ -123,20 +123,31 @@ class PollerMixin:
         elif not st.fault and self._fault_seen:
             self._fault_seen = False
             self._emit("fault_cleared", f"the drive left fault (now {st.state})", state=st.state)
-        if (self.jump_tolerance_turns is not None and prev is not None and prev.connected
-                and not prev.fault and not st.fault):
-            dt = (st.t_host - prev.t_host) * self.time_scale        # in the drive's seconds
-            expect = 0.5 * (prev.velocity_rps + st.velocity_rps) * dt
-            dev = (st.turns - prev.turns) - expect
-            # what ramps and answer-time jitter can explain: the host stamps a sample when its last
-            # register arrives, so a busy host or link shifts it by tens of ms (50 ms allowed at the
-            # higher of the two speeds)
-            allowed = (self.jump_tolerance_turns + self.map.max_accel_rps2 * dt * dt
-                       + 0.05 * self.time_scale * max(abs(prev.velocity_rps), abs(st.velocity_rps)))
-            if abs(dev) > allowed and self._expect_jump_until < time.monotonic():
+        if self.jump_tolerance_turns is not None and self._expect_jump_until < time.monotonic():
+            dev = self.unexplained_turns(prev, st)
+            if dev:
+                dt = (st.t_host - prev.t_host) * self.time_scale
                 self._emit("position_jump", f"the drive's position jumped by {dev:+.4f} turns between two polls "
                            f"({dt * 1e3:.1f} ms apart) beyond what its velocity explains; encoder glitch?",
                            jump_turns=dev)
+
+    def unexplained_turns(self, prev: DriveState | None, st: DriveState | None) -> float:
+        """How far the position moved from ``prev`` to ``st`` beyond what the two samples' velocities explain
+        (turns; 0.0 when they explain it, or either sample cannot say: missing, disconnected, faulted). The
+        poller's ``position_jump`` and the host's rate meter both ask (a jump is no travel)."""
+        if prev is None or st is None or not getattr(prev, "connected", True) or getattr(prev, "fault", False) \
+                or getattr(st, "fault", False):
+            return 0.0
+        dt = (st.t_host - prev.t_host) * self.time_scale        # in the drive's seconds
+        expect = 0.5 * (prev.velocity_rps + st.velocity_rps) * dt
+        dev = (st.turns - prev.turns) - expect
+        # what ramps and answer-time jitter can explain: the host stamps a sample when its last
+        # register arrives, so a busy host or link shifts it by tens of ms (50 ms allowed at the
+        # higher of the two speeds)
+        tol = self.jump_tolerance_turns if self.jump_tolerance_turns is not None else 0.05
+        allowed = (tol + self.map.max_accel_rps2 * dt * dt
+                   + 0.05 * self.time_scale * max(abs(prev.velocity_rps), abs(st.velocity_rps)))
+        return dev if abs(dev) > allowed else 0.0
 
     _expect_jump_until = 0.0
 

@@ -19,26 +19,34 @@ class RateMeter:
     """The arm's observed line rate, lines per wall second (an EMA over drive samples >= 50 ms apart).
 
     Independent of the simulator's time scale. ``value`` lasts across segments; :meth:`restart` forgets
-    the previous sample at the start of a segment (the arm stood still in between)."""
+    the previous sample at the start of a segment (the arm stood still in between). A step of the position
+    that the drive's own velocity does not explain (``unexplained(prev, st)`` non-zero: an encoder glitch, a
+    re-homed count) is no travel: the meter takes the sample as its new reference and keeps its value. Taken
+    as travel, a one-turn jump read the rate 10-40 times too high, and the sync window built on that rate
+    grew wider than the turn: the desync it should catch passed (CI, stop 26)."""
 
     def __init__(self, lines_per_rev: int):
         self.lines_per_rev = int(lines_per_rev)
         self.value = 0.0
-        self.prev: tuple[float, float] | None = None     # (t_host, turns)
+        self.prev = None                                 # the reference sample (t_host, turns, velocity)
+        self.jumps = 0                                   # samples taken as a jump, not travel
 
     def restart(self) -> None:
         self.prev = None
 
-    def observe(self, st) -> float:
+    def observe(self, st, unexplained=None) -> float:
         """Feed one drive sample (``t_host``, ``turns``; None is ignored); returns the rate."""
         if st is None:
             return self.value
-        if self.prev is not None and st.t_host > self.prev[0] + 0.05:
-            r = (st.turns - self.prev[1]) * self.lines_per_rev / (st.t_host - self.prev[0])
-            self.value = r if self.value == 0 else 0.7 * self.value + 0.3 * r
-            self.prev = (st.t_host, st.turns)
+        if self.prev is not None and st.t_host > self.prev.t_host + 0.05:
+            if unexplained is not None and unexplained(self.prev, st):
+                self.jumps += 1
+            else:
+                r = (st.turns - self.prev.turns) * self.lines_per_rev / (st.t_host - self.prev.t_host)
+                self.value = r if self.value == 0 else 0.7 * self.value + 0.3 * r
+            self.prev = st
         elif self.prev is None:
-            self.prev = (st.t_host, st.turns)
+            self.prev = st
         return self.value
 
 
