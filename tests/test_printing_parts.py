@@ -128,31 +128,35 @@ def test_rate_meter_and_production_rate():
 
 def test_a_position_jump_is_no_travel_for_the_rate_meter():
     """An encoder glitch of one turn between two samples: taken as travel, the rate read 10-40 times too high
-    and the sync window grew wider than the turn it should catch (CI, stop 26). The drive client's own
-    judgement of the step (its velocity does not explain it) makes the meter keep its rate."""
-    from helixhost.motion.drive import DriveClient
-    drive = DriveClient("tcp://127.0.0.1:1", "generic-cia402")       # never connected: only its judgement
+    and the sync window grew wider than the turn it should catch (CI, stop 26). The meter knows no time
+    scale (here 5: the drive's 0.5 turn/s is 2.5 wall turns/s); it learns it from the samples it takes."""
+    S = lambda t, turns, v=0.5: DriveState(turns=turns, velocity_rps=v, statusword=0x637,        # noqa: E731
+                                           state="operation enabled", fault=False, t_host=t)
+    ts, true = 5.0, 0.5 * 5.0 * L                                      # 9000 wall lines/s
     for gap in (0.05, 0.1, 0.2):                                       # the meter's sample gap at the jump
         m = RateMeter(L)
-        S = lambda t, turns: DriveState(turns=turns, velocity_rps=0.5, statusword=0x637, state="operation enabled",
-                                        fault=False, t_host=t)      # noqa: E731
         t, turns = 0.0, 0.0
-        for _ in range(10):                                            # 0.5 turn/s: 1800 lines/s
-            m.observe(S(t, turns), drive.unexplained_turns)
-            t, turns = t + gap, turns + 0.5 * gap
-        assert m.value == pytest.approx(1800.0)
-        m.observe(S(t, turns + 1.0), drive.unexplained_turns)         # the glitch: one turn more, same speed
-        assert m.value == pytest.approx(1800.0) and m.jumps == 1, gap
-        for _ in range(5):                                             # shifted for good: the rate is still 1800
-            t, turns = t + gap, turns + 0.5 * gap
-            m.observe(S(t, turns + 1.0), drive.unexplained_turns)
-        assert m.value == pytest.approx(1800.0) and m.jumps == 1
-        # ... and with the judgement, a real speed change still moves it (ramps are explained by velocity)
-        m2 = RateMeter(L)
-        m2.observe(S(0.0, 0.0), drive.unexplained_turns)
-        m2.observe(DriveState(turns=0.1, velocity_rps=1.5, statusword=0x637, state="operation enabled",
-                              fault=False, t_host=0.1), drive.unexplained_turns)   # 0.5 -> 1.5 turn/s
-        assert m2.value == pytest.approx(3600.0) and m2.jumps == 0
+        for _ in range(10):
+            m.observe(S(t, turns))
+            t, turns = t + gap + 0.001, turns + 0.5 * ts * (gap + 0.001)
+        assert m.value == pytest.approx(true) and m.k == pytest.approx(ts * L)
+        m.observe(S(t, turns + 1.0))                                   # the glitch: one turn more, same speed
+        assert m.value == pytest.approx(true) and m.jumps == 1, gap
+        for _ in range(5):                                             # shifted for good: the rate is still true
+            t, turns = t + gap + 0.001, turns + 0.5 * ts * (gap + 0.001)
+            m.observe(S(t, turns + 1.0))
+        assert m.value == pytest.approx(true) and m.jumps == 1
+    # a ramp is explained by the velocity: 0.5 -> 1.5 turn/s over 0.1 s moves 0.1 turn (x 5 wall)
+    m.observe(S(t + 0.1, turns + 1.0 + 0.5, v=1.5))
+    assert m.value == pytest.approx(0.7 * true + 0.3 * 0.5 * L / 0.1) and m.jumps == 1
+    # a k learned wrong (here: 10x) cannot freeze the meter: three misses in a row relearn it
+    m = RateMeter(L)
+    m.k = 10 * ts * L
+    t, turns = 0.0, 0.0
+    for _ in range(6):
+        m.observe(S(t, turns))
+        t, turns = t + 0.1, turns + 0.5 * ts * 0.1
+    assert m.jumps == 2 and m.value == pytest.approx(true) and m.k == pytest.approx(ts * L)
 
 
 # ---------------------------------------------------------------------------- sync checker

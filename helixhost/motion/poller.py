@@ -133,8 +133,8 @@ class PollerMixin:
 
     def unexplained_turns(self, prev: DriveState | None, st: DriveState | None) -> float:
         """How far the position moved from ``prev`` to ``st`` beyond what the two samples' velocities explain
-        (turns; 0.0 when they explain it, or either sample cannot say: missing, disconnected, faulted). The
-        poller's ``position_jump`` and the host's rate meter both ask (a jump is no travel)."""
+        (turns; 0.0 when they explain it, or either sample cannot say: missing, disconnected, faulted), with
+        ``time_scale`` the drive's seconds per wall second as set (the ``position_jump`` event)."""
         if prev is None or st is None or not getattr(prev, "connected", True) or getattr(prev, "fault", False) \
                 or getattr(st, "fault", False):
             return 0.0

@@ -19,34 +19,62 @@ class RateMeter:
     """The arm's observed line rate, lines per wall second (an EMA over drive samples >= 50 ms apart).
 
     Independent of the simulator's time scale. ``value`` lasts across segments; :meth:`restart` forgets
-    the previous sample at the start of a segment (the arm stood still in between). A step of the position
-    that the drive's own velocity does not explain (``unexplained(prev, st)`` non-zero: an encoder glitch, a
-    re-homed count) is no travel: the meter takes the sample as its new reference and keeps its value. Taken
-    as travel, a one-turn jump read the rate 10-40 times too high, and the sync window built on that rate
-    grew wider than the turn: the desync it should catch passed (CI, stop 26)."""
+    the previous sample at the start of a segment (the arm stood still in between).
+
+    A step of the position that the drive's own velocity does not explain (an encoder glitch, a re-homed
+    count) is no travel: taken as travel, a one-turn jump read the rate 10-40 times too high, and the sync
+    window built on the segment's peak rate grew wider than the turn: the desync it should catch passed
+    (CI, stop 26). The host does not know the time scale (a simulator's, or 1), so the meter learns it:
+    ``k``, wall lines per second per drive turn per second, from the samples it takes. Once known, an
+    interval whose rate lies off ``k`` x the drive's mean velocity by more than half (plus 0.05 turn over
+    the interval, for standstill and stamping jitter) is a jump: the meter takes the sample as its new
+    reference and keeps its rate and ``k``; three such intervals in a row are not a jump but a wrong ``k``
+    (learned anew from the third)."""
+
+    #: an interval off the drive's velocity by more than this share (plus JUMP_TURNS) is a jump
+    JUMP_SHARE = 0.5
+    JUMP_TURNS = 0.05
 
     def __init__(self, lines_per_rev: int):
         self.lines_per_rev = int(lines_per_rev)
         self.value = 0.0
-        self.prev = None                                 # the reference sample (t_host, turns, velocity)
-        self.jumps = 0                                   # samples taken as a jump, not travel
+        self.prev = None                                 # the reference sample (t_host, turns[, velocity_rps])
+        self.k: float | None = None                      # wall lines/s per drive turn/s (L x the time scale)
+        self.jumps = 0                                   # intervals taken as a jump, not travel
+        self._in_row = 0                                 # ... in a row: 3 say k is wrong, not the drive
 
     def restart(self) -> None:
         self.prev = None
 
-    def observe(self, st, unexplained=None) -> float:
-        """Feed one drive sample (``t_host``, ``turns``; None is ignored); returns the rate."""
+    def observe(self, st) -> float:
+        """Feed one drive sample (``t_host``, ``turns``, ``velocity_rps`` if known; None is ignored); returns
+        the rate."""
         if st is None:
             return self.value
-        if self.prev is not None and st.t_host > self.prev.t_host + 0.05:
-            if unexplained is not None and unexplained(self.prev, st):
-                self.jumps += 1
-            else:
-                r = (st.turns - self.prev.turns) * self.lines_per_rev / (st.t_host - self.prev.t_host)
-                self.value = r if self.value == 0 else 0.7 * self.value + 0.3 * r
+        prev = self.prev
+        if prev is None:
             self.prev = st
-        elif self.prev is None:
-            self.prev = st
+            return self.value
+        dt = st.t_host - prev.t_host
+        if dt <= 0.05:
+            return self.value
+        self.prev = st
+        r = (st.turns - prev.turns) * self.lines_per_rev / dt
+        v0, v1 = getattr(prev, "velocity_rps", None), getattr(st, "velocity_rps", None)
+        vbar = None if v0 is None or v1 is None else 0.5 * (v0 + v1)
+        if vbar is not None and self.k is not None:
+            expect = self.k * vbar
+            if abs(r - expect) > self.JUMP_SHARE * abs(expect) + self.JUMP_TURNS * self.lines_per_rev / dt:
+                self._in_row += 1
+                if self._in_row < 3:
+                    self.jumps += 1
+                    return self.value
+                self.k = None                # a jump is one interval; three in a row: k was learned wrong
+        self._in_row = 0
+        self.value = r if self.value == 0 else 0.7 * self.value + 0.3 * r
+        if vbar is not None and abs(vbar) > 1e-3 and r * vbar > 0:
+            k = r / vbar
+            self.k = k if self.k is None else 0.8 * self.k + 0.2 * k
         return self.value
 
 

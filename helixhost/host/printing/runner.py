@@ -284,7 +284,7 @@ class SegmentRunner:
             if self._totals["first_fired"] is None and last >= seg.start_line:
                 self._totals["first_fired"] = seg.start_line
             # observed wall line rate (time scale independent)
-            self.rate.observe(st, drive.unexplained_turns)
+            self.rate.observe(st)
             # journal: the driver's confirmed line
             if last >= seg.start_line:
                 self._journal(last)
