@@ -27,10 +27,6 @@ from test_printer_hil import Rig, mini, small_job, wait_line, wait_state  # noqa
 pytestmark = pytest.mark.timeout(240)
 
 
-@pytest.mark.xfail(strict=False, reason="intermittent since the merges of session 6 (failed in a clean clone's CI and "
-                   "in 1 of 2 runs alone on main; passed in every run on each branch alone): the pause after the link loss in the "
-                   "resume's prefill sometimes carries no reason ('paused after line N'), so the operator is not told "
-                   "which device went quiet; the pause itself and the resumed print are right. To take apart first")
 @pytest.mark.parametrize("order", ["event_first", "sender_first"])
 async def test_link_lost_during_the_resume_prefill_pauses_and_the_next_resume_prints_every_line_once(
         procs, tmp_path, mini, order):
@@ -77,10 +73,14 @@ async def test_link_lost_during_the_resume_prefill_pauses_and_the_next_resume_pr
                 raise
         link.send_block = send_block
 
+        resumed = None
         try:
             await pc.resume()
-        except Exception:          # the resume may come back with the pause it ran into: the state is judged below
-            pass
+        except Exception as e:     # the resume may come back with the pause it ran into: the state is judged below
+            resumed = e
+        # ... never with a refusal: resumed the moment pause() came back, it once met "nothing to resume: the
+        # printer is paused" (the job task had not armed the resume yet), and the old pause was judged below
+        assert "nothing to resume" not in str(resumed), resumed
         await wait_state(pc, ("paused", "error", "idle"), 60)
         hook["handled"] = True
         for ev in held_back:                              # late, to a paused printer: it must change nothing
@@ -94,7 +94,7 @@ async def test_link_lost_during_the_resume_prefill_pauses_and_the_next_resume_pr
         # the reason names the driver that went quiet ("lost: no frame for ...", "is not answering", or the
         # pause's own deadline: "has sent no report for 0.5 s")
         assert "inkjet driver" in pc.message and any(w in pc.message for w in ("lost", "not answering", "no report")), \
-            pc.message
+            (pc.message, repr(resumed), seen)
 
         link.send_block = orig_send
         link._listeners[link._listeners.index(relay)] = ctl

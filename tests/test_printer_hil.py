@@ -298,10 +298,31 @@ async def test_pause_resume_nothing_twice_nothing_skipped(procs, tmp_path, mini,
         with pytest.raises(PrintError, match="nothing to pause"):
             await r.pc.pause()
         await r.pc.resume()
+        # paused again, and resumed the moment pause() comes back (an operator's double click, a script): the
+        # segment may still be cancelling its sender then; the resume must be taken, not "nothing to resume".
+        # Forced: the sender's blocks past the stop line are held (the driver never fires them), so the segment
+        # still cancels a live sender when the pause completes (unless the sender had just finished a
+        # revolution past the stop line: then the resume meets the other ordering)
+        from helixhost.host.printing.base import block_range
+        link, orig_send, held = r.pc.link, r.pc.link.send_block, []
+
+        async def send_block(block):
+            seg = r.pc._seg
+            if seg is not None and seg.stop_line is not None and block_range(block)[0] > seg.stop_line:
+                held.append(block_range(block)[0])
+                await asyncio.Event().wait()             # until the segment cancels its sender
+            return await orig_send(block)
+        link.send_block = send_block
+        await wait_line(r.pc, last + L // 2)
+        try:
+            await r.pc.pause()
+            await r.pc.resume()
+        finally:
+            link.send_block = orig_send
         await wait_state(r.pc, ("idle", "error"), 60)
         assert r.pc.state == "idle", r.pc.message
         rep = r.pc.last_report
-        assert rep["segments"] == 2 and rep["underruns"] == 0
+        assert rep["segments"] == 3 and rep["underruns"] == 0
         assert rep["lines_fired"] == rep["lines_total"]
         assert rep["codec"] == (2 if codec == "auto" else 1)
         assert_fired_exactly(r.sim, r.pc.info.first_line, r.pc.info.last_line, job_id=job["id"])

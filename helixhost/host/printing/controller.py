@@ -258,6 +258,7 @@ class PrintController(ControllerEvents, Preparing, SegmentRunner, Stopping, Reco
         self.job_id = job["id"]
         self._stop_reason = None
         self._pause_req = None
+        self._resume_fut = None
         self._set_state("starting", f"preparing job {self.job_id}")
         ready = asyncio.get_running_loop().create_future() if started is None else started
         self._task = asyncio.get_running_loop().create_task(self._run_job(job, resume_from, ready),
@@ -305,6 +306,14 @@ class PrintController(ControllerEvents, Preparing, SegmentRunner, Stopping, Reco
         self._pause_req = fut
         self._wake.set()
         return await fut
+
+    def _arm_resume(self) -> None:
+        """Ready to take a resume(): called just before the job task says "paused". Until then resume()
+        answered "nothing to resume: the printer is paused" to a caller that resumed as soon as pause() came
+        back (the segment was still cancelling its sender: tests/test_printer_hil.py's pause-resume and
+        the prefill race saw it). A resume already taken (done, not yet consumed) is kept."""
+        if self._resume_fut is None:
+            self._resume_fut = asyncio.get_running_loop().create_future()
 
     async def resume(self) -> None:
         """Resume a paused job from the line after the last one fired (returns once streaming)."""
@@ -367,6 +376,7 @@ class PrintController(ControllerEvents, Preparing, SegmentRunner, Stopping, Reco
                     # recovered a job the operator had paused: it stays paused until resume()
                     paused_first, new_job = False, False
                     result, value = "paused", start_line - 1
+                    self._arm_resume()
                     self._set_state("paused", f"job {self.job_id} paused after line {value} (recovered after "
                                               f"a restart); resume to continue")
                     if ready is not None and not ready.done():
@@ -380,8 +390,9 @@ class PrintController(ControllerEvents, Preparing, SegmentRunner, Stopping, Reco
                 ready, new_job = None, False
                 if result == "done":
                     break
-                # paused: wait for resume() or a stop request
-                self._resume_fut = loop.create_future()
+                # paused: wait for resume() or a stop request (armed as the state said "paused": a resume that
+                # came between that and here is waiting in it)
+                self._arm_resume()
                 self._wake.clear()
                 if self._stop_reason is not None:     # an abort that came in as the pause completed
                     self._wake.set()

@@ -202,6 +202,7 @@ async def not_started(ctl, start_line: int, e: Exception, ready) -> tuple:
     log.warning("job %s: %s", ctl.job_id, msg)
     ctl._job_state("paused", msg, last_line=last)
     await ctl.storeguard.settle(ctl.storeguard.REPORT_WAIT_S)      # stored before the resume answers
+    ctl._arm_resume()
     ctl._set_state("paused", msg)
     if ready is not None and not ready.done():
         ready.set_exception(PrintError(msg))

@@ -427,6 +427,7 @@ class SegmentRunner:
         self._job_state("paused", msg, last_line=last, progress=self._progress_of(last))
         await self.storeguard.settle(self.storeguard.REPORT_WAIT_S)     # stored before it is reported
         fut, self._pause_req = self._pause_req, None
+        self._arm_resume()
         self._set_state("paused", msg)
         if fut is not None and not fut.done():
             fut.set_result(last)
