@@ -7,13 +7,22 @@
   ``log_max_bytes`` / ``log_backups``
 * a :class:`RingBufferHandler` keeping the last ``log_ring_lines`` lines for ``GET /api/logs`` and
   streaming new ones to WebSocket subscribers (thread-safe: records from any thread).
+
+The stdout and file handlers write on a thread of their own (stdlib ``QueueHandler`` and ``QueueListener``,
+as Klipper's ``queuelogger.py`` does): a log line from the event loop is a queue put, never a write. A
+write blocks when its pipe is full (a service manager's reader that lags, a test's unread pipe) or the
+disk throttles dirty pages (another process writing gigabytes): the daemon's loop, which feeds the inkjet
+driver, must not wait for either. The ring stays in the logging call (memory only). The listener drains its
+queue at exit (``atexit``); a process killed with SIGKILL loses the lines still queued (milliseconds' worth).
 """
 from __future__ import annotations
 
 import asyncio
+import atexit
 import collections
 import logging
 import logging.handlers
+import queue
 import sys
 import threading
 import time
@@ -78,11 +87,28 @@ def _put_nowait_drop(q: asyncio.Queue, item) -> None:
 
 
 _installed: list[logging.Handler] = []
+_listener: logging.handlers.QueueListener | None = None
+
+
+def stop_logging() -> None:
+    """Write the lines still queued and stop the writer thread (at exit, or before a new set-up)."""
+    global _listener
+    lst, _listener = _listener, None
+    if lst is not None:
+        try:
+            lst.stop()
+        except Exception:
+            pass
+
+
+atexit.register(stop_logging)
 
 
 def setup_logging(settings=None, verbose: int = 0, stream=None) -> RingBufferHandler:
     """Install stdout, rotating-file and ring handlers on the root logger (replacing earlier ones
-    installed by this function or ``logging.basicConfig``). Returns the ring handler."""
+    installed by this function or ``logging.basicConfig``); stdout and the file are written by a listener
+    thread (see the module docstring). Returns the ring handler."""
+    global _listener
     root = logging.getLogger()
     for h in list(root.handlers):
         root.removeHandler(h)
@@ -91,6 +117,12 @@ def setup_logging(settings=None, verbose: int = 0, stream=None) -> RingBufferHan
                 h.close()
             except Exception:
                 pass
+    stop_logging()
+    for h in _installed:
+        try:
+            h.close()
+        except Exception:
+            pass
     _installed.clear()
     level_name = getattr(getattr(settings, "server", None), "log_level", "INFO")
     level = logging.DEBUG if verbose >= 2 else getattr(logging, level_name, logging.INFO)
@@ -100,14 +132,19 @@ def setup_logging(settings=None, verbose: int = 0, stream=None) -> RingBufferHan
     fmt = logging.Formatter(FORMAT)
     out = logging.StreamHandler(stream or sys.stdout)
     out.setFormatter(fmt)
-    handlers: list[logging.Handler] = [out]
+    writers: list[logging.Handler] = [out]
     srv = getattr(settings, "server", None)
     if srv is not None and srv.log_file is not None:
         srv.log_file.parent.mkdir(parents=True, exist_ok=True)
         fh = logging.handlers.RotatingFileHandler(srv.log_file, maxBytes=srv.log_max_bytes,
                                                   backupCount=srv.log_backups, encoding="utf-8")
         fh.setFormatter(fmt)
-        handlers.append(fh)
+        writers.append(fh)
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    _listener = logging.handlers.QueueListener(q, *writers, respect_handler_level=True)
+    _listener.start()
+    _installed.extend(writers)
+    handlers: list[logging.Handler] = [logging.handlers.QueueHandler(q)]
     ring = RingBufferHandler(srv.log_ring_lines if srv is not None else 2000)
     handlers.append(ring)
     for h in handlers:
