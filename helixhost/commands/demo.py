@@ -15,7 +15,9 @@ error), and writes into DIR:
   iou (0.5 mm voxels, printed and model by the same sub-sample rule: ``report.volume_iou``; the
   method and the earlier any-drop figure in ``iou_detail``), duration_s, time_scale, ``phases_s`` (wall seconds
   of each step: model, sim_start, daemon_start, upload, job_start, print, stop, compare, iou, picture) and
-  ``total_s``, ...
+  ``total_s``, ...;
+- ``logs/``: the simulated machine's and the daemon's logs (a failed demo quotes the simulated driver's
+  underrun lines, the pauses, the speed changes and the daemon loop's lag from them and the report).
 """
 from __future__ import annotations
 
@@ -181,8 +183,24 @@ def run(args) -> int:
           f"IoU {report['iou']:.3f}, {report['duration_s']:.1f} s at time scale {report['time_scale']:g}")
     print(f"helixhost demo: {report['total_s']:.1f} s in all: "
           + ", ".join(f"{k} {v:.1f}" for k, v in report["phases_s"].items()))
-    print(f"helixhost demo: wrote {out}/ (model.stl, machine.yaml, sliced/, printed/, printed.png, report.json)")
+    print(f"helixhost demo: wrote {out}/ (model.stl, machine.yaml, sliced/, printed/, printed.png, report.json, "
+          f"logs/)")
+    if not ok:
+        _say_why(out, report)
     return 0 if ok else 1
+
+
+def _say_why(out: Path, report: dict) -> None:
+    """A failed demo: where the print fell behind, from the simulated driver's log and the print's report."""
+    log = out / "logs" / "sim.log"
+    lines = [x for x in (log.read_text(errors="replace").splitlines() if log.exists() else [])
+             if "underrun" in x]
+    for x in lines[:5]:
+        print(f"helixhost demo: simulated driver: {x.strip()}")
+    lag = report.get("loop_lag_ms") or {}
+    print(f"helixhost demo: pauses {report.get('interruptions')}; speed changes {report.get('speed_changes')} "
+          f"(lowest factor {report.get('min_speed_factor')}); the daemon's event loop lag max "
+          f"{lag.get('max')} ms, p99 {lag.get('p99')} ms; the logs are in {out}/logs/")
 
 
 def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
@@ -314,6 +332,12 @@ def _demo(args, out: Path, work: Path, procs: _Procs) -> dict:
     phase("print")
     procs.stop_all()                 # the simulator writes its last records as it stops
     phase("stop")
+    # the two processes' logs, kept beside the output (the work folder goes): what an underrun or a pause
+    # was, in the simulated driver's and the daemon's own words
+    (out / "logs").mkdir(exist_ok=True)
+    for src in (sim_log, dlog, work / "data" / "helixhost.log"):
+        if src.exists():
+            shutil.copyfile(src, out / "logs" / src.name)
 
     # the print's own report (kept by the print engine as a job event)
     from ..host.store import JobStore
