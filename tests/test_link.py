@@ -331,3 +331,29 @@ async def test_a_frame_asked_for_while_the_link_closes_fails_at_once(rig):
     with pytest.raises(LinkClosedError):
         await asyncio.wait_for(link.stop_at(100), 5)
     await closing
+
+
+async def test_a_send_cancelled_while_waiting_for_credit_never_goes_out(rig):
+    """A line block waiting for the driver's credit when its sender is cancelled (a pause cancels the print's
+    sender) is taken back: left queued, it went out once credit came, ahead of the next CONFIGURE (chaos
+    finding 7). Judged by the simulated driver's own record of what it got and fired."""
+    clock, enc, make_sim, make_link, _ = rig
+    sim, port = await make_sim(buffer_lines=300, buffer_bytes=P.MAX_PAYLOAD)
+    link = make_link(port)
+    await link.open()
+    lv = job_levels(600, seed=5)
+    await link.configure(12, N, 2, L, 0, 599)
+    blocks = P.encode_line_blocks(0, lv, 2, max_payload=512, max_lines=100)
+    sent = 0
+    for b in blocks:                      # the encoder stands still: nothing fires, the credit runs out
+        try:
+            await asyncio.wait_for(link.send_block(b), 1.0)
+        except asyncio.TimeoutError:      # this one waits for credit: wait_for cancelled it
+            break
+        sent = b.first_line + b.count
+    assert 0 < sent < 600 and link.stats["pending"] == 0, (sent, link.stats)
+    enc.set(-0.01, 1.0)                   # the arm moves: the driver fires what it holds, credit comes back
+    await link.wait_status(lambda s: s.last_fired >= sent - 1, 10)
+    await asyncio.sleep(0.3)              # a window for a queued block to go out, not a wait for something
+    assert sim.fired_ranges() == [(0, sent - 1)], sim.fired_ranges()     # the cancelled block never arrived
+    assert sim.underruns == 1 and link.status["last_fired"] == sent - 1      # the driver ran dry at it

@@ -320,10 +320,17 @@ class InkjetLink(ReopenMixin, KeepaliveMixin, TileUploadMixin):
                                   f"then restart the print from the last fired line")
         fut = self._loop.create_future()
         acked = self._loop.create_future() if wait_ack else None
-        self.window.queue(_Tx(msg, fut, acked))
+        tx = _Tx(msg, fut, acked)
+        self.window.queue(tx)
         self._wake_ticker()            # back to the fast tick: the RTO, the tail-loss probe, credit
         self._pump()
-        await fut
+        try:
+            await fut
+        except asyncio.CancelledError:
+            # a caller that gave up before its frame went out takes it back: left queued, a line block waiting
+            # for credit went out later, ahead of the next segment's CONFIGURE (chaos finding 7)
+            self.window.withdraw(tx)
+            raise
         if acked is not None:
             await acked
 

@@ -98,6 +98,15 @@ class SendWindow:
     def queue(self, tx: Tx) -> None:
         self.pending.append(tx)
 
+    def withdraw(self, tx: Tx) -> bool:
+        """Take a frame back that is not on the wire yet (its sender was cancelled); True if it was pending.
+        A frame on the wire stays: it has its sequence number and the driver may have it."""
+        try:
+            self.pending.remove(tx)
+        except ValueError:
+            return False
+        return True
+
     def credit(self, status: P.Status | None) -> tuple[int, int]:
         """(lines, bytes) the driver can still take beyond what is unacked."""
         if status is None:
