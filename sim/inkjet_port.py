@@ -6,6 +6,11 @@ with the frames (:mod:`helixsim.inkjet`).
   the old one, as a USB re-plug would) or a pseudo-terminal (``open_pty() -> slave path``).
 * The link's byte rate in *simulated* seconds: received bytes are taken at ``baudrate / 10`` bytes per
   simulated second (8N1; on a pty the rate the host set by termios), so the host sees real back-pressure.
+  A wire that was busy (bytes waiting) at the last step kept delivering while this process did not run (a
+  UART receives into its FIFO whatever the firmware does): the whole interval counts, up to what waits. A
+  wire that was idle banks nothing (at most a 10 ms burst): when the new bytes came during the gap is not
+  known. Capped always, a simulator starved of CPU for 300 ms lost 290 ms of link capacity it would have had,
+  and underran where a real driver would not (the demo under CI's load).
 * ``corrupt`` flips bits of the next N received or sent bytes; ``drop_link`` closes the TCP connection or
   drops what the pty carries for a while; ``stall`` stops taking bytes.
 
@@ -112,6 +117,7 @@ class SimPortMixin:
         self._pty = None
         self._rx = bytearray()
         self._rx_allow = 0.0
+        self._rx_busy = False            # bytes were waiting after the last step: the wire is busy
         self._last_sim = None
         self._corrupt = {"rx": 0, "tx": 0}
         self._stall_until = 0.0
@@ -143,6 +149,7 @@ class SimPortMixin:
         self._conn = conn
         self.connections += 1
         self._rx.clear()
+        self._rx_busy = False
         self._dec = self._new_decoder()
         if old is not None and old is not conn:
             old.close()
@@ -178,10 +185,14 @@ class SimPortMixin:
         rate = (self._pty_baud(now_w) if self._pty is not None else self.baudrate) / 10.0
         if self._last_sim is None:
             self._last_sim = now_s
-        self._rx_allow = min(self._rx_allow + (now_s - self._last_sim) * rate,
-                             rate * self.clock.time_scale * 0.01 + 4096)
+        cap = rate * self.clock.time_scale * 0.01 + 4096
+        if self._rx_busy:                # the wire delivered all along: the whole interval, up to what waits
+            cap = max(cap, len(self._rx))
+        self._rx_allow = min(self._rx_allow + (now_s - self._last_sim) * rate, cap)
         self._last_sim = now_s
-        if not (now_w >= self._stall_until and self._rx and self._rx_allow >= 1):
+        stalled = now_w < self._stall_until
+        self._rx_busy = bool(self._rx) and not stalled
+        if stalled or not (self._rx and self._rx_allow >= 1):
             return b""
         n = int(min(len(self._rx), self._rx_allow))
         chunk = bytearray(self._rx[:n])
@@ -194,6 +205,7 @@ class SimPortMixin:
                 chunk[i] ^= 1 << random.randrange(8)
             self._corrupt["rx"] = c - k
         self.bytes_rx += n
+        self._rx_busy = bool(self._rx)
         return bytes(chunk)
 
     def _rx_resume(self) -> None:
@@ -218,6 +230,7 @@ class SimPortMixin:
             elif isinstance(self._conn, _PtyConn):
                 self._pty_drop_until = now + float(kw.get("duration_s", 0.5))
                 self._rx.clear()
+                self._rx_busy = False
         elif fault == "corrupt":
             d = kw.get("direction", "rx")
             if d not in ("rx", "tx"):
@@ -238,6 +251,7 @@ class SimPortMixin:
         bytes already written (FIN, then close later: a close with the host's bytes still unread would reset
         the connection and the host would lose the notice)."""
         self._rx.clear()
+        self._rx_busy = False
         self._dec = self._new_decoder()
         if isinstance(self._conn, _TcpConn):
             conn, t = self._conn, self._conn.transport

@@ -231,3 +231,37 @@ async def test_record_new_job_id_starts_fresh_and_a_line_fired_twice_is_counted(
         await sim.close()
     img = np.asarray(Image.open(tmp_path / "printed" / "rev_00000.png"))
     assert np.array_equal(img[:, :300], _grey(lv2)) and (img[:, 300:] == 255).all()
+
+
+def test_a_busy_wire_keeps_delivering_while_the_simulator_is_starved_and_an_idle_one_banks_nothing():
+    """The link model in simulated time: bytes waiting on a busy wire arrive at baudrate/10 bytes/s even
+    across a 300 ms gap in which the simulator's process did not run (a UART's FIFO fills whatever the
+    firmware does); an idle wire does not bank capacity for a burst that comes after it. Capped always, a
+    starved simulator lost most of the gap's capacity and underran where a driver would not."""
+    from helixsim.clock import SimClock, ConstantVelocityEncoder
+    from helixsim.inkjet import InkjetSim
+
+    class Conn:
+        paused = False
+
+        def resume(self):
+            pass
+    clock = SimClock(1.0)
+    sim = InkjetSim(clock, ConstantVelocityEncoder(0.0), baudrate=1_000_000)   # 100,000 bytes/s
+    sim._conn = conn = Conn()
+    sim._rx_raw(conn, bytes(200_000))
+    assert sim._rx_take(0.0, 0.0) == b""                        # the first step: the clock starts
+    got = len(sim._rx_take(0.001, 0.001))                       # 1 ms: 100 bytes
+    assert got == 100
+    got = len(sim._rx_take(0.301, 0.301))                       # starved 300 ms: the wire carried 30,000
+    assert got == 30_000, got
+    # drain the rest, then the wire idles 1 s; a burst then arrives: no banked second, only a 10 ms burst
+    t = 0.301
+    while sim._rx:
+        t += 0.05
+        sim._rx_take(t, t)
+    t += 1.0
+    sim._rx_take(t, t)                                           # idle step
+    sim._rx_raw(conn, bytes(50_000))
+    got = len(sim._rx_take(t + 0.5, t + 0.5))                   # 0.5 s since the idle step; the bytes came late
+    assert got <= 100_000 * 0.01 + 4096, got
