@@ -8,7 +8,9 @@ daemon, plus a picture of the packed build next to it (``job.png``).  ``PART`` i
 """
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from .slice import CliError, guarded
@@ -54,10 +56,22 @@ def _pack(args) -> int:
 
         def progress(done, n, label):
             bar.update(done - bar.n)
+        # Ctrl-C asks the packer to stop between parts (its cancel event), not with a KeyboardInterrupt raised
+        # wherever the main thread is: trimesh's lazy optional imports catch BaseException, and a Ctrl-C that
+        # landed in one was lost (CI: the pack ran to its end and exited 2). A second Ctrl-C interrupts at once.
+        cancel = threading.Event()
+
+        def on_sigint(signum, frame):
+            cancel.set()
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+        old = signal.signal(signal.SIGINT, on_sigint)
         try:
             res = pack(specs, machine, gap_mm=args.gap, rotate=args.rotate, cell_mm=args.cell,
-                       progress=progress, name=args.name or out.stem)
+                       progress=progress, cancel=cancel, name=args.name or out.stem)
+            if cancel.is_set():                 # asked after the last part's check: still nothing written
+                raise PackCancelled("packing cancelled")
         finally:
+            signal.signal(signal.SIGINT, old)
             bar.close()
     except PackError as e:
         raise CliError(str(e)) from None
