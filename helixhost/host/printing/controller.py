@@ -307,14 +307,6 @@ class PrintController(ControllerEvents, Preparing, SegmentRunner, Stopping, Reco
         self._wake.set()
         return await fut
 
-    def _arm_resume(self) -> None:
-        """Ready to take a resume(): called just before the job task says "paused". Until then resume()
-        answered "nothing to resume: the printer is paused" to a caller that resumed as soon as pause() came
-        back (the segment was still cancelling its sender: tests/test_printer_hil.py's pause-resume and
-        the prefill race saw it). A resume already taken (done, not yet consumed) is kept."""
-        if self._resume_fut is None:
-            self._resume_fut = asyncio.get_running_loop().create_future()
-
     async def resume(self) -> None:
         """Resume a paused job from the line after the last one fired (returns once streaming)."""
         await self.healer.resume_gate()      # a reboot heal under way: wait for it (bounded) or "retry in a moment"
@@ -390,9 +382,7 @@ class PrintController(ControllerEvents, Preparing, SegmentRunner, Stopping, Reco
                 ready, new_job = None, False
                 if result == "done":
                     break
-                # paused: wait for resume() or a stop request (armed as the state said "paused": a resume that
-                # came between that and here is waiting in it)
-                self._arm_resume()
+                self._arm_resume()        # paused: wait for resume() or a stop (one taken early waits in it)
                 self._wake.clear()
                 if self._stop_reason is not None:     # an abort that came in as the pause completed
                     self._wake.set()

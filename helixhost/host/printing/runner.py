@@ -407,6 +407,14 @@ class SegmentRunner:
         seg.pause_cause = stop.cause
         return await self._finish_pause(seg)
 
+    def _arm_resume(self) -> None:
+        """Ready to take a resume(): called just before the job task says "paused". Until then resume()
+        answered "nothing to resume: the printer is paused" to a caller that resumed as soon as pause() came
+        back (the segment was still cancelling its sender: tests/test_printer_hil.py's pause-resume and
+        the prefill race saw it). A resume already taken (done, not yet consumed) is kept."""
+        if self._resume_fut is None:
+            self._resume_fut = asyncio.get_running_loop().create_future()
+
     async def _finish_pause(self, seg: Segment):
         # the driver's final word on what it fired: wait for two equal reports
         prev = None
