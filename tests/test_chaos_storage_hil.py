@@ -39,11 +39,17 @@ def integrity(path) -> str:
 
 
 async def finish(r, job, rounds=4):
-    """Wait for the end; a loaded machine may pause for an underrun: resume those (the operator)."""
+    """Wait for the end; a loaded machine may pause for an underrun: resume those, as the operator does. A
+    pause with the drive in fault (its comm watchdog tripped while the host was starved: seen at load ~9 as a
+    worker was killed) is what the message says: reset the fault, then resume."""
     for _ in range(rounds):
         await wait_state(r.pc, ("idle", "error", "paused"), 120)
         if r.pc.state != "paused":
             break
+        st = r.pc.drive.state if r.pc.drive is not None else None
+        if st is not None and st.fault:
+            await r.pc.reset()                   # the job stays paused (stopping.reset)
+            assert r.pc.state == "paused", r.pc.message
         await r.pc.resume()
     assert r.pc.state == "idle", r.pc.message
     assert r.store.get_job(job["id"])["state"] == "completed"
