@@ -61,7 +61,9 @@ class InkjetLink(ReopenMixin, KeepaliveMixin, TileUploadMixin):
         self._stats = {"retransmits": 0, "retransmit_events": 0, "naks": 0, "frames_tx": 0, "frames_rx": 0,
                        "bytes_tx": 0, "bytes_rx": 0, "lines_tx": 0, "line_bytes_tx": 0, "driver_errors": 0,
                        "reconnects": 0, "port_errors": 0, "credit_waits": 0,
-                       "error_retransmits": 0, "late_ticks": 0, "ticks": 0, "rx_reads": 0}
+                       "error_retransmits": 0, "late_ticks": 0, "ticks": 0, "rx_reads": 0,
+                       "bad_messages": 0, "bad_messages_unlogged": 0}
+        self._bad_logged_t = -1e9        # when a bad driver message was last logged (once per BAD_LOG_S)
         self.window = SendWindow(self._send_raw, window_frames=window_frames, window_bytes=window_bytes,
                                  rto_initial_s=rto_initial_s, rto_min_s=rto_min_s, rto_max_s=rto_max_s,
                                  baudrate=self.baudrate, stats=self._stats)
@@ -400,9 +402,9 @@ class InkjetLink(ReopenMixin, KeepaliveMixin, TileUploadMixin):
     def _on_bad_message(self, m, now: float) -> None:
         """An intact frame from the driver that is no valid message (unknown type, wrong length or flags): the
         host ignores it (PROTOCOL.md section 2) but says so, with what was wrong, once per BAD_LOG_S."""
-        self._stats["bad_messages"] = self._stats.get("bad_messages", 0) + 1
-        quiet = self._stats.get("bad_messages_unlogged", 0)
-        if now - getattr(self, "_bad_logged_t", -1e9) >= self.BAD_LOG_S:
+        self._stats["bad_messages"] += 1
+        quiet = self._stats["bad_messages_unlogged"]
+        if now - self._bad_logged_t >= self.BAD_LOG_S:
             self._bad_logged_t = now
             self._stats["bad_messages_unlogged"] = 0
             log.warning("inkjet driver at %s sent a bad message (ignored): type 0x%02x seq %d flags 0x%02x: %s%s; "
