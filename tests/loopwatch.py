@@ -31,7 +31,10 @@ _orig_run = asyncio.events.Handle._run
 _sinks: list = []           # callables(record) that want every slow callback of this process
 _installed = False
 _running: dict[int, list] = {}  # thread id -> [t0, seen_product_coroutine] of the callback it runs now
-_HOST = os.sep + "helixhost" + os.sep
+# the host's own code: this tree's package folder. Not any path holding "/helixhost/": a clone in a folder of
+# that name (CI's /tmp/.../helixhost/) made the tests' own files and the simulator count as the host, and the
+# watch charged the tests' Rig set-up and the simulator's start to the host's loop
+_HOST = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "helixhost") + os.sep
 _sampler_thread = None
 _sampler_lock = threading.Lock()
 
@@ -83,7 +86,7 @@ def _host_frames(frame) -> tuple[str | None, str | None]:
     coro = anyf = None
     while frame is not None and coro is None:
         code = frame.f_code
-        if _HOST in code.co_filename:
+        if code.co_filename.startswith(_HOST):
             where = f"{code.co_filename}:{frame.f_lineno} {code.co_name}"
             anyf = anyf or where
             if code.co_flags & 0x380:       # CO_COROUTINE | CO_ITERABLE_COROUTINE | CO_ASYNC_GENERATOR

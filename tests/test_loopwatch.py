@@ -39,3 +39,21 @@ def test_a_subprocess_loop_writes_its_slow_callbacks_to_the_file(tmp_path):
     assert p.returncode == 0, p.stderr
     recs = [json.loads(x) for x in out.read_text().splitlines()]
     assert len(recs) == 1 and recs[0]["ms"] >= 250 and recs[0]["pid"] != os.getpid(), recs
+
+
+def test_only_the_package_is_the_host_whatever_the_folder_the_tree_is_cloned_into(tmp_path):
+    """CI clones into .../helixhost/: a test file there is .../helixhost/tests/x.py. Matched by "/helixhost/",
+    the tests' own set-up and the simulator counted as the host and failed the strict lifecycles."""
+    import sys
+    root = os.path.dirname(os.path.dirname(os.path.abspath(loopwatch.__file__)))
+    ns: dict = {}
+    exec(compile("import sys\ndef here():\n    return sys._getframe()\n",
+                 os.path.join(root, "tests", "fake_test_file.py"), "exec"), ns)
+    assert loopwatch._host_frames(ns["here"]()) == (None, None)         # a test's frame: not the host
+    exec(compile("import sys\ndef here():\n    return sys._getframe()\n",
+                 os.path.join(tmp_path, "helixhost", "tests", "x.py"), "exec"), ns)
+    assert loopwatch._host_frames(ns["here"]()) == (None, None)         # a clone in a folder named helixhost
+    exec(compile("import sys\ndef here():\n    return sys._getframe()\n",
+                 os.path.join(root, "helixhost", "host", "x.py"), "exec"), ns)
+    coro, anyf = loopwatch._host_frames(ns["here"]())
+    assert anyf is not None and anyf.startswith(os.path.join(root, "helixhost", "host", "x.py"))
