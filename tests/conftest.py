@@ -182,11 +182,19 @@ def _product(rec: dict) -> bool:
     Callbacks with no host code on their stack (a timer held up by the machine's load, a library's callback)
     are reported as warnings, not failed."""
     argv = rec.get("argv")
-    if argv is not None and ("helixsim" in argv or "helixhost" not in argv):
+    if argv is not None and not _host_process(argv):
         return False
     if (rec.get("file") or "").startswith(str(TESTS)):
         return bool(rec.get("host_coroutine"))
     return bool(rec.get("host_code"))
+
+
+def _host_process(argv: str) -> bool:
+    """A process a test started is the host when its program is the package's (``python -m helixhost.cli``)
+    or the ``helixhost`` command; the simulator (``sim/__main__.py``, ``helixhost-sim``) is the device. Not
+    "helixhost" anywhere in the command line: a clone in a folder of that name (CI) made the simulator a host."""
+    argv0 = argv.split(" ", 1)[0]
+    return os.path.abspath(argv0).startswith(loopwatch._HOST) or os.path.basename(argv0) == "helixhost"
 
 
 @pytest.fixture(scope="session")

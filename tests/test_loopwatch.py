@@ -57,3 +57,12 @@ def test_only_the_package_is_the_host_whatever_the_folder_the_tree_is_cloned_int
                  os.path.join(root, "helixhost", "host", "x.py"), "exec"), ns)
     coro, anyf = loopwatch._host_frames(ns["here"]())
     assert anyf is not None and anyf.startswith(os.path.join(root, "helixhost", "host", "x.py"))
+
+
+def test_the_simulator_is_no_host_process_in_a_clone_folder_named_helixhost():
+    from conftest import _host_process
+    pkg = loopwatch._HOST
+    assert _host_process(os.path.join(pkg, "cli.py") + " serve --config x.yaml")
+    assert _host_process("/venv/bin/helixhost serve --config x.yaml")
+    assert not _host_process("/tmp/ci/helixhost/sim/__main__.py --modbus-port 0 --time-scale 5.0")
+    assert not _host_process("/venv/bin/helixhost-sim --modbus-port 0")

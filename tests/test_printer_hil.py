@@ -186,6 +186,7 @@ def drain(q) -> list:
 
 
 # ---------------------------------------------------------------------------- tests
+@pytest.mark.loop_strict
 @pytest.mark.parametrize("codec", [1, "auto"])
 async def test_whole_print_bit_identical(procs, tmp_path, mini, codec):
     """codec 1 (forced) and auto (= codec 2 on the 1.1 simulator: tile upload, coverage runs)."""
@@ -280,6 +281,7 @@ async def wait_line(pc: PrintController, line: int, timeout: float = 30.0) -> No
         await asyncio.sleep(0.01)
 
 
+@pytest.mark.loop_strict
 @pytest.mark.parametrize("codec", ["auto", 1])
 async def test_pause_resume_nothing_twice_nothing_skipped(procs, tmp_path, mini, codec):
     async with Rig(procs, tmp_path, mini, time_scale=5.0, codec=codec) as r:
@@ -333,6 +335,7 @@ async def test_pause_resume_nothing_twice_nothing_skipped(procs, tmp_path, mini,
         assert all(eq.values()), f"printed != sliced in revolutions {[n for n, v in eq.items() if not v]}"
 
 
+@pytest.mark.loop_strict
 async def test_abort_stops_at_once(procs, tmp_path, mini):
     async with Rig(procs, tmp_path, mini, time_scale=5.0) as r:
         job = small_job(r.store, tmp_path, mini, height_mm=3.0)
@@ -434,6 +437,7 @@ async def test_starved_host_slows_the_arm_instead_of_underrunning(procs, tmp_pat
         assert all(eq.values())
 
 
+@pytest.mark.loop_strict
 async def test_abort_while_paused_and_commands_in_wrong_states(procs, tmp_path, mini):
     async with Rig(procs, tmp_path, mini, time_scale=5.0) as r:
         with pytest.raises(PrintError, match="nothing to pause"):

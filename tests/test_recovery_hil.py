@@ -188,6 +188,7 @@ async def test_unsafe_recovery_stops_and_says_why(procs, tmp_path):
         store.close()
 
 
+@pytest.mark.loop_strict
 async def test_restart_while_paused_stays_paused_then_resumes_exactly(procs, tmp_path):
     """The daemon stops (close) while a job is paused; a new controller finds it paused, keeps it
     paused, and a resume finishes it with printed == sliced."""
