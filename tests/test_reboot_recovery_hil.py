@@ -129,9 +129,14 @@ def test_driver_reboot_while_the_restarted_daemon_recovers_fires_every_line_once
         if ps in ("paused", "idle") and job["state"] in ("paused", "interrupted") and \
                 len(answers) == acted:      # the last action has answered
             acted += 1
-            assert acted <= 4, f"more than 3 operator actions: {answers}; {seen}"
+            assert acted <= 5, f"more than 5 operator actions (resumes, starts, a fault reset): {answers}; {seen}"
             verb = "resume" if job["state"] == "paused" else "start"
-            _post_bg(api, f"/api/jobs/{jid}/{verb}", answers)
+            path = f"/api/jobs/{jid}/{verb}"
+            if answers and answers[-1][1] == 409 and b"reset the fault" in answers[-1][2]:
+                # what the refusal says to do first: the drive's comm watchdog tripped while no daemon ran (the
+                # kill), and the recovery paused before its segment reset it (the tile upload met the reboot)
+                path = "/api/printer/reset"
+            _post_bg(api, path, answers)
             time.sleep(0.5)
         time.sleep(0.05)
 
