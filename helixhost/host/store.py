@@ -256,16 +256,23 @@ class JobStore(KeyAuditRecords, PartSerialRecords):
         return str(self._db.execute("PRAGMA journal_mode").fetchone()[0])
 
     def close(self) -> None:
-        """Close every connection (of every thread). The store cannot be used afterwards."""
+        """Close every connection (of every thread). The store cannot be used afterwards.
+
+        This thread's connections are closed here; another thread's are released: one that thread is using
+        right now closes when its call ends (the last reference goes), an idle one at once. Closed from here
+        while its thread ran a statement on it, sqlite3 freed what the statement used: a segfault (CI, a
+        test's teardown closing the store beside a to_thread store call in busy_limit)."""
         self._closed = True
+        mine = [getattr(self._local, n, None) for n in ("db", "jdb")]
         with self._all_lock:
-            conns, self._all = self._all, []
-        for c in conns:
-            try:
-                c.close()
-            except sqlite3.Error:
-                pass
-        self._local = threading.local()
+            self._all = []
+        self._local = threading.local()      # the other threads' connections lose their last owner reference
+        for c in mine:
+            if c is not None:
+                try:
+                    c.close()
+                except sqlite3.Error:
+                    pass
 
     def __enter__(self):
         return self
