@@ -112,12 +112,7 @@ def setup_logging(settings=None, verbose: int = 0, stream=None) -> RingBufferHan
     root = logging.getLogger()
     for h in list(root.handlers):
         root.removeHandler(h)
-        if h in _installed:
-            try:
-                h.close()
-            except Exception:
-                pass
-    stop_logging()
+    stop_logging()                       # the writers' last queued lines first, then every handler of ours closed
     for h in _installed:
         try:
             h.close()

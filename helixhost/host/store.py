@@ -175,8 +175,6 @@ class JobStore(KeyAuditRecords, PartSerialRecords):
         self.files_dir = Path(files_dir) if files_dir is not None else self.path.parent / "files"
         self.files_dir.mkdir(parents=True, exist_ok=True)
         self._local = threading.local()
-        self._all: list[sqlite3.Connection] = []
-        self._all_lock = threading.Lock()
         self._closed = False
         self._migrate()
 
@@ -195,8 +193,6 @@ class JobStore(KeyAuditRecords, PartSerialRecords):
             raise StoreError(f"{self.path}: SQLite refused WAL mode (got {mode}); put data_dir on a local disk")
         c.execute(f"PRAGMA synchronous={synchronous}")
         c.execute("PRAGMA foreign_keys=ON")
-        with self._all_lock:
-            self._all.append(c)
         return c
 
     @property
@@ -264,8 +260,6 @@ class JobStore(KeyAuditRecords, PartSerialRecords):
         test's teardown closing the store beside a to_thread store call in busy_limit)."""
         self._closed = True
         mine = [getattr(self._local, n, None) for n in ("db", "jdb")]
-        with self._all_lock:
-            self._all = []
         self._local = threading.local()      # the other threads' connections lose their last owner reference
         for c in mine:
             if c is not None:

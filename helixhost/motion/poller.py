@@ -135,8 +135,7 @@ class PollerMixin:
         """How far the position moved from ``prev`` to ``st`` beyond what the two samples' velocities explain
         (turns; 0.0 when they explain it, or either sample cannot say: missing, disconnected, faulted), with
         ``time_scale`` the drive's seconds per wall second as set (the ``position_jump`` event)."""
-        if prev is None or st is None or not getattr(prev, "connected", True) or getattr(prev, "fault", False) \
-                or getattr(st, "fault", False):
+        if prev is None or st is None or not prev.connected or prev.fault or st.fault:
             return 0.0
         dt = (st.t_host - prev.t_host) * self.time_scale        # in the drive's seconds
         expect = 0.5 * (prev.velocity_rps + st.velocity_rps) * dt
