@@ -136,6 +136,33 @@ def test_head_health_mapping_trend_and_warnings(tmp_path):
     store.close()
 
 
+def test_two_first_readers_of_the_plan_agree_and_no_use_is_negative(tmp_path, monkeypatch):
+    """CI found a card reading "ok -9.9e-8 / 1e-7 days": two dashboard refreshes read a new item's plan at once;
+    the one whose counters were taken first read the other's later "first seen" baseline. Forced here: reader A
+    takes its counters, then reader B reads the whole plan a moment later, then A goes on."""
+    m = mini_with(maintenance=[{"item": "wipe", "every": {"days": 1.0}}])
+    store = JobStore(tmp_path / "db.sqlite")
+    real, clock = maintenance.counters, [1000.0]
+    monkeypatch.setattr(maintenance.time, "time", lambda: clock[0])
+
+    def a_then_b(store_, machine):
+        cur = real(store_, machine)                 # A's counters at t = 1000
+        monkeypatch.setattr(maintenance, "counters", real)
+        clock[0] = 1000.5
+        b = maintenance.plan(store_, machine)       # B sees the item first, at t = 1000.5
+        assert b[0]["limits"][0]["used"] == 0.0
+        return cur
+    monkeypatch.setattr(maintenance, "counters", a_then_b)
+    a = maintenance.plan(store, m)[0]["limits"][0]
+    assert a["used"] == 0.0 and a["left"] == 1.0, a
+    rows = store._db.execute("SELECT COUNT(*) FROM maintenance_log WHERE item='wipe'").fetchone()[0]
+    assert rows == 1, f"{rows} first-seen baselines for one item"
+    clock[0] = 1000.5 + 86400 * 1.5                 # a day and a half on: overdue for every reader
+    p = maintenance.plan(store, m)[0]
+    assert p["state"] == "overdue" and abs(p["fraction"] - 1.5) < 1e-9, p
+    store.close()
+
+
 # -- over HTTP ----------------------------------------------------------------------------------------
 @pytest.fixture
 async def hc(tmp_path):

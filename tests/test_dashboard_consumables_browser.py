@@ -68,8 +68,13 @@ def test_consumables_card_shows_nozzles_out_and_overdue(stack):
         d.execute_script("arguments[0].scrollIntoView({block: 'start'})", card)
         head1 = d.find_element("css selector", '.cons-head[data-head="1"]').text
         assert "14 of 430 nozzles out" in head1 and "4/10" in head1 and "▼6" in head1, head1
-        row = d.find_element("css selector", '#cons-plan tr[data-item="wipe-now"]').text
-        assert "OVERDUE" in row, row
+        # the first read of the plan starts a never-done item's count (0 used); any later read shows it overdue
+        # (the card polls every 10 s)
+        def overdue_row():
+            t = d.find_element("css selector", '#cons-plan tr[data-item="wipe-now"]').text
+            return t if "OVERDUE" in t else None
+        row = wait_for(overdue_row, timeout=25, what="wipe-now shown OVERDUE")
+        assert not row.split("OVERDUE")[1].strip().startswith("-"), row       # no negative use
         warn = d.find_element("id", "cons-warnings").text
         assert "sand is low" in warn and "wipe-now" in warn and "health fell from 10 to 4" in warn, warn
         sand = d.find_element("css selector", '#cons-materials tr[data-kind="sand"]').text

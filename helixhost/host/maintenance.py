@@ -40,8 +40,8 @@ def _baseline(store, item) -> dict | None:
 
 
 def _use(cur: dict, base: dict, key: str, head) -> float:
-    if key == "days":
-        return (cur["time"] - base.get("time", cur["time"])) / 86400.0
+    if key == "days":       # never negative: a baseline another reader wrote a moment later, or a clock step back
+        return max(0.0, cur["time"] - base.get("time", cur["time"])) / 86400.0
     if key == "drops" and head is not None:
         hb = base.get("head_drops") or []
         return cur["head_drops"][head] - (hb[head] if head < len(hb) else 0)
@@ -56,9 +56,10 @@ def plan(store, machine) -> list[dict]:
     for it in items:
         last = _baseline(store, it.item)
         if last is None:                    # never done: counts from now on (a baseline without a person)
-            with store._tx() as c:
-                c.execute("INSERT INTO maintenance_log (item, time, by, note, baseline) VALUES (?,?,?,?,?)",
-                          (it.item, cur["time"], None, "first seen in the plan", json.dumps(cur)))
+            with store._tx() as c:          # once, however many readers see it first at the same moment
+                c.execute("INSERT INTO maintenance_log (item, time, by, note, baseline) SELECT ?,?,?,?,? "
+                          "WHERE NOT EXISTS (SELECT 1 FROM maintenance_log WHERE item=?)",
+                          (it.item, cur["time"], None, "first seen in the plan", json.dumps(cur), it.item))
             last = _baseline(store, it.item)
         limits = []
         for key, every in it.every.items():
