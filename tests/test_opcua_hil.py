@@ -26,9 +26,12 @@ pytestmark = [pytest.mark.timeout(300), needs(
     "node and node-opcua are not installed (apt-get install nodejs npm; cd tests/opcua_client && npm ci)")]
 
 
-def client(endpoint, user, password, machine, watch_s, **kw) -> subprocess.Popen:
-    return subprocess.Popen(["node", str(CLIENT / "client.js"), endpoint, user, password, machine, str(watch_s)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+def client(endpoint, user, password, machine, watch_s, until_stdin=False, **kw) -> subprocess.Popen:
+    """The node-opcua client; with ``until_stdin`` it watches until its stdin is closed (at most ``watch_s``)."""
+    extra = ["until-stdin-closes"] if until_stdin else []
+    return subprocess.Popen(["node", str(CLIENT / "client.js"), endpoint, user, password, machine, str(watch_s)]
+                            + extra, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdin=subprocess.PIPE if until_stdin else subprocess.DEVNULL, **kw)
 
 
 def lines_of(p: subprocess.Popen, timeout: float) -> list[dict]:
@@ -63,7 +66,7 @@ def test_an_outside_client_browses_the_machine_and_watches_the_layer_rise(rig, t
     scratch.close()
     name = api.upload("small.stl", (tmp_path / "small.stl").read_bytes())
     jid = api.call("POST", "/api/jobs", {"file": name})["job"]["id"]
-    watcher = client(endpoint, "legacy", KEY, "helix-mini", 60)
+    watcher = client(endpoint, "legacy", KEY, "helix-mini", 120, until_stdin=True)
     seen = []                    # the job starts once the client has browsed and subscribed (it prints so)
 
     def read():
@@ -77,6 +80,13 @@ def test_an_outside_client_browses_the_machine_and_watches_the_layer_rise(rig, t
     api.call("POST", f"/api/jobs/{jid}/start")
     job = wait_job(api, jid, ("completed", "failed", "aborted", "interrupted"), 120, daemon)
     assert job["state"] == "completed", job
+    # the end of the run reaches the client as a state change after Executing: then the watch may stop
+    def run_ended():
+        states = [g["value"] for g in map(json.loads, [x for x in list(seen) if x.startswith("{")])
+                  if g.get("change") == "state"]
+        return "Executing" in states and states[-1] != "Executing"
+    wait_until(run_ended, 30, lambda: f"the OPC UA client never saw the run end: {seen[-5:]}")
+    watcher.stdin.close()
     watcher.wait(90)
     t.join(10)
     got = [json.loads(x) for x in seen if x.startswith("{")]

@@ -1,8 +1,9 @@
 // An independent OPC UA client (node-opcua, not asyncua) for tests/test_opcua_hil.py.
-// usage: node client.js ENDPOINT USER PASSWORD MACHINE WATCH_S
+// usage: node client.js ENDPOINT USER PASSWORD MACHINE WATCH_S [until-stdin-closes]
 // Connects with Basic256Sha256 / SignAndEncrypt and a user name + password, browses
 // Objects/Machines/<machine> by browse name, prints one JSON line with what it found, then
-// one JSON line per change of CurrentLayer / MachineryItemState for WATCH_S seconds, then {"done": true}.
+// one JSON line per change of CurrentLayer / MachineryItemState for WATCH_S seconds (or, with the 6th
+// argument, until its stdin closes, whichever comes first), then {"done": true}.
 "use strict";
 const path = require("path");
 const os = require("os");
@@ -12,7 +13,7 @@ const {
   OPCUACertificateManager, TimestampsToReturn,
 } = require("node-opcua");
 
-const [endpoint, user, password, machine, watchS] = process.argv.slice(2);
+const [endpoint, user, password, machine, watchS, untilStdin] = process.argv.slice(2);
 const out = (o) => process.stdout.write(JSON.stringify(o) + "\n");
 
 async function childByName(session, nodeId, name) {
@@ -76,7 +77,10 @@ async function pathTo(session, names) {
       });
     }
     out({ subscribed: true });
-    await new Promise((r) => setTimeout(r, Number(watchS) * 1000));
+    await new Promise((r) => {
+      setTimeout(r, Number(watchS) * 1000);
+      if (untilStdin) { process.stdin.on("end", r); process.stdin.on("close", r); process.stdin.resume(); }
+    });
     await sub.terminate();
     await session.close();
     await client.disconnect();
