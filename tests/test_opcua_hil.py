@@ -108,6 +108,8 @@ def test_an_outside_client_browses_the_machine_and_watches_the_layer_rise(rig, t
 
 def test_anonymous_and_a_wrong_key_are_refused(rig):
     sim, api, daemon, endpoint = rig
-    for user, pw in (("-", "-"), ("legacy", "not-the-key-000000"), ("nobody", KEY)):
-        got = lines_of(client(endpoint, user, pw, "helix-mini", 1), 60)
+    tries = (("-", "-"), ("legacy", "not-the-key-000000"), ("nobody", KEY))
+    clients = [client(endpoint, user, pw, "helix-mini", 1) for user, pw in tries]     # three at once
+    for (user, _), c in zip(tries, clients):
+        got = lines_of(c, 60)
         assert "error" in got[-1], (user, got)
