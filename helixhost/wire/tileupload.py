@@ -60,7 +60,8 @@ class TileUploadMixin:
         if cap and total > cap:
             raise LinkError(f"tile of {total} bytes ({Pn} x {N} at {bits_per_pixel} bpp) does not fit the driver's "
                             f"{cap} bytes: use a shorter period_lines")
-        msgs = P.tile_messages(tid, t, int(bits_per_pixel), self.max_payload)
+        # packing the tile and framing its chunks is numpy work of 0.1-0.2 s (helix-mini, CI): off the loop
+        msgs = await asyncio.to_thread(P.tile_messages, tid, t, int(bits_per_pixel), self.max_payload)
         if timeout_s is None:
             timeout_s = 2.0 * total / (self.baudrate / 10) + 5.0
         t0 = time.monotonic()
