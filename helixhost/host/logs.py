@@ -14,6 +14,9 @@ write blocks when its pipe is full (a service manager's reader that lags, a test
 disk throttles dirty pages (another process writing gigabytes): the daemon's loop, which feeds the inkjet
 driver, must not wait for either. The ring stays in the logging call (memory only). The listener drains its
 queue at exit (``atexit``); a process killed with SIGKILL loses the lines still queued (milliseconds' worth).
+The queue is bounded (``QUEUE_LINES``): a stdout nobody reads must not grow the daemon's memory without end.
+Past the bound, lines are dropped from stdout and the file only (the ring keeps them) and counted; the next
+line that fits is preceded by a WARNING saying how many were dropped and why.
 """
 from __future__ import annotations
 
@@ -86,6 +89,54 @@ def _put_nowait_drop(q: asyncio.Queue, item) -> None:
         pass
 
 
+#: log lines waiting for the writer thread at most (about 1 KB each as records): past it they are dropped
+QUEUE_LINES = 10000
+
+
+class DroppingQueueHandler(logging.handlers.QueueHandler):
+    """A QueueHandler onto a bounded queue that drops (and counts) a line the writer has no room for, instead
+    of raising queue.Full into the logging call; the next line that fits is preceded by a notice."""
+
+    def __init__(self, q: queue.Queue):
+        super().__init__(q)
+        self.dropped = 0                 # lines dropped in all
+        self._pending = 0                # dropped since the last notice
+
+    def enqueue(self, record: logging.LogRecord) -> None:
+        try:
+            if self._pending:
+                n = self._pending
+                note = logging.LogRecord("helixhost.logs", logging.WARNING, __file__, 0,
+                                         "%d log lines were dropped from stdout and the log file: the writer "
+                                         "did not keep up (a stdout nobody reads, a stalled disk); GET /api/logs "
+                                         "still has them", (n,), None)
+                self.queue.put_nowait(self.prepare(note))
+                self._pending = 0
+            self.queue.put_nowait(record)
+        except queue.Full:
+            self.dropped += 1
+            self._pending += 1
+
+
+class _Listener(logging.handlers.QueueListener):
+    """The writer thread; stopping it waits at most ``STOP_S`` for the queued lines (a stdout that nobody
+    reads would otherwise hold the process at exit for good)."""
+    STOP_S = 5.0
+
+    def enqueue_sentinel(self):
+        self.queue.put(self._sentinel, timeout=self.STOP_S)
+
+    def stop(self):
+        t = self._thread
+        try:
+            self.enqueue_sentinel()
+        except queue.Full:
+            return                       # the writer is stuck: its daemon thread ends with the process
+        if t is not None:
+            t.join(self.STOP_S)
+        self._thread = None
+
+
 _installed: list[logging.Handler] = []
 _listener: logging.handlers.QueueListener | None = None
 
@@ -104,7 +155,7 @@ def stop_logging() -> None:
 atexit.register(stop_logging)
 
 
-def setup_logging(settings=None, verbose: int = 0, stream=None) -> RingBufferHandler:
+def setup_logging(settings=None, verbose: int = 0, stream=None, queue_lines: int = QUEUE_LINES) -> RingBufferHandler:
     """Install stdout, rotating-file and ring handlers on the root logger (replacing earlier ones
     installed by this function or ``logging.basicConfig``); stdout and the file are written by a listener
     thread (see the module docstring). Returns the ring handler."""
@@ -135,11 +186,11 @@ def setup_logging(settings=None, verbose: int = 0, stream=None) -> RingBufferHan
                                                   backupCount=srv.log_backups, encoding="utf-8")
         fh.setFormatter(fmt)
         writers.append(fh)
-    q: queue.SimpleQueue = queue.SimpleQueue()
-    _listener = logging.handlers.QueueListener(q, *writers, respect_handler_level=True)
+    q: queue.Queue = queue.Queue(max(1, int(queue_lines)))
+    _listener = _Listener(q, *writers, respect_handler_level=True)
     _listener.start()
     _installed.extend(writers)
-    handlers: list[logging.Handler] = [logging.handlers.QueueHandler(q)]
+    handlers: list[logging.Handler] = [DroppingQueueHandler(q)]
     ring = RingBufferHandler(srv.log_ring_lines if srv is not None else 2000)
     handlers.append(ring)
     for h in handlers:
