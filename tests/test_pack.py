@@ -172,7 +172,10 @@ def test_ctrl_c_cancels_cleanly(tmp_path, procs):
     import time
     from conftest import PYTHON
     out = tmp_path / "c.yaml"
-    p = procs.start([PYTHON, "-m", "helixhost.cli", "pack", "builtin:propeller:60", "--machine", "helix-mini",
+    # 150 parts on helix-ref: about 25 s of packing (this VM, busy), so a Ctrl-C sent when the bar shows lands
+    # mid-pack even when this test's process is starved for seconds (CI, load 9: 60 parts on helix-mini, 3.5 s,
+    # had packed to the end and exited 2 before the signal could be told from a lost one)
+    p = procs.start([PYTHON, "-m", "helixhost.cli", "pack", "builtin:propeller:150", "--machine", "helix-ref",
                      "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     buf = b""
     t_end = time.monotonic() + 120
@@ -183,4 +186,5 @@ def test_ctrl_c_cancels_cleanly(tmp_path, procs):
     err = (buf + rest_err).decode()
     assert p.returncode == 130, err
     assert "cancelled; nothing written" in err and "Traceback" not in err
+    assert "150/150" not in err, err[-500:]          # it stopped mid-pack, not after the last part
     assert not out.exists() and not out.with_suffix(".png").exists()

@@ -52,27 +52,32 @@ def _pack(args) -> int:
         specs = [parse_part_arg(a, args.copies, args.units) for a in args.parts]
         machine = Machine.load(args.machine)
         total = sum(s.copies for s in specs)
-        bar = tqdm(total=total, desc="packing", unit="part", file=sys.stderr, disable=total < 5, leave=False)
-
-        def progress(done, n, label):
-            bar.update(done - bar.n)
         # Ctrl-C asks the packer to stop between parts (its cancel event), not with a KeyboardInterrupt raised
         # wherever the main thread is: trimesh's lazy optional imports catch BaseException, and a Ctrl-C that
         # landed in one was lost (CI: the pack ran to its end and exited 2). A second Ctrl-C interrupts at once.
+        # Installed before the progress bar shows: once "packing" is on the screen, Ctrl-C cancels.
         cancel = threading.Event()
 
         def on_sigint(signum, frame):
             cancel.set()
             signal.signal(signal.SIGINT, signal.default_int_handler)
         old = signal.signal(signal.SIGINT, on_sigint)
+        bar = None
         try:
+            bar = tqdm(total=total, desc="packing", unit="part", file=sys.stderr, disable=total < 5, leave=False)
+
+            def progress(done, n, label):
+                bar.update(done - bar.n)
+            if cancel.is_set():                 # asked before the first part
+                raise PackCancelled("packing cancelled")
             res = pack(specs, machine, gap_mm=args.gap, rotate=args.rotate, cell_mm=args.cell,
                        progress=progress, cancel=cancel, name=args.name or out.stem)
             if cancel.is_set():                 # asked after the last part's check: still nothing written
                 raise PackCancelled("packing cancelled")
         finally:
             signal.signal(signal.SIGINT, old)
-            bar.close()
+            if bar is not None:
+                bar.close()
     except PackError as e:
         raise CliError(str(e)) from None
     except (KeyboardInterrupt, PackCancelled):
