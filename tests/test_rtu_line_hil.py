@@ -202,7 +202,8 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
     from test_printer_hil import small_job, wait_line, wait_state
     mini, sim, store, pc = _rtu_print_rig(procs, tmp_path, auto_resume_max=0)
     # the test's model sliced before the controller connects: on the loop, after it, it starved the drive's polls
-    job = small_job(store, tmp_path, mini, height_mm=3.0)
+    # (6 mm: more than the driver's buffer and the pipeline's lookahead hold when the silence starts)
+    job = small_job(store, tmp_path, mini, height_mm=6.0)
     await pc.start()
     drive_lost = asyncio.Event()
     seen: list = []              # what reached the controller, in order: "drive_lost", "underrun"
@@ -230,6 +231,17 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
     try:
         await pc.start_job(job["id"])
         await wait_line(pc, pc.info.first_line + mini.lines_per_rev // 2, 60)
+        if order == "underrun_first":
+            # forced: the host streams nothing more while the drive is silent (a host that cannot keep up with
+            # an arm it cannot slow), so the driver underruns inside the silence. Left to timing, the print
+            # could outlast the silence on the driver's buffer and complete (loaded CI, 2 busy processes)
+            from helixhost.host.printing.base import block_range
+            orig_send, held = pc.link.send_block, []
+
+            async def send_block(block):
+                held.append(block_range(block)[0])
+                await asyncio.Event().wait()             # until the stop cancels the sender
+            pc.link.send_block = send_block
         assert sim.control(op="inject", target="rtu", fault="silent", count=40)["ok"]
         if order == "drive_lost_first":
             try:
@@ -242,6 +254,8 @@ async def test_a_silent_rtu_slave_past_the_threshold_stops_the_print_safely(proc
                 relay(ev)
         await wait_state(pc, ("error", "idle", "paused"), 30)
         assert pc.state == "paused", pc.message
+        if order == "underrun_first":
+            assert held, "the sender had sent the whole job before the silence: nothing was held"
         j = store.get_job(job["id"])
         assert j["state"] == "paused", j
         for text in (j["message"], pc.message):
